@@ -1,0 +1,175 @@
+"""Offline data: batched iLQR (diffilqrax) on the true dynamics, from diverse starts to the reference.
+
+Controls respect U by construction: iLQR optimises an unconstrained ``v`` and the dynamics see
+``u = squash(v)`` (a tanh onto U), so every stored input lies inside U. States are kept inside X by a
+rejection: an episode that leaves X is dropped and replaced by a fresh one (the card records how
+many were). An optional soft barrier (``barrier_weight``) is off by default: its curvature stalled the
+solver in measurements here, and the reference-seeking cost rarely leaves X from X0.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Callable
+
+import diffilqrax  # noqa: F401  (switches on float64 for the solver)
+import jax
+import jax.numpy as jnp
+import numpy as np
+from diffilqrax.batch import batched_ilqr_solver
+from diffilqrax.typs import iLQRParams, ModelDims, System
+
+from ..config import FrozenConfig
+from ..systems import AbstractSystem
+from .dataset import Dataset
+
+
+@dataclasses.dataclass(frozen=True)
+class ILQRDataConfig(FrozenConfig):
+    """Settings of the offline-data generator.
+
+    Cost weights act on errors in SI units, ``e = x - x_r`` and ``w = u - u_r``; ``state_weights``
+    (default: the system's ``cost_weights``) weights each state.
+    """
+
+    episodes: int = 200
+    seed: int = 0
+    state_weight: float = 1.0
+    control_weight: float = 0.1
+    terminal_weight: float = 1000.0
+    #: Soft barrier weight on leaving 95% of the state box (scaled units).
+    barrier_weight: float = 0.0
+    state_weights: tuple[float, ...] | None = None
+    max_iter: int = 100
+    kkt_tol: float = 1e-6
+    #: Episodes ending within this Euclidean distance of x_r (SI units) count as reaching it.
+    reach_tolerance: float = 0.1
+    #: Solves per lax.map chunk ("map" strategy, measured fastest on this CPU).
+    chunk: int = 8
+    max_rounds: int = 5
+
+
+def _problem(system: AbstractSystem, config: ILQRDataConfig) -> System:
+    h_x, h_u = system.state_box.half_width, system.control_box.half_width
+    center = system.state_box.center
+    x_ref, v_ref = system.x_ref, system.unsquash_control(system.u_ref)
+
+    def control(v):
+        return system.squash_control(v)
+
+    def barrier(x):
+        over = jnp.abs((x - center) / h_x) - 0.95
+        return config.barrier_weight * jnp.sum(jnp.where(over > 0, over, 0.0) ** 2)
+
+    q = jnp.asarray(config.state_weights or system.cost_weights or (1.0,) * system.n)
+
+    def cost(t, x, v, theta):
+        e = x - x_ref
+        # penalising the unsquashed v keeps the cost convex in v (squashed inputs saturate, and a
+        # cost on tanh(v) has a negative curvature there that stalls the regularised backward pass)
+        w = v - v_ref
+        return config.state_weight * e @ (q * e) + config.control_weight * w @ w + barrier(x)
+
+    def costf(x, theta):
+        e = x - x_ref
+        return config.terminal_weight * e @ (q * e) + barrier(x)
+
+    def dynamics(t, x, v, theta):
+        return system.step(x, control(v))
+
+    return System(cost, costf, dynamics, ModelDims(n=system.n, m=system.m, horizon=system.horizon, dt=system.dt))
+
+
+def _warm_start(system: AbstractSystem, x0):
+    """iLQR's initial input sequence: the system's warm-start feedback rolled out from x0."""
+
+    def body(x, _):
+        u = system.clip_control(system.warm_start_control(x))
+        # stay strictly inside U so that the unsquashed input is finite
+        u = system.control_box.center + 0.999 * (u - system.control_box.center)
+        return system.step(x, u), system.unsquash_control(u)
+
+    return jax.lax.scan(body, x0, None, length=system.horizon)[1]
+
+
+def _solve_fn(system: AbstractSystem, config: ILQRDataConfig) -> Callable:
+    problem = _problem(system, config)
+
+    @jax.jit
+    def solve(x0s):
+        b = x0s.shape[0]
+        v0 = jax.vmap(lambda x0: _warm_start(system, x0))(x0s)
+        params = iLQRParams(x0=x0s, theta=jnp.zeros((b, 1)))
+        (xs, vs, _), _, _, converged, iters = batched_ilqr_solver(
+            problem,
+            params,
+            v0,
+            strategy="map",
+            batch_size=config.chunk,
+            max_iter=config.max_iter,
+            kkt_tol=config.kkt_tol,
+            return_info=True,
+        )
+        return xs, system.squash_control(vs), converged, iters
+
+    return solve
+
+
+def generate_dataset(
+    system: AbstractSystem,
+    config: ILQRDataConfig = ILQRDataConfig(),
+    *,
+    progress: Callable[[int, int], None] | None = None,
+) -> Dataset:
+    """Run batched iLQR from ``config.episodes`` starts in X0 and return the trajectories.
+
+    ``progress(done, total)`` is called after every chunk of solves.
+    """
+    solve = _solve_fn(system, config)
+    key = jax.random.PRNGKey(config.seed)
+    kept_x, kept_u = [], []
+    rejected = 0
+    reached = 0
+    n_kept = 0
+    t0 = time.perf_counter()
+    chunk = max(1, config.chunk)
+    for _ in range(config.max_rounds):
+        need = config.episodes - n_kept
+        if need <= 0:
+            break
+        key, sub = jax.random.split(key)
+        x0s = system.sample_initial(sub, need).astype(jnp.float64)
+        for start in range(0, need, chunk * 4):
+            xs, us, _, _ = solve(x0s[start : start + chunk * 4])
+            xs, us = np.asarray(xs), np.asarray(us)
+            inside = np.asarray(system.state_box.contains(xs)).all(axis=1) & np.isfinite(xs).all(axis=(1, 2))
+            for i in range(xs.shape[0]):
+                if not inside[i]:
+                    rejected += 1
+                    continue
+                if n_kept >= config.episodes:
+                    break
+                kept_x.append(xs[i])
+                kept_u.append(us[i])
+                n_kept += 1
+                final = np.linalg.norm(xs[i, -1] - np.asarray(system.x_ref))
+                reached += int(final < config.reach_tolerance)
+            if progress is not None:
+                progress(n_kept, config.episodes)
+    elapsed = time.perf_counter() - t0
+    if n_kept == 0:
+        raise RuntimeError(f"iLQR produced no episode inside the state box for system {system.name!r}")
+    states = np.stack(kept_x)
+    controls = np.stack(kept_u)
+    info = {
+        "generator": "ilqr",
+        "generator_settings": config.to_json(),
+        "episodes": n_kept,
+        "episodes_rejected_outside_box": rejected,
+        "reached_fraction": reached / n_kept,
+        "reach_tolerance": config.reach_tolerance,
+        "wall_time_s": elapsed,
+        "solves_per_s": (n_kept + rejected) / elapsed,
+    }
+    return Dataset.from_episodes(states, controls, system_name=system.name, info=info)
