@@ -1,0 +1,174 @@
+"""The ``contractlearn`` command line. User errors print one line and exit with status 2."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+from .errors import ContractLearnError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="Learn contraction policies, with honest certificates, from offline robot data.")
+console = Console(stderr=True)
+
+
+def _progress() -> Progress:
+    return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+                    TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=False)
+
+
+def _system(name: str):
+    from .systems import make_system
+    try:
+        return make_system(name)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--system") from None
+
+
+def _fmt(info: dict) -> str:
+    return " ".join(f"{k}={v:.3g}" for k, v in info.items())
+
+
+@app.command()
+def data(
+    system: str = typer.Option(..., help="car, drone or pendulum"),
+    episodes: int = typer.Option(200, min=1, help="number of iLQR episodes"),
+    seed: int = typer.Option(0, help="seed of the initial states"),
+    out: Path = typer.Option(..., help="output folder; writes dataset.npz and dataset.json"),
+):
+    """Generate offline data with batched iLQR on the true dynamics."""
+    from .data.generate import ILQRDataConfig, generate_dataset
+
+    sys_ = _system(system)
+    with _progress() as bar:
+        task = bar.add_task(f"iLQR {system}", total=episodes, info="")
+        ds = generate_dataset(sys_, ILQRDataConfig(episodes=episodes, seed=seed),
+                              progress=lambda done, total: bar.update(task, completed=done))
+    ds = type(ds)(**{**ds.__dict__, "info": {**ds.info, "system_card": sys_.describe()}})
+    ds.save(out)
+    i = ds.info
+    console.print(f"wrote {out / 'dataset.npz'}: {i['episodes']} episodes, reached {i['reached_fraction']:.1%} "
+                  f"(tolerance {i['reach_tolerance']}), {i['solves_per_s']:.2f} solves/s, {i['wall_time_s']:.1f} s")
+
+
+@app.command("fit-dynamics")
+def fit_dynamics_cmd(
+    data: Path = typer.Option(..., help="dataset.npz (or its folder)"),
+    out: Path = typer.Option(..., help="output folder"),
+    system: Optional[str] = typer.Option(None, help="system (default: from the data-set card)"),
+    family: int = typer.Option(0, min=0, max=6, help="also train a graded family of this many models"),
+    steps: Optional[int] = typer.Option(None, min=1, help="Adam steps (default from the config)"),
+    seed: int = typer.Option(0),
+):
+    """Train the learned dynamics f'(x,u) with the discounted multi-step loss."""
+    from ._io import write_json
+    from .data import Dataset
+    from .dynamics import DynamicsConfig, family_configs, fit_dynamics
+
+    ds = Dataset.load(data)
+    sys_ = _system(system or ds.system_name or "")
+    ds = Dataset.load(data, system=sys_)
+    base = DynamicsConfig(seed=seed) if steps is None else DynamicsConfig(seed=seed, steps=steps)
+    configs = family_configs(base, family) if family else [base]
+    reports = []
+    for i, cfg in enumerate(configs):
+        folder = out if not family else out / f"model_{i}"
+        with _progress() as bar:
+            task = bar.add_task(f"dynamics {i}", total=cfg.steps, info="")
+            model, report = fit_dynamics(ds, angle_indices=sys_.angle_indices, config=cfg, checkpoint_dir=folder,
+                                         progress=lambda s, t, l: bar.update(task, completed=s, info=_fmt(l)))
+        model.save(folder / "dynamics", system=sys_.name)
+        write_json(folder / "dynamics.json", report.to_json())
+        reports.append(report)
+        console.print(f"model {i}: one-step test MSE {report.test_mse:.3g}, 100-step rollout error "
+                      f"{report.rollout_error['100']:.3g}, {report.train_time_s:.1f} s")
+    if family:
+        write_json(out / "family.json", [r.to_json() for r in reports])
+
+
+@app.command()
+def train(
+    method: str = typer.Option("contraction", help="contraction or no-contraction"),
+    loss: str = typer.Option("paper", help="paper, rate or ratio (contraction only)"),
+    dynamics: Path = typer.Option(..., help="folder holding a dynamics checkpoint"),
+    data: Path = typer.Option(..., help="dataset.npz whose states form D"),
+    out: Path = typer.Option(..., help="output folder"),
+    system: Optional[str] = typer.Option(None),
+    steps: Optional[int] = typer.Option(None, min=1),
+    seed: int = typer.Option(0),
+):
+    """Train a policy (Algorithm 1, or the contraction-free ablation) on a frozen learned model."""
+    from ._io import write_json
+    from .contraction import PolicyConfig, train_policy
+    from .data import Dataset
+    from .dynamics import LearnedDynamics
+    from .policy import save_policy
+
+    if method not in ("contraction", "no-contraction"):
+        raise typer.BadParameter(f"expected contraction or no-contraction, got {method!r}", param_hint="--method")
+    if loss not in ("paper", "rate", "ratio"):
+        raise typer.BadParameter(f"expected paper, rate or ratio, got {loss!r}", param_hint="--loss")
+    ds = Dataset.load(data)
+    sys_ = _system(system or ds.system_name or "")
+    model = LearnedDynamics.load(Path(dynamics) / "dynamics", n=sys_.n, m=sys_.m)
+    cfg = PolicyConfig(method=method, loss=loss, seed=seed)  # type: ignore[arg-type]
+    if steps is not None:
+        cfg = cfg.replace(steps=steps)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "config.json", cfg.to_json())
+    with _progress() as bar:
+        task = bar.add_task(f"{method} policy", total=cfg.steps, info="")
+        res = train_policy(sys_, model, ds.states, cfg, checkpoint_dir=out,
+                           progress=lambda s, t, i: bar.update(task, completed=s, info=_fmt(i)))
+    save_policy(out / "policy", res.policy, res.metric, sys_, {"config": cfg.to_json(), "dynamics": str(dynamics)})
+    console.print(f"wrote {out / 'policy.eqx'} ({res.train_time_s:.1f} s)")
+
+
+@app.command()
+def reproduce(
+    system: str = typer.Option("car", help="car, drone, pendulum or all"),
+    quick: bool = typer.Option(False, help="a small, fast variant for a first look"),
+    out: Path = typer.Option(Path("study"), help="output folder"),
+    force: bool = typer.Option(False, help="redo every stage, ignoring the cache"),
+    seed: int = typer.Option(0),
+):
+    """Run the whole study: data, dynamics (family), policies, baselines, evaluation and report."""
+    from .study import StudyConfig, run_study
+
+    names = ["car", "drone", "pendulum"] if system == "all" else [system]
+    for n in names:
+        _system(n)
+    cfg = StudyConfig.quick(seed=seed) if quick else StudyConfig(seed=seed)
+    with _progress() as bar:
+        result = run_study(names, cfg, out, force=force, progress=bar)
+    table = Table(title="tracking-error RMSE on the true dynamics")
+    for col in ("system", "method", "RMSE", "stabilised", "median converged"):
+        table.add_column(col)
+    for name, sysres in result["systems"].items():
+        for meth, s in sysres["methods"].items():
+            rmse = f"{s['rmse_mean']:.3f} ± {s['rmse_std']:.3f}" if s["stabilizing"] else "N/A"
+            table.add_row(name, meth, rmse, f"{s['stabilized_fraction']:.0%}", f"{s['converged_error_median']:.3g}")
+    Console().print(table)
+    console.print(f"report: {out / 'report.md'}")
+
+
+def main() -> None:
+    try:
+        app()
+    except ContractLearnError as exc:
+        console.print(f"[red]error:[/red] {exc}")
+        sys.exit(2)
+    except KeyboardInterrupt:
+        console.print("interrupted; completed stages and checkpoints are kept")
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,287 @@
+"""Deep contraction policy learning (the paper's Algorithm 1), its certifying variant and the ablation.
+
+Everything is in box-scaled coordinates z (see :mod:`contractlearn.scaling`).
+
+* ``contraction_loss`` (paper's L_u, with the erratum fixed):
+  E_{D'} [ ||Theta(x'_{t+1}) (x~'_{t+1} - x'_{t+1})|| - ||Theta(x_t) Delta x_t|| ].
+* ``tracking_loss`` (L_tr): mean over x_0 in Y of ||z'_k(x_0) - z_r|| after k model steps (the paper sums;
+  the mean makes alpha independent of |Y|).
+* ``loss="rate"``: the variant that certifies what it claims. It penalises the exact discrete-time rate
+  rho(x) = sigma_max(Theta(g(x)) J(x) Theta(x)^+) above ``1 - margin`` at every sample, a hinge on
+  rho^2, instead of the averaged difference of norms (which can be met while rho > 1 everywhere).
+* ``loss="ratio"``: hinge on ||Theta' delta'|| / ||Theta delta|| above ``1 - margin`` at every sample.
+* :func:`train_no_contraction`: the same policy with no metric, trained on a discounted cumulative
+  tracking loss of k-step rollouts from the data points (paper Section 6.2).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Any, Callable, Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from ._io import write_json
+from .checkpoint import load_checkpoint, read_header, save_checkpoint
+from .config import FrozenConfig
+from .dynamics import DTYPE, LearnedDynamics
+from .errors import TrainingDiverged
+from .policy import ContractionMetric, Policy
+from .scaling import StateScaling
+
+
+def _norm(v, axis=-1):
+    # the gradient of a plain norm is NaN at 0; the tiny floor changes no reported value
+    return jnp.sqrt(jnp.sum(v * v, axis=axis) + 1e-20)
+
+
+def sample_ball(key, shape: tuple[int, ...], n: int, radius: float) -> jax.Array:
+    """Uniform samples in the open n-ball of ``radius``: isotropic direction, radial CDF (r / radius)^n."""
+    k1, k2 = jax.random.split(key)
+    direction = jax.random.normal(k1, (*shape, n), DTYPE)
+    direction = direction / jnp.linalg.norm(direction, axis=-1, keepdims=True)
+    r = radius * jax.random.uniform(k2, (*shape, 1), DTYPE) ** (1.0 / n)
+    return direction * r
+
+
+def closed_loop(dynamics: LearnedDynamics, policy: Policy):
+    """g(x) = f'(x, u(x)), the closed-loop learned model."""
+    return lambda x: dynamics(x, policy(x))
+
+
+def contraction_terms(metric: ContractionMetric, g, scaling: StateScaling, x, dz):
+    """C(x, Delta) pieces for one sample: (||Theta(x'_{t+1}) delta'||, ||Theta(x_t) delta||) in scaled units."""
+    x_next = g(x)
+    x_tilde_next = g(x + dz * scaling.half_width)
+    dz_next = scaling.displacement_to_scaled(x_tilde_next - x_next)
+    after = _norm(metric(x_next) @ dz_next)
+    before = _norm(metric(x) @ dz)
+    return after, before
+
+
+def contraction_rate(metric: ContractionMetric, g, scaling: StateScaling, x) -> jax.Array:
+    """rho(x) = sigma_max(Theta(g(x)) J Theta(x)^+), J the closed-loop Jacobian in scaled coordinates.
+
+    Computed as the square root of the largest eigenvalue of L^-1 J^T M' J L^-T, with M = Theta^T Theta =
+    L L^T (Cholesky) and M' = M(g(x)): triangular solves, no explicit inverse, and only ``eigvalsh`` of
+    a small symmetric matrix.
+    """
+    gz = lambda z: scaling.to_scaled(g(scaling.from_scaled(z)))  # noqa: E731
+    z = scaling.to_scaled(x)
+    jac = jax.jacfwd(gz)(z)
+    return rate_from_parts(metric(x), metric(g(x)), jac)
+
+
+def rate_from_parts(theta, theta_next, jac):
+    """rho = sigma_max(Theta' J Theta^+) for full-column-rank Theta (see :func:`contraction_rate`)."""
+    m = theta.T @ theta
+    chol = jnp.linalg.cholesky(m)
+    b = theta_next @ jac  # rho^2 = lambda_max(L^-1 B^T B L^-T)
+    y = jax.scipy.linalg.solve_triangular(chol, b.T, lower=True)  # L^-1 B^T
+    s = y @ y.T
+    return jnp.sqrt(jnp.maximum(jnp.linalg.eigvalsh(0.5 * (s + s.T))[-1], 0.0))
+
+
+def tracking_rollout(dynamics, policy, x0, k: int):
+    def body(x, _):
+        x = dynamics(x, policy(x))
+        return x, x
+    return jax.lax.scan(body, x0, None, length=k)[1]
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyConfig(FrozenConfig):
+    """Settings of :func:`train_policy` (both the contraction policy and the ablation).
+
+    ``lambda_`` is the radius of the displacement ball in scaled units, ``alpha`` the tracking weight,
+    ``k`` the tracking horizon, ``n_starts`` the size of the fresh set Y drawn from X0 at every step.
+    """
+
+    method: Literal["contraction", "no-contraction"] = "contraction"
+    loss: Literal["paper", "rate", "ratio"] = "paper"
+    lambda_: float = 0.1
+    alpha: float = 1.0
+    k: int = 40
+    n_starts: int = 64
+    batch_size: int = 1024
+    margin: float = 0.02
+    #: Ablation: rollout horizon and discount of its cumulative tracking loss.
+    ablation_horizon: int = 60
+    ablation_discount: float = 1.0
+    steps: int = 2000
+    learning_rate: float = 1e-3
+    policy_width: int = 128
+    policy_depth: int = 2
+    metric_width: int = 128
+    metric_depth: int = 2
+    gamma: float = 1.0
+    w_lb: float = 0.1
+    exact_equilibrium: bool = True
+    log_every: int = 100
+    checkpoint_every: int = 500
+    seed: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyTrainingResult:
+    policy: Policy
+    metric: ContractionMetric | None
+    log: list[dict[str, float]]
+    train_time_s: float
+    config: PolicyConfig
+
+
+class _State(eqx.Module):
+    policy: Policy
+    metric: ContractionMetric | None
+    opt_state: Any
+    step: jax.Array
+
+
+def _trainable(policy, metric):
+    # only the networks train; scalings, boxes and references are frozen leaves
+    return (policy.mlp, None if metric is None else metric.mlp)
+
+
+def _with_trainable(policy, metric, trainable):
+    policy = eqx.tree_at(lambda p: p.mlp, policy, trainable[0])
+    if metric is not None:
+        metric = eqx.tree_at(lambda m: m.mlp, metric, trainable[1])
+    return policy, metric
+
+
+def policy_losses(params, dynamics, system_scaling, z_ref, x_data, x0s, dz, config: PolicyConfig):
+    """The training loss and its parts for one batch. Returns ``(loss, info)``."""
+    policy, metric = params
+    g = closed_loop(dynamics, policy)
+    info = {}
+    if config.method == "no-contraction":
+        h = config.ablation_horizon
+        traj = jax.vmap(lambda x: tracking_rollout(dynamics, policy, x, h))(x_data)
+        err = _norm(system_scaling.to_scaled(traj) - z_ref)
+        w = config.ablation_discount ** jnp.arange(h, dtype=DTYPE)
+        loss = jnp.mean(err @ w) / jnp.sum(w)
+        info["L_tr"] = loss
+        return loss, info
+    final = jax.vmap(lambda x: tracking_rollout(dynamics, policy, x, config.k)[-1])(x0s)
+    l_tr = jnp.mean(_norm(system_scaling.to_scaled(final) - z_ref))
+    after, before = jax.vmap(lambda x, d: contraction_terms(metric, g, system_scaling, x, d))(x_data, dz)
+    l_u = jnp.mean(after - before)
+    info.update(L_u=l_u, L_tr=l_tr, frac_C_neg=jnp.mean(after < before))
+    if config.loss == "paper":
+        l_c = l_u
+    elif config.loss == "ratio":
+        l_c = jnp.mean(jax.nn.relu(after / (before + 1e-12) - (1.0 - config.margin)))
+    else:
+        rho = jax.vmap(lambda x: contraction_rate(metric, g, system_scaling, x))(x_data)
+        l_c = jnp.mean(jax.nn.relu(rho**2 - (1.0 - config.margin) ** 2))
+        info["frac_rho_lt_1"] = jnp.mean(rho < 1.0)
+    return l_c + config.alpha * l_tr, info
+
+
+def train_policy(
+    system,
+    dynamics: LearnedDynamics,
+    states: np.ndarray,
+    config: PolicyConfig = PolicyConfig(),
+    *,
+    checkpoint_dir: str | Path | None = None,
+    progress: Callable[[int, int, dict[str, float]], None] | None = None,
+) -> PolicyTrainingResult:
+    """Learn u (and Theta, for ``method="contraction"``) on the frozen model ``dynamics``.
+
+    ``states`` are the data points x_t of D. Every step draws a batch of them with fresh Delta x_t in
+    the lambda-ball (Algorithm 1 redraws D' every epoch) and a fresh Y from X0. With
+    ``checkpoint_dir`` the run writes ``train.jsonl`` and a checkpoint every ``checkpoint_every``
+    steps, and a rerun with the same config resumes from it.
+    """
+    key = jax.random.PRNGKey(config.seed)
+    kp, km, kloop = jax.random.split(key, 3)
+    policy = Policy(system, width=config.policy_width, depth=config.policy_depth,
+                    exact_equilibrium=config.exact_equilibrium, key=kp)
+    metric = None
+    if config.method == "contraction":
+        metric = ContractionMetric(system, width=config.metric_width, depth=config.metric_depth,
+                                   gamma=config.gamma, w_lb=config.w_lb, key=km)
+    scaling = StateScaling.from_box(system.state_box)
+    z_ref = scaling.to_scaled(jnp.asarray(system.x_ref, DTYPE))
+    data = jnp.asarray(states, DTYPE)
+    x0_low = jnp.asarray(system.initial_box.low, DTYPE)
+    x0_high = jnp.asarray(system.initial_box.high, DTYPE)
+    schedule = optax.cosine_decay_schedule(config.learning_rate, max(config.steps, 1), 0.05)
+    opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(schedule))
+    state = _State(policy, metric, opt.init(eqx.filter(_trainable(policy, metric), eqx.is_array)), jnp.array(0))
+    n_data = data.shape[0]
+    batch = min(config.batch_size, n_data)
+
+    @eqx.filter_jit
+    def run_chunk(state: _State, n_steps: int):
+        dynamic, static = eqx.partition(state, eqx.is_array)
+
+        def body(dyn, _):
+            st = eqx.combine(dyn, static)
+            k = jax.random.fold_in(kloop, st.step)
+            k1, k2, k3 = jax.random.split(k, 3)
+            idx = jax.random.randint(k1, (batch,), 0, n_data)
+            dz = sample_ball(k2, (batch,), system.n, config.lambda_)
+            x0s = jax.random.uniform(k3, (config.n_starts, system.n), DTYPE, x0_low, x0_high)
+
+            def loss_of(trainable):
+                return policy_losses(_with_trainable(st.policy, st.metric, trainable), dynamics, scaling, z_ref,
+                                     data[idx], x0s, dz, config)
+
+            trainable = _trainable(st.policy, st.metric)
+            (loss, info), grads = eqx.filter_value_and_grad(loss_of, has_aux=True)(trainable)
+            updates, opt_state = opt.update(grads, st.opt_state, eqx.filter(trainable, eqx.is_array))
+            pol, met = _with_trainable(st.policy, st.metric, eqx.apply_updates(trainable, updates))
+            st = _State(pol, met, opt_state, st.step + 1)
+            return eqx.filter(st, eqx.is_array), {"loss": loss, **info}
+
+        dynamic, infos = jax.lax.scan(body, dynamic, None, length=n_steps)
+        return eqx.combine(dynamic, static), jax.tree.map(jnp.mean, infos)
+
+    @eqx.filter_jit
+    def sampled_rate(pol, met, xs):
+        g = closed_loop(dynamics, pol)
+        return jnp.mean(jax.vmap(lambda x: contraction_rate(met, g, scaling, x))(xs) < 1.0)
+
+    rate_points = data[jax.random.choice(jax.random.PRNGKey(config.seed + 1), n_data, (min(256, n_data),), replace=False)]
+    log: list[dict[str, float]] = []
+    ckpt = Path(checkpoint_dir) / "policy_train" if checkpoint_dir is not None else None
+    elapsed_before = 0.0
+    if ckpt is not None and ckpt.with_suffix(".json").exists():
+        header = read_header(ckpt, kind="policy_train")
+        if header.get("config") == config.to_json():
+            state = load_checkpoint(ckpt, state)
+            elapsed_before = float(header.get("elapsed_s", 0.0))
+            log = list(header.get("log", []))
+    t0 = time.perf_counter()
+    while int(state.step) < config.steps:
+        n = min(config.log_every, config.steps - int(state.step))
+        new_state, info = run_chunk(state, n)
+        info = {k: float(v) for k, v in info.items()}
+        if not all(np.isfinite(v) for v in info.values()):
+            raise TrainingDiverged(f"policy training diverged between steps {int(state.step)} and "
+                                   f"{int(new_state.step)} (losses {info}); the last good checkpoint is kept")
+        state = new_state
+        step = int(state.step)
+        if state.metric is not None:
+            info["frac_rho_lt_1_sampled"] = float(sampled_rate(state.policy, state.metric, rate_points))
+        entry = {"step": step, **info}
+        log.append(entry)
+        if progress is not None:
+            progress(step, config.steps, info)
+        if ckpt is not None:
+            with open(ckpt.parent / "train.jsonl", "a") as f:
+                f.write(json.dumps(entry) + "\n")
+            if step % config.checkpoint_every < config.log_every or step >= config.steps:
+                save_checkpoint(ckpt, state, {"kind": "policy_train", "config": config.to_json(), "step": step,
+                                              "elapsed_s": elapsed_before + time.perf_counter() - t0, "log": log})
+    return PolicyTrainingResult(state.policy, state.metric, log, elapsed_before + time.perf_counter() - t0, config)

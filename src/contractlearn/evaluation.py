@@ -1,0 +1,130 @@
+"""Closed-loop evaluation on the true dynamics (or on a learned model) from seeded starts in X0.
+
+Per start: the tracking-error norm ||x_t - x_r|| at every step (and the position error where the
+system has positions), the initial error, the converged error (mean over the last 10 steps), the
+RMSE sqrt(mean_t ||e_t||^2) and whether it stabilised (converged < ``ratio`` x initial error).
+Per method: mean and std of the RMSE, the median initial and converged errors, and the stabilised
+fraction; a method is reported N/A (not stabilising) below ``min_fraction``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .config import FrozenConfig
+from .controllers import AbstractController
+
+
+@dataclasses.dataclass(frozen=True)
+class Criterion(FrozenConfig):
+    """A start is stabilised when converged error < ``ratio`` * initial error; a method is
+    stabilising when at least ``min_fraction`` of its starts are."""
+
+    ratio: float = 0.1
+    min_fraction: float = 0.9
+    converged_window: int = 10
+
+
+@dataclasses.dataclass(frozen=True)
+class Trajectories:
+    states: np.ndarray  # [B, T+1, n]
+    controls: np.ndarray  # [B, T, m]
+
+
+@dataclasses.dataclass(frozen=True)
+class Evaluation:
+    """Per-start and aggregate figures of one controller (see the module docstring)."""
+
+    error: np.ndarray  # [B, T+1] tracking-error norm
+    position_error: np.ndarray | None  # [B, T+1]
+    initial_error: np.ndarray
+    converged_error: np.ndarray
+    rmse: np.ndarray
+    stabilized: np.ndarray
+    criterion: Criterion
+
+    @property
+    def stabilized_fraction(self) -> float:
+        return float(np.mean(self.stabilized))
+
+    @property
+    def stabilizing(self) -> bool:
+        return self.stabilized_fraction >= self.criterion.min_fraction
+
+    def summary(self) -> dict[str, Any]:
+        finite = np.isfinite(self.rmse)
+        out = {
+            "rmse_mean": float(np.mean(self.rmse[finite])) if finite.any() else float("nan"),
+            "rmse_std": float(np.std(self.rmse[finite])) if finite.any() else float("nan"),
+            "stabilized_fraction": self.stabilized_fraction,
+            "converged_error_median": float(np.median(self.converged_error)),
+            "initial_error_median": float(np.median(self.initial_error)),
+            "stabilizing": bool(self.stabilizing),
+            "diverged_fraction": float(np.mean(~finite)),
+        }
+        if self.position_error is not None:
+            conv_pos = self.position_error[:, -self.criterion.converged_window:].mean(axis=1)
+            out["converged_position_error_median"] = float(np.median(conv_pos))
+        return out
+
+
+def rollout(step: Callable, controller, x0s, horizon: int) -> Trajectories:
+    """Closed-loop rollout of a batched controller under ``step(x, u) -> x_next`` (single sample)."""
+    x0s = jnp.asarray(x0s)
+    if isinstance(controller, AbstractController):
+        return _rollout_jit(step, controller, x0s, horizon)
+    state = controller.reset(np.asarray(x0s))
+    xs, us = [x0s], []
+    step_b = jax.jit(jax.vmap(step))
+    x = x0s
+    for _ in range(horizon):
+        u, state = controller.act(state, np.asarray(x))
+        u = jnp.asarray(u, x.dtype)
+        x = step_b(x, u)
+        xs.append(x)
+        us.append(u)
+    return Trajectories(np.stack([np.asarray(a) for a in xs], 1), np.stack([np.asarray(a) for a in us], 1))
+
+
+@eqx.filter_jit
+def _scan(step, controller, x0s, horizon):
+    def body(carry, _):
+        x, st = carry
+        u, st = controller.act(st, x)
+        x_next = jax.vmap(step)(x, u.astype(x.dtype))
+        return (x_next, st), (x_next, u)
+
+    _, (xs, us) = jax.lax.scan(body, (x0s, controller.reset(x0s)), None, length=horizon)
+    return jnp.concatenate([x0s[None], xs], 0).swapaxes(0, 1), us.swapaxes(0, 1)
+
+
+def _rollout_jit(step, controller, x0s, horizon):
+    xs, us = _scan(step, controller, x0s, horizon)
+    return Trajectories(np.asarray(xs), np.asarray(us))
+
+
+def evaluate_trajectories(traj: Trajectories, x_ref, position_indices=(), criterion: Criterion = Criterion()) -> Evaluation:
+    err_vec = traj.states - np.asarray(x_ref)[None, None]
+    error = np.linalg.norm(err_vec, axis=-1)
+    error = np.where(np.isfinite(error), error, np.inf)
+    pos = np.linalg.norm(err_vec[..., list(position_indices)], axis=-1) if position_indices else None
+    initial = error[:, 0]
+    converged = error[:, -criterion.converged_window:].mean(axis=1)
+    with np.errstate(over="ignore", invalid="ignore"):
+        rmse = np.sqrt(np.mean(error**2, axis=1))
+    stabilized = np.isfinite(converged) & (converged < criterion.ratio * initial)
+    return Evaluation(error, pos, initial, converged, rmse, stabilized, criterion)
+
+
+def evaluate(system, controller, *, n_starts: int = 256, seed: int = 0, step: Callable | None = None,
+             criterion: Criterion = Criterion()) -> tuple[Evaluation, Trajectories]:
+    """Evaluate ``controller`` on ``step`` (default: the true dynamics) from ``n_starts`` seeded starts."""
+    x0s = system.sample_initial(jax.random.PRNGKey(seed), n_starts)
+    traj = rollout(step or system.step, controller, x0s, system.horizon)
+    return evaluate_trajectories(traj, system.x_ref, system.position_indices, criterion), traj

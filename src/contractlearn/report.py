@@ -1,0 +1,175 @@
+"""Figures and ``report.md`` for the study (paper Section 6.3)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from ._io import atomic_path, write_text  # noqa: E402
+
+LABELS = {"contraction": "contraction (paper loss)", "contraction_rate": "contraction (rate variant)",
+          "no_contraction": "no contraction", "mpc": "MPC (iLQR)", "cql": "CQL"}
+PAPER_TABLE = [
+    ("5.67e-5", "1.905 ± 0.651", "2.391 ± 0.968", "2.161 ± 0.913"),
+    ("8.19e-5", "2.026 ± 0.676", "2.528 ± 0.880", "2.966 ± 1.593"),
+    ("1.14e-4", "2.214 ± 0.889", "3.315 ± 0.917", "6.458 ± 2.284"),
+    ("1.58e-4", "2.891 ± 1.061", "5.392 ± 1.290", "N/A"),
+    ("2.64e-4", "3.571 ± 1.252", "N/A", "N/A"),
+]
+
+
+def _save(fig, path: Path) -> str:
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
+    plt.close(fig)
+    return path.name
+
+
+def system_figures(folder: Path, system, curves: dict[str, Any], family_rows, pendulum) -> list[str]:
+    folder = Path(folder)
+    names = []
+    t = np.arange(system.horizon + 1) * system.dt
+    fig, axes = plt.subplots(1, 2 if system.position_indices else 1, figsize=(11 if system.position_indices else 6, 4), squeeze=False)
+    for ax, key, title in zip(axes[0], ("error", "position_error"), ("full-state error ||x - x_r||", "position error ||p - p_r|| (m)")):
+        for method, c in curves.items():
+            e = c[key]
+            if e is None:
+                continue
+            e = np.where(np.isfinite(e), e, np.nan)
+            mean, std = np.nanmean(e, 0), np.nanstd(e, 0)
+            ax.plot(t, mean, label=LABELS.get(method, method))
+            ax.fill_between(t, np.maximum(mean - std, 1e-6), mean + std, alpha=0.2)
+        ax.set_yscale("log")
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel(title)
+        ax.set_title(f"{system.name}: tracking error, mean ± std over starts")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    names.append(_save(fig, folder / f"{system.name}_error_vs_time.png"))
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for method, c in curves.items():
+        ax.scatter(c["initial"], np.where(np.isfinite(c["converged"]), c["converged"], np.nan), s=8, alpha=0.6, label=LABELS.get(method, method))
+    ax.set_yscale("log")
+    ax.set_xlabel("initial error ||x_0 - x_r||")
+    ax.set_ylabel("converged error (mean of last 10 steps)")
+    ax.set_title(f"{system.name}: converged against initial error")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    names.append(_save(fig, folder / f"{system.name}_converged_vs_initial.png"))
+
+    if family_rows:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        mse = [r["test_mse"] for r in family_rows]
+        for method in family_rows[0]["methods"]:
+            rm = [r["methods"][method]["rmse_mean"] for r in family_rows]
+            sd = [r["methods"][method]["rmse_std"] for r in family_rows]
+            ok = [r["methods"][method]["stabilizing"] for r in family_rows]
+            line = ax.errorbar(mse, rm, yerr=sd, marker="o", capsize=3, label=LABELS.get(method, method))
+            for x, y, good in zip(mse, rm, ok):
+                if not good:
+                    ax.annotate("N/A", (x, y), textcoords="offset points", xytext=(4, 4), fontsize=8, color=line[0].get_color())
+        ax.set_xscale("log")
+        ax.set_xlabel("model one-step test MSE")
+        ax.set_ylabel("tracking-error RMSE")
+        ax.set_title(f"{system.name}: RMSE against model quality (N/A: < 90% stabilised)")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+        names.append(_save(fig, folder / f"{system.name}_rmse_vs_model_error.png"))
+
+    if pendulum is not None:
+        fig, axes = plt.subplots(2, 2, figsize=(11, 6), sharex=True)
+        labels = [("theta1", "theta2"), ("omega1", "omega2")]
+        for j in range(2):
+            for row in range(2):
+                ax = axes[row][j]
+                for i, (kind, style) in enumerate((("learned", "--"), ("true", "-"))):
+                    xs = pendulum[kind][j]
+                    for d in range(2):
+                        ax.plot(t, xs[:, 2 * row + d], style, label=f"{labels[row][d]} ({kind} model)" if kind else None)
+                if row == 0:
+                    for d in range(2):
+                        ax.axhline(float(system.x_ref[d]), color="grey", lw=0.8, ls=":")
+                ax.set_ylabel("angle (rad)" if row == 0 else "angular velocity (rad/s)")
+                ax.grid(True, alpha=0.3)
+                if row == 1:
+                    ax.set_xlabel("time (s)")
+                ax.set_title(f"start {j + 1}")
+                ax.legend(fontsize=7)
+        fig.suptitle("double pendulum under the contraction policy: learned model (dashed) vs true dynamics (solid)")
+        names.append(_save(fig, folder / "pendulum_trajectories.png"))
+    return names
+
+
+def _cell(s: dict) -> str:
+    return f"{s['rmse_mean']:.3f} ± {s['rmse_std']:.3f}" if s["stabilizing"] else "N/A"
+
+
+def write_report(out: Path, results: dict, config) -> None:
+    lines = ["# contractlearn study", "", f"Settings: `{config.to_json()}`", "",
+             "Evaluated on the true dynamics from seeded starts in X0. A start is stabilised when its converged "
+             "error (mean of the last 10 steps) is below 10% of its initial error; a method is N/A when fewer "
+             "than 90% of its starts are.", ""]
+    for name, r in results["systems"].items():
+        lines += [f"## {name}", "", f"Boxes and reference: `{r['settings']['state_box']}` (X), "
+                  f"`{r['settings']['control_box']}` (U), `{r['settings']['initial_box']}` (X0), x_r = `{r['settings']['x_ref']}`.", "",
+                  f"Data: {r['data'].get('episodes')} iLQR episodes, reached fraction {r['data'].get('reached_fraction', float('nan')):.3f}. "
+                  f"Dynamics: one-step test MSE {r['dynamics']['test_mse']:.3g}, 100-step rollout error "
+                  f"{r['dynamics']['rollout_error'].get('100', float('nan')):.3g}.", "",
+                  "| method | RMSE | stabilised | median converged error | median converged position error | rho<1 on data | C<0 on data |",
+                  "|---|---|---|---|---|---|---|"]
+        for m, s in r["methods"].items():
+            lines.append(f"| {LABELS.get(m, m)} | {_cell(s)} | {s['stabilized_fraction']:.1%} | {s['converged_error_median']:.3g} | "
+                         f"{s.get('converged_position_error_median', float('nan')):.3g} | "
+                         f"{s.get('rho_lt_1_fraction', float('nan')):.1%} | {s.get('C_neg_fraction', float('nan')):.1%} |")
+        lines.append("")
+        if name == "car":
+            lines += ["The car is nonholonomic: no smooth static feedback drives it to a point (Brockett), so the "
+                      "full-state error plateaus; the position error is shown beside it.", ""]
+        if r["model_family"]:
+            lines += ["### Model mismatch (paper Table 1)", "", "| model | test MSE | contraction | no contraction |", "|---|---|---|---|"]
+            for i, row in enumerate(r["model_family"]):
+                lines.append(f"| {i + 1} | {row['test_mse']:.3g} | {_cell(row['methods']['contraction'])} | {_cell(row['methods']['no_contraction'])} |")
+            lines += ["", "The paper's numbers (its boxes and starts are unknown; compare orderings, not values):", "",
+                      "| test loss | contraction | no contraction | MPC |", "|---|---|---|---|"]
+            lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in PAPER_TABLE]
+            lines.append("")
+        lines += ["### The paper's claims, as measured here", "", "| claim | verdict |", "|---|---|"]
+        lines += [f"| {c} | {v} |" for c, v in _claims(r)]
+        lines.append("")
+        for fig in r["figures"]:
+            lines += [f"![{fig}](figures/{fig})", ""]
+    lines.append(f"Total wall time: {results['timings_s']['total']:.0f} s.")
+    write_text(Path(out) / "report.md", "\n".join(lines) + "\n")
+
+
+def _claims(r: dict) -> list[tuple[str, str]]:
+    m = r["methods"]
+    c, nc = m["contraction"], m["no_contraction"]
+    out = []
+    out.append(("lower tracking RMSE than no contraction",
+                f"{'holds' if c['rmse_mean'] < nc['rmse_mean'] else 'does not hold'} ({c['rmse_mean']:.3f} vs {nc['rmse_mean']:.3f})"))
+    out.append(("lower converged error", f"{'holds' if c['converged_error_median'] < nc['converged_error_median'] else 'does not hold'} "
+                f"({c['converged_error_median']:.3g} vs {nc['converged_error_median']:.3g} median)"))
+    out.append(("lower variance", f"{'holds' if c['rmse_std'] < nc['rmse_std'] else 'does not hold'} (RMSE std {c['rmse_std']:.3f} vs {nc['rmse_std']:.3f})"))
+    fam = r["model_family"]
+    if fam:
+        cr = [row["methods"]["contraction"]["rmse_mean"] for row in fam]
+        ncr = [row["methods"]["no_contraction"]["rmse_mean"] for row in fam]
+        growth_c, growth_nc = cr[-1] / cr[0], ncr[-1] / ncr[0]
+        out.append(("degrades gracefully with model error", f"{'holds' if growth_c < growth_nc else 'does not hold'} "
+                    f"(RMSE grows x{growth_c:.2f} vs x{growth_nc:.2f} from best to worst model)"))
+        na_c = [not row["methods"]["contraction"]["stabilizing"] for row in fam]
+        na_nc = [not row["methods"]["no_contraction"]["stabilizing"] for row in fam]
+        out.append(("N/A pattern: contraction stabilises where the ablation does not",
+                    f"contraction N/A on {sum(na_c)} of {len(fam)} models, no contraction on {sum(na_nc)}"))
+    out.append(("the paper's averaged criterion certifies contraction",
+                f"C<0 on {c.get('C_neg_fraction', float('nan')):.0%} of data points but rho<1 on only "
+                f"{c.get('rho_lt_1_fraction', float('nan')):.0%} (rate variant: {m.get('contraction_rate', {}).get('rho_lt_1_fraction', float('nan')):.0%})"))
+    return out

@@ -1,0 +1,221 @@
+"""The whole study behind ``contractlearn reproduce``: every stage cached by a hash of its inputs.
+
+Stages per system: data (iLQR) -> dynamics (and, for the drone, the graded family) -> policies
+(contraction with the paper's loss, the certifying ``rate`` variant, the contraction-free ablation)
+-> evaluation on the true dynamics -> ``metrics.json``, ``report.md`` and ``figures/``.
+A stage's folder holds ``stage.json`` written last; a rerun whose key matches loads the stage instead
+of redoing it, and ``force`` redoes everything.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from ._io import write_json
+from .config import FrozenConfig
+from .contraction import PolicyConfig, closed_loop, contraction_rate, train_policy
+from .controllers import PolicyController
+from .data import Dataset
+from .data.generate import ILQRDataConfig, generate_dataset
+from .dynamics import DTYPE, DynamicsConfig, LearnedDynamics, family_configs, fit_dynamics
+from .evaluation import Criterion, evaluate
+from .policy import load_policy, save_policy
+from .scaling import StateScaling
+from .systems import make_system
+
+METHODS = {
+    "contraction": PolicyConfig(method="contraction", loss="paper"),
+    "contraction_rate": PolicyConfig(method="contraction", loss="rate"),
+    "no_contraction": PolicyConfig(method="no-contraction"),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyConfig(FrozenConfig):
+    episodes: int = 200
+    dynamics_steps: int = 3000
+    policy_steps: int = 2000
+    family_size: int = 5
+    family_systems: tuple[str, ...] = ("drone",)
+    n_starts: int = 256
+    seed: int = 0
+
+    @classmethod
+    def quick(cls, seed: int = 0) -> "StudyConfig":
+        return cls(episodes=48, dynamics_steps=1000, policy_steps=600, family_size=3, n_starts=256, seed=seed)
+
+
+def _key(*parts: Any) -> str:
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+class _Stage:
+    def __init__(self, folder: Path, key: str, force: bool):
+        self.folder, self.key = folder, key
+        marker = folder / "stage.json"
+        self.cached = (not force) and marker.exists() and json.loads(marker.read_text()).get("key") == key
+
+    def done(self, **info: Any) -> None:
+        write_json(self.folder / "stage.json", {"key": self.key, **info})
+
+
+def run_study(systems: list[str], config: StudyConfig, out: Path, *, force: bool = False, progress=None) -> dict:
+    out = Path(out)
+    t_start = time.perf_counter()
+    task = progress.add_task("study", total=None, info="") if progress is not None else None
+
+    def say(msg: str) -> None:
+        if progress is not None:
+            progress.update(task, description=msg)
+
+    results: dict[str, Any] = {"systems": {}}
+    for name in systems:
+        results["systems"][name] = _run_system(name, config, out / name, force, say)
+    results["timings_s"] = {"total": time.perf_counter() - t_start}
+    doc = results if len(systems) > 1 else {**results["systems"][systems[0]], "timings_s": results["timings_s"]}
+    write_json(out / "metrics.json", doc)
+    from .report import write_report
+    write_report(out, results, config)
+    return results
+
+
+def _run_system(name: str, config: StudyConfig, out: Path, force: bool, say) -> dict:
+    system = make_system(name)
+    timings: dict[str, float] = {}
+    criterion = Criterion()
+
+    # --- data --------------------------------------------------------------------------------
+    data_cfg = ILQRDataConfig(episodes=config.episodes, seed=config.seed)
+    data_key = _key(name, data_cfg.to_json())
+    stage = _Stage(out / "data", data_key, force)
+    t = time.perf_counter()
+    if stage.cached:
+        ds = Dataset.load(out / "data" / "dataset.npz", system=system)
+    else:
+        say(f"{name}: iLQR data ({config.episodes} episodes)")
+        ds = generate_dataset(system, data_cfg)
+        ds.save(out / "data")
+        stage.done()
+    timings["data"] = time.perf_counter() - t
+
+    # --- dynamics (and family) ---------------------------------------------------------------
+    base = DynamicsConfig(steps=config.dynamics_steps, seed=config.seed)
+    dyn_cfgs = family_configs(base, config.family_size) if name in config.family_systems else [base]
+    models, dyn_reports, dyn_keys = [], [], []
+    t = time.perf_counter()
+    for i, cfg in enumerate(dyn_cfgs):
+        key = _key(data_key, cfg.to_json())
+        folder = out / f"dynamics_{i}"
+        stage = _Stage(folder, key, force)
+        if stage.cached:
+            model = LearnedDynamics.load(folder / "dynamics", n=system.n, m=system.m)
+            report = json.loads((folder / "dynamics.json").read_text())
+        else:
+            say(f"{name}: dynamics model {i + 1}/{len(dyn_cfgs)}")
+            model, rep = fit_dynamics(ds, angle_indices=system.angle_indices, config=cfg, checkpoint_dir=folder)
+            model.save(folder / "dynamics", system=name)
+            report = rep.to_json()
+            write_json(folder / "dynamics.json", report)
+            stage.done()
+        models.append(model)
+        dyn_reports.append(report)
+        dyn_keys.append(key)
+    timings["dynamics"] = time.perf_counter() - t
+
+    # --- policies and evaluation ---------------------------------------------------------------
+    def policy_for(method: str, model_index: int):
+        cfg = METHODS[method].replace(steps=config.policy_steps, seed=config.seed)
+        key = _key(dyn_keys[model_index], cfg.to_json())
+        folder = out / f"policy_{method}_{model_index}"
+        stage = _Stage(folder, key, force)
+        if stage.cached:
+            pol, met, _ = load_policy(folder / "policy", system)
+            return pol, met, json.loads((folder / "stage.json").read_text())["train_time_s"]
+        say(f"{name}: {method} policy on model {model_index + 1}")
+        res = train_policy(system, models[model_index], ds.states, cfg, checkpoint_dir=folder)
+        save_policy(folder / "policy", res.policy, res.metric, system, {"config": cfg.to_json()})
+        stage.done(train_time_s=res.train_time_s)
+        return res.policy, res.metric, res.train_time_s
+
+    methods_out: dict[str, Any] = {}
+    curves: dict[str, Any] = {}
+    t = time.perf_counter()
+    for method in METHODS:
+        pol, met, train_time = policy_for(method, 0)
+        say(f"{name}: evaluating {method}")
+        ev, traj = evaluate(system, PolicyController(pol), n_starts=config.n_starts, seed=config.seed + 1000, criterion=criterion)
+        summary = ev.summary()
+        summary["train_time_s"] = train_time
+        if met is not None:
+            summary.update(_rate_on_data(system, models[0], pol, met, ds.states, config.seed))
+        methods_out[method] = summary
+        curves[method] = {"error": ev.error, "initial": ev.initial_error, "converged": ev.converged_error,
+                          "position_error": ev.position_error, "states": traj.states}
+    timings["policies_and_evaluation"] = time.perf_counter() - t
+
+    family_rows = []
+    if len(models) > 1:
+        t = time.perf_counter()
+        for i in range(len(models)):
+            row = {"test_mse": dyn_reports[i]["test_mse"], "methods": {}}
+            for method in ("contraction", "no_contraction"):
+                if i == 0:
+                    row["methods"][method] = methods_out[method]
+                    continue
+                pol, met, _ = policy_for(method, i)
+                ev, _ = evaluate(system, PolicyController(pol), n_starts=config.n_starts, seed=config.seed + 1000, criterion=criterion)
+                row["methods"][method] = ev.summary()
+            family_rows.append(row)
+        timings["family"] = time.perf_counter() - t
+
+    pendulum_traces = None
+    if name == "pendulum":
+        pendulum_traces = _pendulum_traces(system, models[0], policy_for("contraction", 0)[0], config.seed)
+
+    from .report import system_figures
+    figures = system_figures(out.parent / "figures", system, curves, family_rows, pendulum_traces)
+    return {
+        "system": name,
+        "settings": system.describe(),
+        "data": {k: v for k, v in ds.info.items() if k != "generator_settings"},
+        "dynamics": dyn_reports[0],
+        "criterion": criterion.to_json(),
+        "methods": methods_out,
+        "model_family": family_rows,
+        "figures": figures,
+        "timings_s": timings,
+    }
+
+
+def _rate_on_data(system, model, policy, metric, states, seed, n_points: int = 1024) -> dict[str, float]:
+    """The exact rate rho on data points, and the paper's criterion C < 0 at one displacement each."""
+    from .contraction import contraction_terms, sample_ball
+    import jax.numpy as jnp
+
+    rng = np.random.default_rng(seed)
+    xs = jnp.asarray(states[rng.choice(len(states), min(n_points, len(states)), replace=False)], DTYPE)
+    scaling = StateScaling.from_box(system.state_box)
+    g = closed_loop(model, policy)
+    rho = np.asarray(jax.jit(jax.vmap(lambda x: contraction_rate(metric, g, scaling, x)))(xs))
+    dz = sample_ball(jax.random.PRNGKey(seed), (xs.shape[0],), system.n, 0.1)
+    after, before = jax.jit(jax.vmap(lambda x, d: contraction_terms(metric, g, scaling, x, d)))(xs, dz)
+    return {"rho_lt_1_fraction": float(np.mean(rho < 1.0)), "rho_median": float(np.median(rho)),
+            "rho_max": float(np.max(rho)), "C_neg_fraction": float(np.mean(np.asarray(after) < np.asarray(before)))}
+
+
+def _pendulum_traces(system, model, policy, seed):
+    """Two starts, the controlled learned model against the controlled true dynamics (paper Fig. 4)."""
+    from .evaluation import rollout
+    x0s = system.sample_initial(jax.random.PRNGKey(seed + 7), 2)
+    ctrl = PolicyController(policy)
+    true = rollout(system.step, ctrl, x0s, system.horizon).states
+    learned = rollout(lambda x, u: model(x, u), ctrl, x0s.astype(DTYPE), system.horizon).states
+    return {"true": true, "learned": learned}
