@@ -84,7 +84,7 @@ def fit_dynamics_cmd(
             task = bar.add_task(f"dynamics {i}", total=cfg.steps, info="")
             model, report = fit_dynamics(ds, angle_indices=sys_.angle_indices, config=cfg, checkpoint_dir=folder,
                                          progress=lambda s, t, l: bar.update(task, completed=s, info=_fmt(l)))
-        model.save(folder / "dynamics", system=sys_.name)
+        model.save(folder / "model", system=sys_.name)
         write_json(folder / "dynamics.json", report.to_json())
         reports.append(report)
         console.print(f"model {i}: one-step test MSE {report.test_mse:.3g}, 100-step rollout error "
@@ -117,7 +117,7 @@ def train(
         raise typer.BadParameter(f"expected paper, rate or ratio, got {loss!r}", param_hint="--loss")
     ds = Dataset.load(data)
     sys_ = _system(system or ds.system_name or "")
-    model = LearnedDynamics.load(Path(dynamics) / "dynamics", n=sys_.n, m=sys_.m)
+    model = LearnedDynamics.load(Path(dynamics) / "model", n=sys_.n, m=sys_.m)
     cfg = PolicyConfig(method=method, loss=loss, seed=seed)  # type: ignore[arg-type]
     if steps is not None:
         cfg = cfg.replace(steps=steps)

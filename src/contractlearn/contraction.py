@@ -164,7 +164,9 @@ def policy_losses(params, dynamics, system_scaling, z_ref, x_data, x0s, dz, conf
     info = {}
     if config.method == "no-contraction":
         h = config.ablation_horizon
-        traj = jax.vmap(lambda x: tracking_rollout(dynamics, policy, x, h))(x_data)
+        # the ablation rolls out as many data points as the contraction policy rolls out starts of Y,
+        # so both spend the same rollout budget per step
+        traj = jax.vmap(lambda x: tracking_rollout(dynamics, policy, x, h))(x_data[: config.n_starts])
         err = _norm(system_scaling.to_scaled(traj) - z_ref)
         w = config.ablation_discount ** jnp.arange(h, dtype=DTYPE)
         loss = jnp.mean(err @ w) / jnp.sum(w)
@@ -255,6 +257,8 @@ def train_policy(
     rate_points = data[jax.random.choice(jax.random.PRNGKey(config.seed + 1), n_data, (min(256, n_data),), replace=False)]
     log: list[dict[str, float]] = []
     ckpt = Path(checkpoint_dir) / "policy_train" if checkpoint_dir is not None else None
+    if ckpt is not None:
+        ckpt.parent.mkdir(parents=True, exist_ok=True)
     elapsed_before = 0.0
     if ckpt is not None and ckpt.with_suffix(".json").exists():
         header = read_header(ckpt, kind="policy_train")
@@ -279,8 +283,8 @@ def train_policy(
         if progress is not None:
             progress(step, config.steps, info)
         if ckpt is not None:
-            with open(ckpt.parent / "train.jsonl", "a") as f:
-                f.write(json.dumps(entry) + "\n")
+            from ._io import write_text
+            write_text(ckpt.parent / "train.jsonl", "".join(json.dumps(e) + "\n" for e in log))
             if step % config.checkpoint_every < config.log_every or step >= config.steps:
                 save_checkpoint(ckpt, state, {"kind": "policy_train", "config": config.to_json(), "step": step,
                                               "elapsed_s": elapsed_before + time.perf_counter() - t0, "log": log})

@@ -50,7 +50,7 @@ class StudyConfig(FrozenConfig):
 
     @classmethod
     def quick(cls, seed: int = 0) -> "StudyConfig":
-        return cls(episodes=48, dynamics_steps=1000, policy_steps=600, family_size=3, n_starts=256, seed=seed)
+        return cls(episodes=40, dynamics_steps=800, policy_steps=400, family_size=3, n_starts=256, seed=seed)
 
 
 def _key(*parts: Any) -> str:
@@ -116,12 +116,12 @@ def _run_system(name: str, config: StudyConfig, out: Path, force: bool, say) -> 
         folder = out / f"dynamics_{i}"
         stage = _Stage(folder, key, force)
         if stage.cached:
-            model = LearnedDynamics.load(folder / "dynamics", n=system.n, m=system.m)
+            model = LearnedDynamics.load(folder / "model", n=system.n, m=system.m)
             report = json.loads((folder / "dynamics.json").read_text())
         else:
             say(f"{name}: dynamics model {i + 1}/{len(dyn_cfgs)}")
             model, rep = fit_dynamics(ds, angle_indices=system.angle_indices, config=cfg, checkpoint_dir=folder)
-            model.save(folder / "dynamics", system=name)
+            model.save(folder / "model", system=name)
             report = rep.to_json()
             write_json(folder / "dynamics.json", report)
             stage.done()
