@@ -280,12 +280,12 @@ def train_policy(
             info["frac_rho_lt_1_sampled"] = float(sampled_rate(state.policy, state.metric, rate_points))
         entry = {"step": step, **info}
         log.append(entry)
-        if progress is not None:
-            progress(step, config.steps, info)
         if ckpt is not None:
             from ._io import write_text
             write_text(ckpt.parent / "train.jsonl", "".join(json.dumps(e) + "\n" for e in log))
             if step % config.checkpoint_every < config.log_every or step >= config.steps:
                 save_checkpoint(ckpt, state, {"kind": "policy_train", "config": config.to_json(), "step": step,
                                               "elapsed_s": elapsed_before + time.perf_counter() - t0, "log": log})
+        if progress is not None:
+            progress(step, config.steps, info)
     return PolicyTrainingResult(state.policy, state.metric, log, elapsed_before + time.perf_counter() - t0, config)

@@ -301,11 +301,11 @@ def fit_dynamics(
             raise TrainingDiverged(f"dynamics training diverged at step {int(state.step)} (loss {float(train_loss)}); "
                                    "the last good checkpoint is kept")
         step = int(state.step)
-        if progress is not None:
-            progress(step, total, {"train": float(train_loss), "val": float(val_loss)})
         if ckpt is not None and (step % config.checkpoint_every < config.eval_every or step >= total):
             save_checkpoint(ckpt, state, {"kind": "dynamics_train", "config": config.to_json(), "step": step,
                                           "elapsed_s": elapsed_before + time.perf_counter() - t0})
+        if progress is not None:
+            progress(step, total, {"train": float(train_loss), "val": float(val_loss)})
     train_time = elapsed_before + time.perf_counter() - t0
     best = state.best_model
     report = DynamicsReport(

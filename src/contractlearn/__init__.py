@@ -1,0 +1,27 @@
+"""contractlearn: contraction policies, with honest certificates, from offline robot data.
+
+Importing contractlearn turns on JAX's float64 support, as diffilqrax (the iLQR solver) does on import
+anyway: the true dynamics and iLQR run in float64, while every network runs in float32 (``DTYPE``),
+about twice as fast on a CPU.
+"""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+from .contraction import PolicyConfig, PolicyTrainingResult, contraction_rate, sample_ball, train_policy  # noqa: E402
+from .controllers import AbstractController, PolicyController  # noqa: E402
+from .data import Dataset  # noqa: E402
+from .dynamics import DynamicsConfig, DynamicsReport, LearnedDynamics, fit_dynamics  # noqa: E402
+from .errors import CheckpointError, ContractLearnError, InputError, TrainingDiverged  # noqa: E402
+from .evaluation import Criterion, Evaluation, evaluate  # noqa: E402
+from .policy import ContractionMetric, Policy  # noqa: E402
+from .systems import AbstractSystem, Box, Car, DoublePendulum, Drone, make_system  # noqa: E402
+
+__all__ = [
+    "AbstractController", "AbstractSystem", "Box", "Car", "CheckpointError", "ContractLearnError",
+    "ContractionMetric", "Criterion", "Dataset", "DoublePendulum", "Drone", "DynamicsConfig", "DynamicsReport",
+    "Evaluation", "InputError", "LearnedDynamics", "Policy", "PolicyConfig", "PolicyController",
+    "PolicyTrainingResult", "TrainingDiverged", "contraction_rate", "evaluate", "fit_dynamics", "make_system",
+    "sample_ball", "train_policy",
+]

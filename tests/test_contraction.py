@@ -1,0 +1,88 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import equinox as eqx
+import scipy.linalg
+import scipy.stats
+
+import contractlearn  # noqa: F401
+from contractlearn.contraction import contraction_terms, rate_from_parts, sample_ball
+from contractlearn.dynamics import DTYPE
+from contractlearn.policy import ContractionMetric, Policy
+from contractlearn.scaling import StateScaling
+from contractlearn.systems import Drone
+
+
+def _map_weights(module, fn):
+    arrays, static = eqx.partition(module, eqx.is_inexact_array)
+    return eqx.combine(jax.tree.map(lambda a: fn(a) if a.dtype == DTYPE else a, arrays), static)
+
+
+def test_ball_sampler_is_uniform_in_the_ball():
+    n, radius = 5, 0.3
+    z = np.asarray(sample_ball(jax.random.PRNGKey(0), (20000,), n, radius), np.float64)
+    r = np.linalg.norm(z, axis=1)
+    assert r.max() < radius
+    # radial CDF (r / radius)^n: (r / radius)^n is uniform on [0, 1]
+    assert scipy.stats.kstest((r / radius) ** n, "uniform").pvalue > 1e-3
+    # isotropic: the mean direction vanishes and the second moment is I / n
+    d = z / r[:, None]
+    assert np.abs(d.mean(0)).max() < 0.03
+    np.testing.assert_allclose(d.T @ d / len(d), np.eye(n) / n, atol=0.01)
+
+
+def test_metric_bounds_hold_at_adversarial_inputs():
+    s = Drone()
+    metric = ContractionMetric(s, gamma=1.0, w_lb=0.1, key=jax.random.PRNGKey(0))
+    metric = eqx.tree_at(lambda mt: mt.mlp, metric, _map_weights(metric.mlp, lambda a: a * 50.0))
+    xs = jnp.asarray(np.random.default_rng(0).normal(size=(64, 10)) * 1e4, DTYPE)
+    thetas = jax.vmap(metric)(xs)
+    assert float(jnp.max(jnp.abs(thetas))) <= 1.0 + 1e-6
+    sig_min = jnp.min(jnp.linalg.svd(thetas.astype(jnp.float64), compute_uv=False), axis=-1)
+    assert float(jnp.min(sig_min)) >= 0.1 - 1e-6
+
+
+def test_policy_stays_in_box_and_hits_equilibrium():
+    s = Drone()
+    pol = Policy(s, key=jax.random.PRNGKey(0))
+    pol = eqx.tree_at(lambda p: p.mlp, pol, _map_weights(pol.mlp, lambda a: a * 100.0))
+    us = jax.vmap(pol)(jnp.asarray(np.random.default_rng(1).normal(size=(64, 10)) * 100, DTYPE))
+    assert bool(jnp.all(us <= s.control_box.high)) and bool(jnp.all(us >= s.control_box.low))
+    np.testing.assert_allclose(np.asarray(pol(jnp.asarray(s.x_ref, DTYPE))), np.asarray(s.u_ref), atol=1e-5)
+
+
+def test_rate_of_linear_map_equals_analytic():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(3, 3)) * 0.4
+    m = rng.normal(size=(3, 3))
+    p = m @ m.T + np.eye(3)
+    p_half = np.real(scipy.linalg.sqrtm(p))
+    rho = float(rate_from_parts(jnp.asarray(p_half), jnp.asarray(p_half), jnp.asarray(a)))
+    expected = np.linalg.norm(p_half @ a @ np.linalg.inv(p_half), 2)
+    assert rho == pytest.approx(expected, rel=1e-8)
+
+
+def test_averaged_criterion_passes_where_rate_exposes_expansion():
+    # J = diag(1.2, 0.5), Theta = I: E[C] < 0 over the ball, but rho = 1.2 > 1
+    j = jnp.diag(jnp.array([1.2, 0.5]))
+    theta = jnp.eye(2)
+    dz = sample_ball(jax.random.PRNGKey(0), (20000,), 2, 0.1).astype(jnp.float64)
+    c = jnp.linalg.norm(dz @ j.T, axis=1) - jnp.linalg.norm(dz, axis=1)
+    assert float(jnp.mean(c)) < 0
+    assert float(rate_from_parts(theta, theta, j)) == pytest.approx(1.2)
+
+
+def test_contraction_terms_hand_computation():
+    class _Sys:
+        n = 2
+        from contractlearn.systems import Box
+        state_box = Box([-1.0, -1.0], [1.0, 1.0])
+
+    metric = ContractionMetric(_Sys(), gamma=1.0, w_lb=0.5, key=jax.random.PRNGKey(0))
+    metric = eqx.tree_at(lambda mt: mt.mlp, metric, _map_weights(metric.mlp, jnp.zeros_like))  # Theta = [0; 0.5 I]
+    scaling = StateScaling.from_box(_Sys.state_box)
+    g = lambda x: 0.5 * x  # noqa: E731
+    dz = jnp.array([0.1, 0.0], DTYPE)
+    after, before = contraction_terms(metric, g, scaling, jnp.zeros(2, DTYPE), dz)
+    assert float(before) == pytest.approx(0.05) and float(after) == pytest.approx(0.025)
