@@ -49,6 +49,11 @@ class StudyConfig(FrozenConfig):
     seed: int = 0
 
     @classmethod
+    def smoke(cls, seed: int = 0) -> "StudyConfig":
+        """A tiny study for tests: exercises every stage in about a minute, results meaningless."""
+        return cls(episodes=6, dynamics_steps=100, policy_steps=20, family_size=2, n_starts=16, seed=seed)
+
+    @classmethod
     def quick(cls, seed: int = 0) -> "StudyConfig":
         return cls(episodes=40, dynamics_steps=800, policy_steps=400, family_size=3, n_starts=256, seed=seed)
 
