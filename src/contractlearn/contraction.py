@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ._io import write_json
+from ._io import write_text
 from .checkpoint import load_checkpoint, read_header, save_checkpoint
 from .config import FrozenConfig
 from .dynamics import DTYPE, LearnedDynamics
@@ -281,7 +281,6 @@ def train_policy(
         entry = {"step": step, **info}
         log.append(entry)
         if ckpt is not None:
-            from ._io import write_text
             write_text(ckpt.parent / "train.jsonl", "".join(json.dumps(e) + "\n" for e in log))
             if step % config.checkpoint_every < config.log_every or step >= config.steps:
                 save_checkpoint(ckpt, state, {"kind": "policy_train", "config": config.to_json(), "step": step,
