@@ -32,6 +32,25 @@ def _system(name: str):
         raise typer.BadParameter(str(exc), param_hint="--system") from None
 
 
+def _load_dataset(data: Path, system: Optional[str], *, required: bool = True):
+    """Load and validate a data set against its system, and report states and inputs outside the boxes."""
+    from .data import Dataset
+
+    ds = Dataset.load(data)
+    name = system or ds.system_name
+    if not name:
+        if required:
+            raise typer.BadParameter("the data-set card names no system; pass one", param_hint="--system")
+        return ds, None
+    sys_ = _system(name)
+    ds = Dataset.load(data, system=sys_)
+    for label, entry in ds.box_report(sys_).items():
+        if entry["outside"]:
+            console.print(f"[yellow]warning:[/yellow] {data}: {entry['outside']} of {entry['total']} {label} lie outside "
+                          f"the {sys_.name} box (worst excess {entry['worst_excess']:.3g} at row {entry['worst_index']})")
+    return ds, sys_
+
+
 def _fmt(info: dict) -> str:
     return " ".join(f"{k}={v:.3g}" for k, v in info.items())
 
@@ -58,6 +77,26 @@ def data(
                   f"(tolerance {i['reach_tolerance']}), {i['solves_per_s']:.2f} solves/s, {i['wall_time_s']:.1f} s")
 
 
+@app.command()
+def convert(
+    data: Path = typer.Option(..., help="dataset.npz, its folder, or a Minari dataset folder"),
+    out: Path = typer.Option(..., help="output folder"),
+    to: str = typer.Option("minari", help="minari or npz"),
+    system: Optional[str] = typer.Option(None, help="system, to check dimensions and set the spaces (default: from the card)"),
+    dataset_id: Optional[str] = typer.Option(None, help="Minari dataset id (default: SYSTEM-contractlearn-v0)"),
+):
+    """Convert a data set between the npz format and Minari (HDF5)."""
+
+    if to not in ("minari", "npz"):
+        raise typer.BadParameter(f"expected minari or npz, got {to!r}", param_hint="--to")
+    ds, sys_ = _load_dataset(data, system, required=False)
+    if to == "minari":
+        ds.to_minari(out, dataset_id=dataset_id, system=sys_)
+    else:
+        ds.save(out)
+    console.print(f"wrote {out} ({to}): {ds.num_episodes} episodes, {len(ds)} transitions")
+
+
 @app.command("fit-dynamics")
 def fit_dynamics_cmd(
     data: Path = typer.Option(..., help="dataset.npz (or its folder)"),
@@ -69,12 +108,9 @@ def fit_dynamics_cmd(
 ):
     """Train the learned dynamics f'(x,u) with the discounted multi-step loss."""
     from ._io import write_json
-    from .data import Dataset
     from .dynamics import DynamicsConfig, family_configs, fit_dynamics
 
-    ds = Dataset.load(data)
-    sys_ = _system(system or ds.system_name or "")
-    ds = Dataset.load(data, system=sys_)
+    ds, sys_ = _load_dataset(data, system)
     base = DynamicsConfig(seed=seed) if steps is None else DynamicsConfig(seed=seed, steps=steps)
     configs = family_configs(base, family) if family else [base]
     reports = []
@@ -107,7 +143,6 @@ def train(
     """Train a policy (Algorithm 1, or the contraction-free ablation) on a frozen learned model."""
     from ._io import write_json
     from .contraction import PolicyConfig, train_policy
-    from .data import Dataset
     from .dynamics import LearnedDynamics
     from .policy import save_policy
 
@@ -115,8 +150,7 @@ def train(
         raise typer.BadParameter(f"expected contraction or no-contraction, got {method!r}", param_hint="--method")
     if loss not in ("paper", "rate", "ratio"):
         raise typer.BadParameter(f"expected paper, rate or ratio, got {loss!r}", param_hint="--loss")
-    ds = Dataset.load(data)
-    sys_ = _system(system or ds.system_name or "")
+    ds, sys_ = _load_dataset(data, system)
     model = LearnedDynamics.load(Path(dynamics) / "model", n=sys_.n, m=sys_.m)
     cfg = PolicyConfig(method=method, loss=loss, seed=seed)  # type: ignore[arg-type]
     if steps is not None:

@@ -138,13 +138,25 @@ class Dataset:
         write_json(directory / "dataset.json", card)
         return directory / "dataset.npz"
 
+    def to_minari(self, out: str | os.PathLike, *, dataset_id: str | None = None, system=None,
+                  overwrite: bool = False) -> Path:
+        """Export as a Minari (HDF5) dataset folder; needs the ``minari`` extra."""
+        from .minari_io import export_minari
+
+        return export_minari(self, out, dataset_id=dataset_id, system=system, overwrite=overwrite)
+
     @classmethod
     def load(cls, path: str | os.PathLike, *, system=None) -> "Dataset":
-        """Load and validate ``dataset.npz`` (a directory holding one is accepted too).
+        """Load and validate ``dataset.npz`` (a directory holding one is accepted too), or a Minari
+        dataset folder (see :mod:`contractlearn.data.minari_io`).
 
         Raises :class:`InputError` naming the file, the field and the problem.
         """
+        from .minari_io import is_minari_path, load_minari
+
         path = Path(path)
+        if is_minari_path(path):
+            return load_minari(path, system=system)
         if path.is_dir():
             path = path / "dataset.npz"
         if not path.exists():
