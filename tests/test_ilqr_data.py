@@ -10,6 +10,8 @@ from diffilqrax.typs import iLQRParams, ModelDims, System
 from contractlearn.data.generate import ILQRDataConfig, generate_dataset
 from contractlearn.systems import Car, Drone
 
+from lq import riccati_gains
+
 
 def test_ilqr_matches_discrete_riccati_on_lq_problem():
     a = np.array([[1.0, 0.1], [0.0, 1.0]])
@@ -19,14 +21,7 @@ def test_ilqr_matches_discrete_riccati_on_lq_problem():
                    lambda t, x, u, th: jnp.asarray(a) @ x + jnp.asarray(b) @ u, ModelDims(2, 1, horizon, 0.1))
     x0 = jnp.array([1.0, -0.5])
     (xs, us, _), _, _ = ilqr_solver(model, iLQRParams(x0=x0, theta=None), jnp.zeros((horizon, 1)), kkt_tol=1e-10)
-    # backward Riccati recursion for cost sum x'Qx + u'Ru + x_T' Qf x_T
-    p = qf
-    gains = []
-    for _ in range(horizon):
-        k = np.linalg.solve(r + b.T @ p @ b, b.T @ p @ a)
-        p = q + a.T @ p @ (a - b @ k)
-        gains.append(k)
-    gains = gains[::-1]
+    gains = riccati_gains(a, b, q, r, qf, horizon)
     x = np.asarray(x0)
     for t in range(horizon):
         u = -gains[t] @ x

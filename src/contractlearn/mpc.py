@@ -1,0 +1,129 @@
+"""Receding-horizon iLQR MPC on a learned (or any) model: the paper's MPC baseline.
+
+At every step, for every state in the batch, diffilqrax solves
+
+    min_v  sum_{t<H} q ||z_t||^2 + r ||w_t||^2  +  q_H ||z_H||^2,
+    z = (x - x_r) / h_x,   w = (v - v_r) / h_u,   x_{t+1} = f'(x_t, squash(v_t)),
+
+with ``h_x`` and ``h_u`` the half-widths of X and U (the box scaling of :mod:`contractlearn.scaling`),
+``q = 100`` and ``r = 1000`` as in the paper, and applies the first input. The input is kept in U by
+the same tanh squash the data generator uses, so every applied input lies in U by construction; the
+cost is on the unsquashed ``v`` because a cost on the squashed input is non-convex in saturation.
+Near the reference ``squash(v) ~ v``, so ``w`` is the box-scaled input there.
+
+The next solve is warm-started from the previous solution shifted by one step, with ``v_r`` appended.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, Literal
+
+import diffilqrax  # noqa: F401  (switches on float64 for the solver)
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from diffilqrax.batch import batched_ilqr_solver
+from diffilqrax.typs import iLQRParams, ModelDims, System
+
+from .config import FrozenConfig
+from .controllers import AbstractController
+from .systems.base import Box
+
+
+@dataclasses.dataclass(frozen=True)
+class MPCConfig(FrozenConfig):
+    """Settings of :class:`MPCController` (weights act on box-scaled errors, see the module docstring)."""
+
+    horizon: int = 20
+    state_weight: float = 100.0
+    control_weight: float = 1000.0
+    #: Weight on the final state of each plan; ``None`` means ``state_weight``.
+    terminal_weight: float | None = None
+    #: iLQR iterations per MPC step; the warm start makes a few enough (measured in docs/baselines.md).
+    max_iter: int = 8
+    kkt_tol: float = 1e-6
+    #: "squash" keeps inputs in U by construction; "none" optimises u directly (then clipped to U),
+    #: which makes the problem exactly LQ on a linear model.
+    constraint: Literal["squash", "none"] = "squash"
+    strategy: Literal["vmap", "map"] = "vmap"
+    chunk: int = 16
+
+
+class MPCController(AbstractController):
+    """Batched receding-horizon iLQR through ``model(x, u) -> x_next`` (one sample)."""
+
+    model: Callable
+    state_box: Box
+    control_box: Box
+    x_ref: jax.Array
+    u_ref: jax.Array
+    config: MPCConfig = eqx.field(static=True)
+    dt: float = eqx.field(static=True, default=0.1)
+
+    @classmethod
+    def for_system(cls, system, model: Callable, config: MPCConfig = MPCConfig()) -> "MPCController":
+        """MPC on ``model`` with the boxes, reference and time step of ``system``."""
+        return cls(model, system.state_box, system.control_box, jnp.asarray(system.x_ref, jnp.float64),
+                   jnp.asarray(system.u_ref, jnp.float64), config, float(system.dt))
+
+    # --- the optimal-control problem ----------------------------------------------------------
+    def _to_input(self, v):
+        if self.config.constraint == "squash":
+            c, h = self.control_box.center, self.control_box.half_width
+            return c + h * jnp.tanh((v - c) / h)
+        return v
+
+    def _from_input(self, u):
+        if self.config.constraint == "squash":
+            c, h = self.control_box.center, self.control_box.half_width
+            # stay strictly inside U so that the inverse is finite
+            return c + h * jnp.arctanh(jnp.clip((u - c) / h, -0.999, 0.999))
+        return u
+
+    def problem(self) -> System:
+        cfg = self.config
+        h_x, h_u = self.state_box.half_width, self.control_box.half_width
+        v_ref = self._from_input(self.u_ref)
+        q_final = cfg.state_weight if cfg.terminal_weight is None else cfg.terminal_weight
+
+        def cost(t, x, v, theta):
+            z, w = (x - self.x_ref) / h_x, (v - v_ref) / h_u
+            return cfg.state_weight * z @ z + cfg.control_weight * w @ w
+
+        def costf(x, theta):
+            z = (x - self.x_ref) / h_x
+            return q_final * z @ z
+
+        def dynamics(t, x, v, theta):
+            return self.model(x, self._to_input(v)).astype(x.dtype)
+
+        return System(cost, costf, dynamics, ModelDims(n=self.x_ref.shape[0], m=self.u_ref.shape[0],
+                                                       horizon=cfg.horizon, dt=self.dt))
+
+    def plan(self, x0s, v_init) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+        """Solve the batch of H-step problems: ``(xs [B,H+1,n], vs [B,H,m], converged [B], iters [B])``."""
+        cfg = self.config
+        b = x0s.shape[0]
+        params = iLQRParams(x0=x0s, theta=jnp.zeros((b, 1), x0s.dtype))
+        (xs, vs, _), _, _, converged, iters = batched_ilqr_solver(
+            self.problem(), params, v_init, strategy=cfg.strategy, batch_size=cfg.chunk,
+            max_iter=cfg.max_iter, kkt_tol=cfg.kkt_tol,
+            # with tau = 0.5, alpha_init = 2 tries the full Newton step first (exact on an LQ problem)
+            alpha_init=2.0, return_info=True)
+        return xs, vs, converged, iters
+
+    # --- the controller interface ------------------------------------------------------------------
+    def reset(self, x0s) -> dict[str, Any]:
+        b = x0s.shape[0]
+        v_ref = self._from_input(self.u_ref)
+        return {"v": jnp.broadcast_to(v_ref, (b, self.config.horizon, v_ref.shape[0])).astype(jnp.float64),
+                "iters": jnp.zeros((b,), jnp.int32)}
+
+    def act(self, state, xs):
+        x = xs.astype(jnp.float64)
+        _, vs, _, iters = self.plan(x, state["v"])
+        u = jnp.clip(self._to_input(vs[:, 0]), self.control_box.low, self.control_box.high)
+        v_ref = self._from_input(self.u_ref)
+        shifted = jnp.concatenate([vs[:, 1:], jnp.broadcast_to(v_ref, vs[:, :1].shape)], axis=1)
+        return u.astype(xs.dtype), {"v": shifted, "iters": iters.astype(jnp.int32)}
