@@ -17,10 +17,11 @@ A = np.array([[1.0, 0.1, 0.0], [0.0, 1.0, 0.1], [0.0, 0.0, 0.9]])
 B = np.array([[0.0, 0.0], [0.005, 0.0], [0.1, 0.05]])
 
 
-def _linear_mpc(horizon, constraint="none", half_x=(2.0, 1.0, 4.0), half_u=(1e3, 1e3)):
+def _linear_mpc(horizon, constraint="none", terminal="weight", terminal_steps=100, half_x=(2.0, 1.0, 4.0), half_u=(1e3, 1e3)):
     hx, hu = np.asarray(half_x), np.asarray(half_u)
     model = lambda x, u: jnp.asarray(A) @ x + jnp.asarray(B) @ u  # noqa: E731
-    cfg = MPCConfig(horizon=horizon, constraint=constraint, max_iter=20, kkt_tol=1e-10, terminal_weight=300.0)
+    cfg = MPCConfig(horizon=horizon, constraint=constraint, max_iter=20, kkt_tol=1e-10, terminal=terminal,
+                    terminal_weight=300.0, terminal_steps=terminal_steps)
     mpc = MPCController(model, Box(-hx, hx), Box(-hu, hu), jnp.zeros(3), jnp.zeros(2), cfg)
     return mpc, hx, hu, cfg
 
@@ -31,6 +32,7 @@ def test_first_mpc_control_equals_finite_horizon_lqr(strategy):
     mpc, hx, hu, cfg = _linear_mpc(horizon)
     mpc = MPCController(mpc.model, mpc.state_box, mpc.control_box, mpc.x_ref, mpc.u_ref,
                         cfg.replace(strategy=strategy, chunk=2))
+    assert mpc.config.terminal == "weight"
     # The MPC cost q ||x / h_x||^2 + r ||u / h_u||^2 is the LQ cost with diagonal Q, R.
     q = cfg.state_weight * np.diag(1 / hx**2)
     r = cfg.control_weight * np.diag(1 / hu**2)
@@ -39,6 +41,21 @@ def test_first_mpc_control_equals_finite_horizon_lqr(strategy):
     x0s = jax.random.uniform(jax.random.PRNGKey(1), (5, 3), minval=-1.0, maxval=1.0, dtype=jnp.float64)
     u, _ = mpc.act(mpc.reset(x0s), x0s)
     np.testing.assert_allclose(np.asarray(u), -np.asarray(x0s) @ k0.T, atol=1e-6, rtol=0)
+
+
+def test_lqr_terminal_cost_gives_the_infinite_horizon_lqr_law():
+    import scipy.linalg
+
+    mpc, hx, hu, cfg = _linear_mpc(3, terminal="lqr", terminal_steps=2000)
+    q = cfg.state_weight * np.diag(1 / hx**2)
+    r = cfg.control_weight * np.diag(1 / hu**2)
+    p = scipy.linalg.solve_discrete_are(A, B, q, r)
+    np.testing.assert_allclose(np.asarray(mpc.terminal_matrix), p, rtol=1e-9)
+    k = np.linalg.solve(r + B.T @ p @ B, B.T @ p @ A)
+    x0s = jnp.array([[0.3, -0.4, 0.8], [-1.0, 0.2, 0.1]])
+    u, _ = mpc.act(mpc.reset(x0s), x0s)
+    # with the cost-to-go as terminal cost, any horizon gives the stationary LQR gain
+    np.testing.assert_allclose(np.asarray(u), -np.asarray(x0s) @ k.T, atol=1e-6, rtol=0)
 
 
 def test_warm_start_shifts_the_previous_plan():

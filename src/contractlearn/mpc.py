@@ -38,11 +38,24 @@ class MPCConfig(FrozenConfig):
     horizon: int = 20
     state_weight: float = 100.0
     control_weight: float = 1000.0
-    #: Weight on the final state of each plan; ``None`` means ``state_weight``.
+    #: Cost on the final state of each plan. "lqr": the LQR cost-to-go of ``terminal_steps`` more steps
+    #: of the model linearised at (x_r, u_r) (the Riccati recursion from Q; it tends to the
+    #: infinite-horizon solution where one exists, and stays finite where the linearisation is not
+    #: stabilisable, as for the car at rest). It lets a short plan act like a long one near x_r.
+    #: "weight": ``terminal_weight`` ||z||^2.
+    terminal: Literal["lqr", "weight"] = "lqr"
+    terminal_steps: int = 100
+    #: Used when ``terminal="weight"``; ``None`` means ``state_weight``.
     terminal_weight: float | None = None
-    #: iLQR iterations per MPC step; the warm start makes a few enough (measured in docs/baselines.md).
-    max_iter: int = 8
+    #: iLQR iterations per MPC step. Warm-started from the shifted plan, few are needed; the choice is
+    #: measured in docs/baselines.md.
+    max_iter: int = 2
+    #: KKT tolerance. A float32 learned model leaves gradient noise well above 1e-6, so on such a
+    #: model the iterations usually run to ``max_iter``.
     kkt_tol: float = 1e-6
+    #: Armijo line search in each iteration; without it a full step that raises the cost is
+    #: rejected and the regularisation raised instead (several times cheaper per iteration).
+    line_search: bool = False
     #: "squash" keeps inputs in U by construction; "none" optimises u directly (then clipped to U),
     #: which makes the problem exactly LQ on a linear model.
     constraint: Literal["squash", "none"] = "squash"
@@ -58,14 +71,48 @@ class MPCController(AbstractController):
     control_box: Box
     x_ref: jax.Array
     u_ref: jax.Array
+    terminal_matrix: jax.Array
     config: MPCConfig = eqx.field(static=True)
-    dt: float = eqx.field(static=True, default=0.1)
+    dt: float = eqx.field(static=True)
+
+    def __init__(self, model, state_box, control_box, x_ref, u_ref, config: MPCConfig = MPCConfig(), dt: float = 0.1):
+        self.model, self.state_box, self.control_box = model, state_box, control_box
+        self.x_ref = jnp.asarray(x_ref, jnp.float64)
+        self.u_ref = jnp.asarray(u_ref, jnp.float64)
+        self.config, self.dt = config, float(dt)
+        self.terminal_matrix = self._terminal_matrix()
 
     @classmethod
     def for_system(cls, system, model: Callable, config: MPCConfig = MPCConfig()) -> "MPCController":
         """MPC on ``model`` with the boxes, reference and time step of ``system``."""
-        return cls(model, system.state_box, system.control_box, jnp.asarray(system.x_ref, jnp.float64),
-                   jnp.asarray(system.u_ref, jnp.float64), config, float(system.dt))
+        return cls(model, system.state_box, system.control_box, system.x_ref, system.u_ref, config, float(system.dt))
+
+    def _weights(self):
+        h_x, h_u = self.state_box.half_width, self.control_box.half_width
+        return self.config.state_weight / h_x**2, self.config.control_weight / h_u**2
+
+    def _terminal_matrix(self) -> jax.Array:
+        """P with terminal cost (x - x_r)' P (x - x_r), in SI units."""
+        cfg = self.config
+        q_diag, r_diag = self._weights()
+        if cfg.terminal == "weight":
+            scale = cfg.state_weight if cfg.terminal_weight is None else cfg.terminal_weight
+            return jnp.diag(scale / self.state_box.half_width**2)
+        import numpy as np
+
+        v_ref = self._from_input(self.u_ref)
+        f = lambda x, v: self.model(x, self._to_input(v)).astype(jnp.float64)  # noqa: E731
+        a, b = (np.asarray(j, np.float64) for j in jax.jacfwd(f, argnums=(0, 1))(self.x_ref, v_ref))
+        q, r = np.diag(np.asarray(q_diag)), np.diag(np.asarray(r_diag))
+        p = q
+        for _ in range(cfg.terminal_steps):
+            k = np.linalg.solve(r + b.T @ p @ b, b.T @ p @ a)
+            p = q + a.T @ p @ (a - b @ k)
+            p = 0.5 * (p + p.T)
+        if not np.isfinite(p).all():
+            raise ValueError("MPC terminal='lqr': the Riccati recursion of the linearised model overflowed; "
+                             "use terminal='weight'")
+        return jnp.asarray(p)
 
     # --- the optimal-control problem ----------------------------------------------------------
     def _to_input(self, v):
@@ -83,17 +130,17 @@ class MPCController(AbstractController):
 
     def problem(self) -> System:
         cfg = self.config
-        h_x, h_u = self.state_box.half_width, self.control_box.half_width
+        q_diag, r_diag = self._weights()
         v_ref = self._from_input(self.u_ref)
-        q_final = cfg.state_weight if cfg.terminal_weight is None else cfg.terminal_weight
+        p_final = self.terminal_matrix
 
         def cost(t, x, v, theta):
-            z, w = (x - self.x_ref) / h_x, (v - v_ref) / h_u
-            return cfg.state_weight * z @ z + cfg.control_weight * w @ w
+            e, w = x - self.x_ref, v - v_ref
+            return e @ (q_diag * e) + w @ (r_diag * w)
 
         def costf(x, theta):
-            z = (x - self.x_ref) / h_x
-            return q_final * z @ z
+            e = x - self.x_ref
+            return e @ p_final @ e
 
         def dynamics(t, x, v, theta):
             return self.model(x, self._to_input(v)).astype(x.dtype)
@@ -108,7 +155,7 @@ class MPCController(AbstractController):
         params = iLQRParams(x0=x0s, theta=jnp.zeros((b, 1), x0s.dtype))
         (xs, vs, _), _, _, converged, iters = batched_ilqr_solver(
             self.problem(), params, v_init, strategy=cfg.strategy, batch_size=cfg.chunk,
-            max_iter=cfg.max_iter, kkt_tol=cfg.kkt_tol,
+            max_iter=cfg.max_iter, kkt_tol=cfg.kkt_tol, use_linesearch=cfg.line_search,
             # with tau = 0.5, alpha_init = 2 tries the full Newton step first (exact on an LQ problem)
             alpha_init=2.0, return_info=True)
         return xs, vs, converged, iters

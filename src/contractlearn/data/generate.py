@@ -1,5 +1,13 @@
 """Offline data: batched iLQR (diffilqrax) on the true dynamics, from diverse starts to the reference.
 
+Exploration: a learned model fitted to iLQR's own inputs only sees one input per state, and is then
+wrong about every other input (measured: along an MPC closed loop from X0 the one-step error was
+0.1, against 5e-3 on test data). So each episode executes its iLQR plan under the plan's own
+time-varying LQR feedback (diffilqrax's backward pass on the linearisation about the solution) with
+Gaussian input noise added: ``v_t = v*_t + K_t (x_t - x*_t) + sigma_e (1 - t / t_n)_+ h_u eps_t``,
+with ``sigma_e`` drawn per episode uniformly in [0, ``exploration_noise``]. The noise fades out at
+``t_n = noise_until * T``, so that the feedback brings the episode back to x_r.
+
 Controls respect U by construction: iLQR optimises an unconstrained ``v`` and the dynamics see
 ``u = squash(v)`` (a tanh onto U), so every stored input lies inside U. States are kept inside X by a
 rejection: an episode that leaves X is dropped and replaced by a fresh one (the card records how
@@ -18,6 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from diffilqrax.batch import batched_ilqr_solver
+from diffilqrax.ilqr import approx_lqr
+from diffilqrax.lqr import lqr_backward_pass
 from diffilqrax.typs import iLQRParams, ModelDims, System
 
 from ..config import FrozenConfig
@@ -45,6 +55,10 @@ class ILQRDataConfig(FrozenConfig):
     kkt_tol: float = 1e-6
     #: Episodes ending within this Euclidean distance of x_r (SI units) count as reaching it.
     reach_tolerance: float = 0.1
+    #: Largest per-episode exploration noise, as a fraction of the half-width of U (0 turns it off).
+    exploration_noise: float = 0.3
+    #: The noise fades linearly to zero at this fraction of the horizon.
+    noise_until: float = 0.6
     #: Solves per lax.map chunk ("map" strategy, measured fastest on this CPU).
     chunk: int = 8
     max_rounds: int = 5
@@ -96,8 +110,29 @@ def _warm_start(system: AbstractSystem, x0):
 def _solve_fn(system: AbstractSystem, config: ILQRDataConfig) -> Callable:
     problem = _problem(system, config)
 
+    h_u = system.control_box.half_width
+    horizon = system.horizon
+    fade = jnp.clip(1.0 - jnp.arange(horizon) / max(config.noise_until * horizon, 1e-9), 0.0, 1.0)
+
+    def explore(x0, xs_plan, vs_plan, key):
+        """Execute the plan under its LQR feedback, with fading input noise (module docstring)."""
+        lqr = approx_lqr(problem, xs_plan, vs_plan, iLQRParams(x0=x0, theta=jnp.zeros(1)))
+        _, gains = lqr_backward_pass(lqr)
+        k1, k2 = jax.random.split(key)
+        sigma = config.exploration_noise * jax.random.uniform(k1, ())
+        noise = sigma * fade[:, None] * h_u * jax.random.normal(k2, vs_plan.shape, vs_plan.dtype)
+
+        def body(x, inputs):
+            x_plan, v_plan, gain, eps = inputs
+            v = v_plan + gain @ (x - x_plan) + eps
+            return system.step(x, system.squash_control(v)), v
+
+        vs = jax.lax.scan(body, x0, (xs_plan[:-1], vs_plan, gains.K, noise))[1]
+        xs = jax.lax.scan(lambda x, v: (system.step(x, system.squash_control(v)),) * 2, x0, vs)[1]
+        return jnp.concatenate([x0[None], xs]), vs
+
     @jax.jit
-    def solve(x0s):
+    def solve(x0s, key):
         b = x0s.shape[0]
         v0 = jax.vmap(lambda x0: _warm_start(system, x0))(x0s)
         params = iLQRParams(x0=x0s, theta=jnp.zeros((b, 1)))
@@ -111,6 +146,8 @@ def _solve_fn(system: AbstractSystem, config: ILQRDataConfig) -> Callable:
             kkt_tol=config.kkt_tol,
             return_info=True,
         )
+        if config.exploration_noise > 0:
+            xs, vs = jax.vmap(explore)(x0s, xs, vs, jax.random.split(key, b))
         return xs, system.squash_control(vs), converged, iters
 
     return solve
@@ -141,7 +178,8 @@ def generate_dataset(
         key, sub = jax.random.split(key)
         x0s = system.sample_initial(sub, need).astype(jnp.float64)
         for start in range(0, need, chunk * 4):
-            xs, us, _, _ = solve(x0s[start : start + chunk * 4])
+            key, noise_key = jax.random.split(key)
+            xs, us, _, _ = solve(x0s[start : start + chunk * 4], noise_key)
             xs, us = np.asarray(xs), np.asarray(us)
             inside = np.asarray(system.state_box.contains(xs)).all(axis=1) & np.isfinite(xs).all(axis=(1, 2))
             for i in range(xs.shape[0]):

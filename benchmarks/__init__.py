@@ -1,0 +1,1 @@
+"""Benchmarks of contractlearn's stages, outside the package. Run ``python -m benchmarks --help``."""

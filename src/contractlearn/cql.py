@@ -1,0 +1,180 @@
+"""The CQL baseline (Kumar et al. 2020) through d3rlpy, trained on exactly the same offline episodes.
+
+* Reward ``r_t = -||x_{t+1} - x_r||`` (SI units).
+* Episode ends: our episodes stop at the horizon T, so the last step is a *timeout*, never a
+  *terminal*; a terminal would tell CQL that the value after it is zero.
+* Observations are min-max scaled with the state box X and actions with the control box U, so the
+  networks see [-1, 1] and d3rlpy's tanh policy maps back into U.
+* torch runs with one thread: on these 2-core machines more threads stall single steps for seconds.
+
+Needs the ``cql`` extra (d3rlpy and torch). Nothing else in contractlearn imports torch.
+
+d3rlpy saves a model as a pickle. Pickles can run code when loaded, so :func:`load_cql` only opens a
+file whose SHA-256 matches the JSON header written beside it by :func:`save_cql`; load only files
+from a trusted source.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import time
+import warnings
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from ._io import atomic_path, write_json
+from .config import FrozenConfig
+from .data import Dataset
+from .errors import CheckpointError, MissingExtra
+
+FORMAT_VERSION = 1
+
+
+def _import():
+    try:
+        import d3rlpy
+        import torch
+    except ImportError as exc:
+        raise MissingExtra("cql", exc.name or "d3rlpy") from None
+    torch.set_num_threads(1)
+    return d3rlpy, torch
+
+
+@dataclasses.dataclass(frozen=True)
+class CQLConfig(FrozenConfig):
+    """Settings of :func:`train_cql` (d3rlpy's defaults unless stated)."""
+
+    #: Gradient steps; the default finishes in well under 10 minutes here (docs/baselines.md).
+    steps: int = 10000
+    batch_size: int = 256
+    gamma: float = 0.99
+    actor_learning_rate: float = 1e-4
+    critic_learning_rate: float = 3e-4
+    conservative_weight: float = 5.0
+    hidden: tuple[int, ...] = (256, 256)
+    log_every: int = 500
+    seed: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class CQLTrainingResult:
+    algo: Any
+    train_time_s: float
+    steps: int
+    steps_per_s: float
+
+
+def to_mdp_dataset(data: Dataset, system):
+    """d3rlpy's MDPDataset of ``data``: rewards -||x_{t+1} - x_r||, a timeout at each episode's end."""
+    d3rlpy, _ = _import()
+    x_ref = np.asarray(system.x_ref, np.float64)
+    rewards = -np.linalg.norm(data.next_states - x_ref, axis=1)
+    ends = np.zeros(len(data), bool)
+    for s in data.episode_slices:
+        ends[s.stop - 1] = True
+    return d3rlpy.dataset.MDPDataset(
+        observations=data.states.astype(np.float32), actions=data.controls.astype(np.float32),
+        rewards=rewards.astype(np.float32)[:, None], terminals=np.zeros(len(data), np.float32),
+        timeouts=ends.astype(np.float32), action_space=d3rlpy.ActionSpace.CONTINUOUS)
+
+
+def _algo_config(system, config: CQLConfig):
+    d3rlpy, _ = _import()
+    obs_scaler = d3rlpy.preprocessing.MinMaxObservationScaler(
+        minimum=np.asarray(system.state_box.low, np.float32), maximum=np.asarray(system.state_box.high, np.float32))
+    act_scaler = d3rlpy.preprocessing.MinMaxActionScaler(
+        minimum=np.asarray(system.control_box.low, np.float32), maximum=np.asarray(system.control_box.high, np.float32))
+    enc = d3rlpy.models.VectorEncoderFactory(hidden_units=list(config.hidden))
+    return d3rlpy.algos.CQLConfig(
+        observation_scaler=obs_scaler, action_scaler=act_scaler, batch_size=config.batch_size, gamma=config.gamma,
+        actor_learning_rate=config.actor_learning_rate, critic_learning_rate=config.critic_learning_rate,
+        conservative_weight=config.conservative_weight, actor_encoder_factory=enc, critic_encoder_factory=enc)
+
+
+def train_cql(data: Dataset, system, config: CQLConfig = CQLConfig(), *,
+              progress: Callable[[int, int, dict[str, float]], None] | None = None) -> CQLTrainingResult:
+    """Train CQL on ``data``; ``progress(step, total, info)`` every ``config.log_every`` steps."""
+    d3rlpy, torch = _import()
+    d3rlpy.seed(config.seed)
+    torch.manual_seed(config.seed)
+    dataset = to_mdp_dataset(data, system)
+    algo = _algo_config(system, config).create(device="cpu:0")
+    t0 = time.perf_counter()
+
+    def callback(_algo, epoch, step):
+        if progress is not None and (step % config.log_every == 0 or step == config.steps):
+            progress(step, config.steps, {"steps_per_s": step / max(time.perf_counter() - t0, 1e-9)})
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        algo.fit(dataset, n_steps=config.steps, n_steps_per_epoch=min(config.steps, 10000), show_progress=False,
+                 logger_adapter=d3rlpy.logging.NoopAdapterFactory(), callback=callback, save_interval=10**9)
+    elapsed = time.perf_counter() - t0
+    return CQLTrainingResult(algo, elapsed, config.steps, config.steps / max(elapsed, 1e-9))
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def save_cql(path: str | os.PathLike, algo, system, config: CQLConfig, extra: dict | None = None) -> Path:
+    """Write ``path.d3`` (d3rlpy's format, a pickle) and ``path.json`` with its SHA-256."""
+    path = Path(path)
+    with atomic_path(path.with_suffix(".d3")) as tmp:
+        algo.save(str(tmp))
+    header = {"format_version": FORMAT_VERSION, "kind": "cql", "system": system.name, "n": system.n, "m": system.m,
+              "sha256": _sha256(path.with_suffix(".d3")), "config": config.to_json(), **(extra or {})}
+    write_json(path.with_suffix(".json"), header)
+    return path.with_suffix(".d3")
+
+
+def load_cql(path: str | os.PathLike, *, n: int | None = None, m: int | None = None):
+    """Load a CQL model saved by :func:`save_cql`, after checking its hash and dimensions.
+
+    The ``.d3`` file is a pickle: only files from a trusted source should be loaded.
+    """
+    d3rlpy, _ = _import()
+    path = Path(path)
+    head_path, file_path = path.with_suffix(".json"), path.with_suffix(".d3")
+    if not head_path.exists() or not file_path.exists():
+        raise CheckpointError(file_path, None, "missing the .d3 model or its .json header")
+    try:
+        header = json.loads(head_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CheckpointError(head_path, None, f"not valid JSON ({exc})") from None
+    if header.get("kind") != "cql" or header.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(head_path, "kind", f"expected a CQL header of format version {FORMAT_VERSION}")
+    for name, want in (("n", n), ("m", m)):
+        if want is not None and header.get(name) != want:
+            raise CheckpointError(head_path, name, f"the model has {name} = {header.get(name)}, the system {want}")
+    if _sha256(file_path) != header.get("sha256"):
+        raise CheckpointError(file_path, "sha256", "does not match its header; refusing to unpickle a file "
+                                                   "that contractlearn did not write")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return d3rlpy.load_learnable(str(file_path), device="cpu:0")
+
+
+class CQLController:
+    """CQL's deterministic policy as a batched controller (stepped from Python, not jitted)."""
+
+    def __init__(self, algo, system):
+        self.algo = algo
+        self.low = np.asarray(system.control_box.low)
+        self.high = np.asarray(system.control_box.high)
+
+    def reset(self, x0s):
+        return None
+
+    def act(self, state, xs):
+        u = self.algo.predict(np.asarray(xs, np.float32))
+        return np.clip(np.asarray(u, np.float64), self.low, self.high), state
