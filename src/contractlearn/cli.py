@@ -9,6 +9,7 @@ from typing import Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -131,25 +132,43 @@ def fit_dynamics_cmd(
 
 @app.command()
 def train(
-    method: str = typer.Option("contraction", help="contraction or no-contraction"),
+    method: str = typer.Option("contraction", help="contraction, no-contraction or cql"),
     loss: str = typer.Option("paper", help="paper, rate or ratio (contraction only)"),
-    dynamics: Path = typer.Option(..., help="folder holding a dynamics checkpoint"),
-    data: Path = typer.Option(..., help="dataset.npz whose states form D"),
+    dynamics: Optional[Path] = typer.Option(None, help="folder holding a dynamics checkpoint (not for cql)"),
+    data: Path = typer.Option(..., help="dataset.npz (or a Minari folder) whose states form D"),
     out: Path = typer.Option(..., help="output folder"),
     system: Optional[str] = typer.Option(None),
     steps: Optional[int] = typer.Option(None, min=1),
     seed: int = typer.Option(0),
 ):
-    """Train a policy (Algorithm 1, or the contraction-free ablation) on a frozen learned model."""
+    """Train a policy: Algorithm 1, the contraction-free ablation (both on a frozen learned model), or CQL."""
     from ._io import write_json
+
+    if method not in ("contraction", "no-contraction", "cql"):
+        raise typer.BadParameter(f"expected contraction, no-contraction or cql, got {method!r}", param_hint="--method")
+    if loss not in ("paper", "rate", "ratio"):
+        raise typer.BadParameter(f"expected paper, rate or ratio, got {loss!r}", param_hint="--loss")
+    if method == "cql":
+        from .cql import CQLConfig, require_extra, save_cql, train_cql
+
+        require_extra()  # a missing extra is reported before any work
+        ds, sys_ = _load_dataset(data, system)
+        cfg = CQLConfig(seed=seed) if steps is None else CQLConfig(seed=seed, steps=steps)
+        out.mkdir(parents=True, exist_ok=True)
+        write_json(out / "config.json", cfg.to_json())
+        with _progress() as bar:
+            task = bar.add_task("CQL", total=cfg.steps, info="")
+            res = train_cql(ds, sys_, cfg, progress=lambda s, t, i: bar.update(task, completed=s, info=_fmt(i)))
+        path = save_cql(out / "cql", res.algo, sys_, cfg, {"data": str(data)})
+        console.print(f"wrote {path} ({res.train_time_s:.1f} s, {res.steps_per_s:.1f} steps/s). "
+                      "It is a pickle (d3rlpy's format): load it only from a trusted source.")
+        return
     from .contraction import PolicyConfig, train_policy
     from .dynamics import LearnedDynamics
     from .policy import save_policy
 
-    if method not in ("contraction", "no-contraction"):
-        raise typer.BadParameter(f"expected contraction or no-contraction, got {method!r}", param_hint="--method")
-    if loss not in ("paper", "rate", "ratio"):
-        raise typer.BadParameter(f"expected paper, rate or ratio, got {loss!r}", param_hint="--loss")
+    if dynamics is None:
+        raise typer.BadParameter(f"--method {method} trains on a learned model; pass its folder", param_hint="--dynamics")
     ds, sys_ = _load_dataset(data, system)
     model = LearnedDynamics.load(Path(dynamics) / "model", n=sys_.n, m=sys_.m)
     cfg = PolicyConfig(method=method, loss=loss, seed=seed)  # type: ignore[arg-type]
@@ -197,7 +216,8 @@ def main() -> None:
     try:
         app()
     except ContractLearnError as exc:
-        console.print(f"[red]error:[/red] {exc}")
+        # escape: rich would read "[cql]" in "pip install 'contractlearn[cql]'" as markup and drop it
+        console.print(f"[red]error:[/red] {escape(str(exc))}", soft_wrap=True)
         sys.exit(2)
     except KeyboardInterrupt:
         console.print("interrupted; completed stages and checkpoints are kept")

@@ -35,6 +35,11 @@ from .errors import CheckpointError, MissingExtra
 FORMAT_VERSION = 1
 
 
+def require_extra() -> None:
+    """Raise :class:`MissingExtra` naming the install command if d3rlpy or torch is missing."""
+    _import()
+
+
 def _import():
     try:
         import d3rlpy
