@@ -77,6 +77,10 @@ def _coerce(hint: Any, value: Any, source: str, name: str) -> Any:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise InputError(source, name, f"expected a number, got {value!r}")
         return float(value)
+    if isinstance(hint, type) and issubclass(hint, FrozenConfig):
+        if isinstance(value, hint):
+            return value
+        return hint.from_json(value, source=f"{source}: {name}")
     if hint is str:
         if not isinstance(value, str):
             raise InputError(source, name, f"expected a string, got {value!r}")

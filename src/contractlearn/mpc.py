@@ -35,7 +35,7 @@ from .systems.base import Box
 class MPCConfig(FrozenConfig):
     """Settings of :class:`MPCController` (weights act on box-scaled errors, see the module docstring)."""
 
-    horizon: int = 20
+    horizon: int = 10
     state_weight: float = 100.0
     control_weight: float = 1000.0
     #: Cost on the final state of each plan. "lqr": the LQR cost-to-go of ``terminal_steps`` more steps
@@ -49,7 +49,7 @@ class MPCConfig(FrozenConfig):
     terminal_weight: float | None = None
     #: iLQR iterations per MPC step. Warm-started from the shifted plan, few are needed; the choice is
     #: measured in docs/baselines.md.
-    max_iter: int = 2
+    max_iter: int = 1
     #: KKT tolerance. A float32 learned model leaves gradient noise well above 1e-6, so on such a
     #: model the iterations usually run to ``max_iter``.
     kkt_tol: float = 1e-6

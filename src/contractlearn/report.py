@@ -133,13 +133,19 @@ def write_report(out: Path, results: dict, config) -> None:
             lines += ["The car is nonholonomic: no smooth static feedback drives it to a point (Brockett), so the "
                       "full-state error plateaus; the position error is shown beside it.", ""]
         if r["model_family"]:
-            lines += ["### Model mismatch (paper Table 1)", "", "| model | test MSE | contraction | no contraction |", "|---|---|---|---|"]
+            fam_methods = [k for k in ("contraction", "no_contraction", "mpc") if k in r["model_family"][0]["methods"]]
+            lines += ["### Model mismatch (paper Table 1)", "",
+                      "| model | test MSE | " + " | ".join(LABELS[k] for k in fam_methods) + " |",
+                      "|---|---|" + "---|" * len(fam_methods)]
             for i, row in enumerate(r["model_family"]):
-                lines.append(f"| {i + 1} | {row['test_mse']:.3g} | {_cell(row['methods']['contraction'])} | {_cell(row['methods']['no_contraction'])} |")
+                cells = " | ".join(_cell(row["methods"][k]) for k in fam_methods)
+                lines.append(f"| {i + 1} | {row['test_mse']:.3g} | {cells} |")
             lines += ["", "The paper's numbers (its boxes and starts are unknown; compare orderings, not values):", "",
                       "| test loss | contraction | no contraction | MPC |", "|---|---|---|---|"]
             lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in PAPER_TABLE]
             lines.append("")
+        for note in r.get("notes", []):
+            lines += [f"Note: {note}", ""]
         lines += ["### The paper's claims, as measured here", "", "| claim | verdict |", "|---|---|"]
         lines += [f"| {c} | {v} |" for c, v in _claims(r)]
         lines.append("")

@@ -2,7 +2,8 @@
 
 Stages per system: data (iLQR) -> dynamics (and, for the drone, the graded family) -> policies
 (contraction with the paper's loss, the certifying ``rate`` variant, the contraction-free ablation)
--> evaluation on the true dynamics -> ``metrics.json``, ``report.md`` and ``figures/``.
+and baselines (receding-horizon iLQR MPC on the learned model; CQL on the same data, when the ``cql``
+extra is installed) -> evaluation on the true dynamics -> ``metrics.json``, ``report.md`` and ``figures/``.
 A stage's folder holds ``stage.json`` written last; a rerun whose key matches loads the stage instead
 of redoing it, and ``force`` redoes everything.
 """
@@ -27,6 +28,7 @@ from .data import Dataset
 from .data.generate import ILQRDataConfig, generate_dataset
 from .dynamics import DTYPE, DynamicsConfig, LearnedDynamics, family_configs, fit_dynamics
 from .evaluation import Criterion, evaluate
+from .mpc import MPCConfig, MPCController
 from .policy import load_policy, save_policy
 from .scaling import StateScaling
 from .systems import make_system
@@ -46,16 +48,22 @@ class StudyConfig(FrozenConfig):
     family_size: int = 5
     family_systems: tuple[str, ...] = ("drone",)
     n_starts: int = 256
+    #: Baselines: "mpc" (on each learned model) and "cql" (needs the cql extra; skipped, with a note, without it).
+    baselines: tuple[str, ...] = ("mpc", "cql")
+    mpc: MPCConfig = MPCConfig()
+    cql_steps: int = 5000
     seed: int = 0
 
     @classmethod
     def smoke(cls, seed: int = 0) -> "StudyConfig":
         """A tiny study for tests: exercises every stage in about a minute, results meaningless."""
-        return cls(episodes=6, dynamics_steps=100, policy_steps=20, family_size=2, n_starts=16, seed=seed)
+        return cls(episodes=6, dynamics_steps=100, policy_steps=20, family_size=2, n_starts=16, cql_steps=20,
+                   mpc=MPCConfig(horizon=5, max_iter=1), seed=seed)
 
     @classmethod
     def quick(cls, seed: int = 0) -> "StudyConfig":
-        return cls(episodes=40, dynamics_steps=800, policy_steps=400, family_size=3, n_starts=256, seed=seed)
+        return cls(episodes=40, dynamics_steps=800, policy_steps=400, family_size=3, n_starts=256, cql_steps=1000,
+                   seed=seed)
 
 
 def _key(*parts: Any) -> str:
@@ -166,14 +174,45 @@ def _run_system(name: str, config: StudyConfig, out: Path, force: bool, say) -> 
                           "position_error": ev.position_error, "states": traj.states}
     timings["policies_and_evaluation"] = time.perf_counter() - t
 
+    def evaluate_mpc(model_index: int):
+        say(f"{name}: MPC on model {model_index + 1}")
+        ctrl = MPCController.for_system(system, models[model_index], config.mpc)
+        t0 = time.perf_counter()
+        ev, traj = evaluate(system, ctrl, n_starts=config.n_starts, seed=config.seed + 1000, criterion=criterion)
+        summary = {**ev.summary(), "eval_time_s": time.perf_counter() - t0, "config": config.mpc.to_json()}
+        return summary, ev, traj
+
+    notes: list[str] = []
+    if "mpc" in config.baselines:
+        t = time.perf_counter()
+        summary, ev, traj = evaluate_mpc(0)
+        methods_out["mpc"] = summary
+        curves["mpc"] = {"error": ev.error, "initial": ev.initial_error, "converged": ev.converged_error,
+                         "position_error": ev.position_error, "states": traj.states}
+        timings["mpc"] = time.perf_counter() - t
+    if "cql" in config.baselines:
+        t = time.perf_counter()
+        got = _cql(system, ds, data_key, config, out / "cql", force, say, criterion)
+        if isinstance(got, str):
+            notes.append(got)
+        else:
+            summary, ev, traj = got
+            methods_out["cql"] = summary
+            curves["cql"] = {"error": ev.error, "initial": ev.initial_error, "converged": ev.converged_error,
+                             "position_error": ev.position_error, "states": traj.states}
+        timings["cql"] = time.perf_counter() - t
+
     family_rows = []
     if len(models) > 1:
         t = time.perf_counter()
         for i in range(len(models)):
             row = {"test_mse": dyn_reports[i]["test_mse"], "methods": {}}
-            for method in ("contraction", "no_contraction"):
+            for method in ("contraction", "no_contraction") + (("mpc",) if "mpc" in config.baselines else ()):
                 if i == 0:
                     row["methods"][method] = methods_out[method]
+                    continue
+                if method == "mpc":
+                    row["methods"][method] = evaluate_mpc(i)[0]
                     continue
                 pol, met, _ = policy_for(method, i)
                 ev, _ = evaluate(system, PolicyController(pol), n_starts=config.n_starts, seed=config.seed + 1000, criterion=criterion)
@@ -196,8 +235,36 @@ def _run_system(name: str, config: StudyConfig, out: Path, force: bool, say) -> 
         "methods": methods_out,
         "model_family": family_rows,
         "figures": figures,
+        "notes": notes,
         "timings_s": timings,
     }
+
+
+def _cql(system, ds, data_key, config: StudyConfig, folder: Path, force: bool, say, criterion):
+    """Train (or load the cached) CQL and evaluate it; a string explains why it was skipped."""
+    from .errors import MissingExtra
+
+    try:
+        from .cql import CQLConfig, CQLController, load_cql, require_extra, save_cql, train_cql
+
+        require_extra()
+    except MissingExtra as exc:
+        return f"CQL skipped: {exc}"
+    cfg = CQLConfig(steps=config.cql_steps, seed=config.seed)
+    stage = _Stage(folder, _key(data_key, cfg.to_json()), force)
+    if stage.cached:
+        algo = load_cql(folder / "cql", n=system.n, m=system.m)
+        train_time = json.loads((folder / "stage.json").read_text())["train_time_s"]
+    else:
+        say(f"{system.name}: CQL ({cfg.steps} steps)")
+        res = train_cql(ds, system, cfg)
+        save_cql(folder / "cql", res.algo, system, cfg)
+        stage.done(train_time_s=res.train_time_s)
+        algo, train_time = res.algo, res.train_time_s
+    say(f"{system.name}: evaluating CQL")
+    ev, traj = evaluate(system, CQLController(algo, system), n_starts=config.n_starts, seed=config.seed + 1000,
+                        criterion=criterion)
+    return {**ev.summary(), "train_time_s": train_time, "config": cfg.to_json()}, ev, traj
 
 
 def _rate_on_data(system, model, policy, metric, states, seed, n_points: int = 1024) -> dict[str, float]:
