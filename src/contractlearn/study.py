@@ -177,9 +177,8 @@ def _run_system(name: str, config: StudyConfig, out: Path, force: bool, say) -> 
     def evaluate_mpc(model_index: int):
         say(f"{name}: MPC on model {model_index + 1}")
         ctrl = MPCController.for_system(system, models[model_index], config.mpc)
-        t0 = time.perf_counter()
         ev, traj = evaluate(system, ctrl, n_starts=config.n_starts, seed=config.seed + 1000, criterion=criterion)
-        summary = {**ev.summary(), "eval_time_s": time.perf_counter() - t0, "config": config.mpc.to_json()}
+        summary = {**ev.summary(), "config": config.mpc.to_json()}  # its wall time is in timings_s
         return summary, ev, traj
 
     notes: list[str] = []
