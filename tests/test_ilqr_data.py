@@ -42,3 +42,18 @@ def test_generated_data_respect_boxes_and_reach_reference():
         # transitions are those of the true dynamics
         pred = jax.vmap(system.step)(jnp.asarray(ds.states[:50]), jnp.asarray(ds.controls[:50]))
         np.testing.assert_allclose(np.asarray(pred), ds.next_states[:50], atol=1e-9)
+
+
+def test_exploration_varies_inputs_yet_reaches_reference():
+    car = Car()
+    cfg = ILQRDataConfig(episodes=4, seed=3, chunk=4)
+    plain = generate_dataset(car, cfg.replace(exploration_noise=0.0))
+    noisy = generate_dataset(car, cfg.replace(exploration_noise=0.5))
+    first = [s.start for s in plain.episode_slices]
+    # the same starts, and therefore the same plans
+    np.testing.assert_array_equal(plain.states[first], noisy.states[first])
+    t_noise = int(cfg.noise_until * car.horizon)
+    du = np.abs(plain.controls - noisy.controls).reshape(4, car.horizon, car.m)
+    assert du[:, : t_noise // 2].max() > 0.05  # exploration changed the inputs early on
+    assert noisy.info["reached_fraction"] >= 0.75  # and the LQR feedback still brings them home
+    assert (noisy.box_report(car)["controls"]["outside"] == 0) and (noisy.box_report(car)["states"]["outside"] == 0)
