@@ -16,8 +16,10 @@ from a trusted source.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
+import io
 import json
 import os
 import time
@@ -42,12 +44,24 @@ def require_extra() -> None:
 
 def _import():
     try:
-        import d3rlpy
+        # d3rlpy imports the retired ``gym``, which prints a migration notice on import; silence it
+        with contextlib.redirect_stderr(io.StringIO()):
+            import d3rlpy
         import torch
     except ImportError as exc:
         raise MissingExtra("cql", exc.name or "d3rlpy") from None
     torch.set_num_threads(1)
+    _quiet_d3rlpy()
     return d3rlpy, torch
+
+
+def _quiet_d3rlpy() -> None:
+    # d3rlpy logs every model build and epoch through structlog at info level; keep warnings only
+    import logging
+
+    import structlog
+
+    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
 
 
 @dataclasses.dataclass(frozen=True)
