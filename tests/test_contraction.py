@@ -86,3 +86,86 @@ def test_contraction_terms_hand_computation():
     dz = jnp.array([0.1, 0.0], DTYPE)
     after, before = contraction_terms(metric, g, scaling, jnp.zeros(2, DTYPE), dz)
     assert float(before) == pytest.approx(0.05) and float(after) == pytest.approx(0.025)
+
+
+class _DoubleIntegrator(eqx.Module):
+    """x' = [v, a]: open-loop it does not contract (rho of the Euler map is > 1 in every metric)."""
+
+    from contractlearn.systems import Box as _Box
+
+    state_box: _Box = eqx.field(default_factory=lambda: _DoubleIntegrator._Box([-2.0, -2.0], [2.0, 2.0]))
+    control_box: _Box = eqx.field(default_factory=lambda: _DoubleIntegrator._Box([-5.0], [5.0]))
+    initial_box: _Box = eqx.field(default_factory=lambda: _DoubleIntegrator._Box([-1.0, -1.0], [1.0, 1.0]))
+    x_ref: jax.Array = eqx.field(default_factory=lambda: jnp.zeros(2))
+    u_ref: jax.Array = eqx.field(default_factory=lambda: jnp.zeros(1))
+    dt: float = 0.1
+    n: int = 2
+    m: int = 1
+    name = "double_integrator"
+
+
+class _LinearModel(eqx.Module):
+    a: jax.Array
+    b: jax.Array
+
+    def __call__(self, x, u):
+        return self.a @ x + self.b @ u
+
+
+A_DI = np.array([[1.0, 0.1], [0.0, 1.0]])
+B_DI = np.array([[0.005], [0.1]])
+
+
+def test_rate_variant_learns_a_certificate_on_a_linear_system():
+    from contractlearn.contraction import PolicyConfig, closed_loop, contraction_rate, train_policy
+
+    system = _DoubleIntegrator()
+    model = _LinearModel(jnp.asarray(A_DI, DTYPE), jnp.asarray(B_DI, DTYPE))
+    scaling = StateScaling.from_box(system.state_box)
+    xs = jax.random.uniform(jax.random.PRNGKey(0), (512, 2), DTYPE, -1.5, 1.5)
+    cfg = PolicyConfig(loss="rate", steps=400, batch_size=256, k=10, n_starts=16, policy_width=32, metric_width=32,
+                       log_every=100, checkpoint_every=10**9)
+    res = train_policy(system, model, np.asarray(xs), cfg)
+    g = closed_loop(model, res.policy)
+    rho = np.asarray(jax.vmap(lambda x: contraction_rate(res.metric, g, scaling, x))(xs))
+    assert np.mean(rho < 1.0) >= 0.95, np.quantile(rho, [0.05, 0.5, 0.95])
+    # the rate at one point, recomputed by hand: J = D^-1 (A + B du/dx) D in scaled coordinates
+    x = xs[3]
+    k = np.asarray(jax.jacfwd(res.policy)(x))
+    d = np.diag(np.asarray(scaling.half_width))
+    j = np.linalg.inv(d) @ (A_DI + B_DI @ k) @ d
+    th, th_next = np.asarray(res.metric(x)), np.asarray(res.metric(g(x)))
+    expected = np.linalg.norm(th_next @ j @ np.linalg.pinv(th), 2)
+    assert rho[3] == pytest.approx(expected, rel=1e-4)
+    # open loop, no metric makes the double integrator contract: the identity metric gives rho > 1
+    assert float(rate_from_parts(jnp.eye(2), jnp.eye(2), jnp.asarray(np.linalg.inv(d) @ A_DI @ d))) > 1.0
+
+
+def test_policy_training_resumes_from_its_checkpoint(tmp_path):
+    from contractlearn.contraction import PolicyConfig, train_policy
+
+    system = _DoubleIntegrator()
+    model = _LinearModel(jnp.asarray(A_DI, DTYPE), jnp.asarray(B_DI, DTYPE))
+    xs = np.asarray(jax.random.uniform(jax.random.PRNGKey(0), (256, 2), DTYPE, -1.5, 1.5))
+    cfg = PolicyConfig(loss="rate", steps=120, batch_size=64, k=5, n_starts=8, policy_width=16, metric_width=16,
+                       log_every=20, checkpoint_every=40)
+    whole = train_policy(system, model, xs, cfg)
+
+    class Killed(Exception):
+        pass
+
+    def kill_at_100(step, total, info):
+        if step == 100:  # after the checkpoint at step 80: at most one interval (20 steps) is lost
+            raise Killed
+
+    with pytest.raises(Killed):
+        train_policy(system, model, xs, cfg, checkpoint_dir=tmp_path, progress=kill_at_100)
+    import json as _json
+
+    assert _json.loads((tmp_path / "policy_train.json").read_text())["step"] == 80
+    seen = []
+    resumed = train_policy(system, model, xs, cfg, checkpoint_dir=tmp_path, progress=lambda s, t, i: seen.append(s))
+    assert seen == [100, 120]  # it continued from step 80, not from 0
+    for a, b in zip(jax.tree.leaves(eqx.filter(whole.policy, eqx.is_array)), jax.tree.leaves(eqx.filter(resumed.policy, eqx.is_array))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert [e["step"] for e in resumed.log] == [20, 40, 60, 80, 100, 120]
