@@ -1,0 +1,140 @@
+"""Lipschitz-constant estimates, reported side by side because none of them alone is trustworthy.
+
+* ``sampled_max``: the largest Jacobian spectral norm (or data-pair slope) seen. The Lipschitz
+  constant on a convex set is the supremum of ||J||, so this is a hard *lower* bound.
+* Reverse Weibull (Wood and Zhang 1996): the maxima of batches of samples are fitted by
+  ``scipy.stats.weibull_max``; its location estimates the supremum. The location is *not* an upper
+  bound (it falls below the true constant in many fits), so the report adds an upper value, the
+  location plus 1.96 bootstrap standard errors, clamped to at least the sampled maximum, and the fit's
+  shape and Kolmogorov-Smirnov p-value. A poor fit falls back to the sampled maximum, with a note.
+* ``naive_bound``: the product of layer spectral norms (times the activations' Lipschitz constants
+  and the input and output scalings), a valid upper bound for a network, usually a loose one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from typing import Any
+
+import numpy as np
+import scipy.stats
+
+#: Lipschitz constants of the activations used by the networks (silu: max of its derivative).
+ACTIVATION_LIPSCHITZ = {"tanh": 1.0, "relu": 1.0, "silu": 1.0998}
+
+
+@dataclasses.dataclass(frozen=True)
+class LipschitzEstimate:
+    sampled_max: float
+    evt_location: float | None
+    evt_shape: float | None
+    evt_ks_pvalue: float | None
+    evt_upper: float
+    naive_bound: float | None
+    n_samples: int
+    note: str = ""
+
+    def choice(self, which: str) -> float | None:
+        """The value used for a verdict: "sampled", "evt" or "naive"."""
+        return {"sampled": self.sampled_max, "evt": self.evt_upper, "naive": self.naive_bound}[which]
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def spectral_norms(jacobians: np.ndarray) -> np.ndarray:
+    """||J||_2 of a stack [N, k, d], via eigvalsh of the small symmetric J^T J (no SVD under jit)."""
+    j = np.asarray(jacobians, np.float64)
+    if j.ndim == 2:
+        j = j[:, None, :]
+    gram = np.einsum("nki,nkj->nij", j, j) if j.shape[1] >= j.shape[2] else np.einsum("nik,njk->nij", j, j)
+    return np.sqrt(np.maximum(np.linalg.eigvalsh(gram)[:, -1], 0.0))
+
+
+def reverse_weibull(values: np.ndarray, *, batch: int = 50, bootstrap: int = 100, seed: int = 0,
+                    naive_bound: float | None = None) -> LipschitzEstimate:
+    """Fit the batch maxima of ``values`` (slopes or Jacobian norms) with a reverse Weibull."""
+    values = np.asarray(values, np.float64).ravel()
+    values = values[np.isfinite(values)]
+    if values.size == 0:
+        raise ValueError("no finite samples to estimate a Lipschitz constant from")
+    sampled = float(values.max())
+    n_batches = values.size // batch
+    if n_batches < 10:
+        return LipschitzEstimate(sampled, None, None, None, sampled, naive_bound, int(values.size),
+                                 f"too few samples for a fit ({n_batches} batches of {batch}); upper value = sampled max")
+    rng = np.random.default_rng(seed)
+    maxima = values[: n_batches * batch].reshape(n_batches, batch).max(axis=1)
+    fit = _fit(maxima)
+    if fit is None:
+        return LipschitzEstimate(sampled, None, None, None, sampled, naive_bound, int(values.size),
+                                 "reverse-Weibull fit failed; upper value = sampled max")
+    c, loc, scale = fit
+    p = float(scipy.stats.kstest(maxima, "weibull_max", args=(c, loc, scale)).pvalue)
+    locs = []
+    for _ in range(bootstrap):
+        refit = _fit(rng.choice(maxima, maxima.size, replace=True), start=(c, loc, scale))
+        if refit is not None:
+            locs.append(refit[1])
+    se = float(np.std(locs)) if len(locs) > 1 else float("inf")
+    upper = max(sampled, loc + 1.96 * se) if np.isfinite(se) else sampled
+    note = ""
+    if p < 0.05:
+        note = f"poor reverse-Weibull fit (KS p = {p:.3g}); upper value = sampled max"
+        upper = sampled
+    return LipschitzEstimate(sampled, float(loc), float(c), p, float(upper), naive_bound, int(values.size), note)
+
+
+def _fit(maxima: np.ndarray, start=None):
+    """Maximum-likelihood fit of weibull_max, from several starting locations; the best one wins."""
+    top = float(maxima.max())
+    spread = float(np.std(maxima)) or abs(top) * 1e-3 or 1e-6
+    starts = [start] if start is not None else []
+    starts += [(2.0, top + f * spread, spread) for f in (0.01, 0.5, 2.0)]
+    best, best_ll = None, -np.inf
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for c0, loc0, scale0 in starts:
+            try:
+                c, loc, scale = scipy.stats.weibull_max.fit(maxima, c0, loc=loc0, scale=scale0)
+            except (ValueError, RuntimeError, FloatingPointError):
+                continue
+            if not (np.isfinite(loc) and scale > 0 and c > 0) or loc < top:
+                continue
+            ll = float(np.sum(scipy.stats.weibull_max.logpdf(maxima, c, loc, scale)))
+            if np.isfinite(ll) and ll > best_ll:
+                best, best_ll = (float(c), float(loc), float(scale)), ll
+    return best
+
+
+def mlp_bound(mlp, activation: str, rows: np.ndarray | None = None) -> float:
+    """Product of the layer spectral norms of an equinox MLP, times the activation's constant per
+    hidden layer. ``rows`` restricts the last layer to some outputs (one metric entry, say)."""
+    weights = [np.asarray(layer.weight, np.float64) for layer in mlp.layers]
+    if rows is not None:
+        weights[-1] = weights[-1][np.atleast_1d(rows)]
+    bound = 1.0
+    for w in weights:
+        bound *= float(np.linalg.norm(w, 2))
+    return bound * ACTIVATION_LIPSCHITZ[activation] ** (len(weights) - 1)
+
+
+def pair_slopes(inputs: np.ndarray, outputs: np.ndarray, *, neighbours: int = 8, random_pairs: int = 20000,
+                seed: int = 0) -> np.ndarray:
+    """Slopes ||F(a) - F(b)|| / ||a - b|| over pairs of samples: each point with its nearest
+    neighbours (scipy KD-tree) and uniformly random pairs. For a function known only at data points."""
+    from scipy.spatial import cKDTree
+
+    a = np.asarray(inputs, np.float64)
+    f = np.asarray(outputs, np.float64)
+    rng = np.random.default_rng(seed)
+    k = min(neighbours + 1, len(a))
+    _, idx = cKDTree(a).query(a, k=k)
+    i = np.repeat(np.arange(len(a)), k - 1)
+    j = idx[:, 1:].ravel()
+    ri, rj = rng.integers(0, len(a), random_pairs), rng.integers(0, len(a), random_pairs)
+    i, j = np.concatenate([i, ri]), np.concatenate([j, rj])
+    dist = np.linalg.norm(a[i] - a[j], axis=1)
+    keep = dist > 1e-12
+    return np.linalg.norm(f[i[keep]] - f[j[keep]], axis=1) / dist[keep]

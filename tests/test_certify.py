@@ -1,0 +1,94 @@
+"""Certificates: estimators and arithmetic with known answers, and the counterexample the paper's
+criterion misses."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import contractlearn  # noqa: F401
+from contractlearn.certify import CertifyConfig, certify, largest_passing_l_ffp, proposition2
+from contractlearn.data import Dataset
+from contractlearn.dynamics import DTYPE
+from contractlearn.lipschitz import mlp_bound, pair_slopes, reverse_weibull, spectral_norms
+from contractlearn.policy import ContractionMetric, Policy
+from contractlearn.systems import Box
+
+
+def test_lipschitz_estimators_bracket_the_norm_of_a_linear_map():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(3, 4))
+    true = np.linalg.norm(a, 2)
+    x = rng.uniform(-1, 1, (4000, 4))
+    lin = eqx.nn.MLP(4, 3, 8, 0, key=jax.random.PRNGKey(0))  # depth 0: one linear layer
+    lin = eqx.tree_at(lambda m: m.layers[0].weight, lin, jnp.asarray(a, lin.layers[0].weight.dtype))
+    est = reverse_weibull(rng.permutation(pair_slopes(x, x @ a.T)), naive_bound=mlp_bound(lin, "tanh"))
+    assert est.sampled_max <= true * (1 + 1e-9)
+    assert est.naive_bound >= true * (1 - 1e-6)
+    assert abs(est.evt_location - true) <= 0.1 * true
+    assert est.evt_upper >= est.sampled_max
+    # Jacobian norms of a linear map are all ||A||
+    np.testing.assert_allclose(spectral_norms(np.broadcast_to(a, (5, 3, 4))), true, rtol=1e-10)
+
+
+def test_proposition2_arithmetic_by_hand():
+    zeta, lam, eps, tau, l_g, l_ffp, l_u, n, gamma = -0.5, 0.1, 0.02, 3.0, 1.5, 0.8, 2.0, 4, 1.0
+    out = proposition2(zeta, lam, eps, tau, l_g, l_ffp, l_u, n, gamma)
+    # 0.1 * 0.02 * 3 * 1.5 = 0.009;  0.1 * (0.06 + 4) * 0.8 * 3 = 0.9744
+    assert out["lambda_eps_tau_Lg"] == pytest.approx(0.009)
+    assert out["lambda_(eps_tau+n_gamma)_Lffp_(1+Lu)"] == pytest.approx(0.9744)
+    assert out["lhs"] == pytest.approx(-0.5 + 0.009 + 0.9744) and not out["holds"]
+    # the largest passing L_{f-f'} (with eps = e_max + L D) makes the left-hand side exactly zero
+    e_max, d = 0.01, 0.2
+    l_star = largest_passing_l_ffp(zeta, lam, e_max, d, tau, l_g, l_u, n, gamma)
+    at = proposition2(zeta, lam, e_max + l_star * d, tau, l_g, l_star, l_u, n, gamma)
+    assert at["lhs"] == pytest.approx(0.0, abs=1e-12)
+    assert largest_passing_l_ffp(0.3, lam, e_max, d, tau, l_g, l_u, n, gamma) is None  # zeta > 0: nothing passes
+
+
+class _Plane(eqx.Module):
+    state_box: Box = eqx.field(default_factory=lambda: Box([-1.0, -1.0], [1.0, 1.0]))
+    control_box: Box = eqx.field(default_factory=lambda: Box([-1.0], [1.0]))
+    initial_box: Box = eqx.field(default_factory=lambda: Box([-0.5, -0.5], [0.5, 0.5]))
+    x_ref: jax.Array = eqx.field(default_factory=lambda: jnp.zeros(2))
+    u_ref: jax.Array = eqx.field(default_factory=lambda: jnp.zeros(1))
+    n: int = 2
+    m: int = 1
+
+
+class _Diag(eqx.Module):
+    def __call__(self, x, u):
+        return jnp.array([1.2, 0.5], x.dtype) * x
+
+
+def _constant_metric(system, c=0.5):
+    metric = ContractionMetric(system, width=4, depth=1, gamma=1.0, w_lb=0.1, key=jax.random.PRNGKey(0))
+    last = metric.mlp.layers[-1]
+    bias = jnp.arctanh(c) * jnp.eye(2, dtype=DTYPE).reshape(-1)  # gamma tanh(A) = c I, so Theta ~ I
+    return eqx.tree_at(lambda mt: (mt.mlp.layers[-1].weight, mt.mlp.layers[-1].bias), metric,
+                       (jnp.zeros_like(last.weight), bias))
+
+
+def test_certificate_says_not_contracting_where_the_averaged_criterion_passes():
+    system = _Plane()
+    model = _Diag()
+    policy = Policy(system, width=4, depth=1, key=jax.random.PRNGKey(1))
+    policy = eqx.tree_at(lambda p: p.mlp.layers[-1].weight, policy, jnp.zeros_like(policy.mlp.layers[-1].weight))
+    metric = _constant_metric(system)
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-0.8, 0.8, (40, 11, 2))
+    u = np.zeros((40, 10, 1))
+    for t in range(10):
+        x[:, t + 1] = np.array([1.2, 0.5]) * x[:, t]
+    keep = np.abs(x).max(axis=(1, 2)) < 1.0
+    ds = Dataset.from_episodes(x[keep], u[keep])
+    train, val, test = ds.split()
+    cert = certify(system, model, policy, metric, train, val, CertifyConfig(coverage_samples=2000, state_samples=500,
+                                                                          data_points=500, refine_steps=5))
+    data = cert.contraction["data"]
+    assert data["C_neg_fraction"] > 0.9  # the paper's criterion is met
+    assert data["rho_median"] == pytest.approx(1.2, rel=1e-4) and data["rho_lt_1_fraction"] == 0.0
+    assert cert.verdict["contraction_of_learned_closed_loop"].startswith("NOT contracting")
+    assert cert.data_fit["e_max_train"] < 1e-5  # the "learned" model is exact here
+    assert cert.lipschitz["fprime"]["sampled_max"] == pytest.approx(1.2, rel=1e-5)
