@@ -185,6 +185,85 @@ def train(
 
 
 @app.command()
+def certify(
+    run: Path = typer.Option(..., help="a system folder of `reproduce` (holding data/, dynamics_0/, policy_*_0/)"),
+    policy: list[str] = typer.Option(["contraction", "contraction_rate"], help="which contraction policies"),
+    quick: bool = typer.Option(False, help="smaller samples, for a first look"),
+    seed: int = typer.Option(0),
+):
+    """Certify trained contraction policies: Lipschitz estimates, Lemma 1's epsilon, Proposition 2, exact rates."""
+    import dataclasses as _dc
+
+    import numpy as np
+
+    from ._io import write_json
+    from .certify import CHOICES, CertifyConfig, certify as run_certify
+    from .data import Dataset
+    from .dynamics import LearnedDynamics
+    from .errors import InputError
+    from .policy import load_policy
+
+    ds, sys_ = _load_dataset(run / "data" / "dataset.npz", None)
+    dyn_dir = run / "dynamics_0"
+    model = LearnedDynamics.load(dyn_dir / "model", n=sys_.n, m=sys_.m)
+    try:
+        dyn_cfg = json.loads((dyn_dir / "dynamics.json").read_text())["config"]
+    except (OSError, KeyError, json.JSONDecodeError) as exc:
+        raise InputError(dyn_dir / "dynamics.json", "config", f"needed for the model's data split ({exc})") from None
+    train, val, test = ds.split(seed=int(dyn_cfg.get("split_seed", 0)))
+    held = _dc.replace(val, **{k: np.concatenate([getattr(val, k), getattr(test, k)])
+                               for k in ("states", "controls", "next_states", "episode_ids")})
+    cfg = CertifyConfig(seed=seed)
+    if quick:
+        cfg = cfg.replace(coverage_samples=10000, state_samples=1024, data_points=1024, displacements=8)
+    out_path = run / "certificate.json"
+    doc = json.loads(out_path.read_text()) if out_path.exists() else {}
+    for name in policy:
+        folder = run / f"policy_{name}_0"
+        pol, met, header = load_policy(folder / "policy", sys_)
+        if met is None:
+            raise InputError(folder / "policy.json", "metric", "this policy has no contraction metric to certify")
+        cfg_n = cfg.replace(lambda_=float(header.get("config", {}).get("lambda_", cfg.lambda_)))
+        with _progress() as bar:
+            task = bar.add_task(f"certify {name}", total=6, info="")
+            cert = run_certify(sys_, model, pol, met, train, held, cfg_n,
+                               progress=lambda msg: bar.update(task, advance=1, info=msg))
+        doc[name] = cert.to_json()
+        write_json(out_path, doc)
+        _print_certificate(name, cert, CHOICES)
+    console.print(f"wrote {out_path}")
+
+
+def _print_certificate(name, cert, choices) -> None:
+    t = Table(title=f"certificate: {name} (box-scaled units)")
+    t.add_column("quantity")
+    for c in choices:
+        t.add_column(c)
+    lip = cert.lipschitz
+    for key, label in (("f_minus_fprime", "L_{f-f'}"), ("fprime", "L_f'"), ("u", "L_u"), ("g", "L_f'(x,u(x))"), ("C", "L_C")):
+        t.add_row(label, *[("n/a" if lip[key][f] is None else f"{lip[key][f]:.4g}")
+                           for f in ("sampled_max", "evt_upper", "naive_bound")])
+    t.add_row("tau", *[f"{cert.tau[c]:.4g}" for c in choices])
+    t.add_row("epsilon", *["n/a" if cert.epsilon[c] is None else f"{cert.epsilon[c]:.4g}" for c in choices])
+    t.add_row("zeta", *["n/a" if cert.zeta[c] is None else f"{cert.zeta[c]:.4g}" for c in choices])
+    for c_key in ("lambda_eps_tau_Lg", "lambda_(eps_tau+n_gamma)_Lffp_(1+Lu)", "lhs", "largest_passing_L_f_minus_fprime"):
+        t.add_row(c_key, *[("n/a" if cert.proposition2[c].get(c_key) is None else f"{cert.proposition2[c][c_key]:.4g}")
+                           for c in choices])
+    t.add_row("Proposition 2", *[{True: "holds", False: "does not hold", None: "n/a"}[cert.proposition2[c].get("holds")]
+                                 for c in choices])
+    Console().print(t)
+    d, u = cert.contraction["data"], cert.contraction["uniform_X"]
+    Console().print(f"e_max train {cert.data_fit['e_max_train']:.3g}, held-out {cert.data_fit['e_max_held_out']:.3g}; "
+                    f"D >= {cert.coverage['D']:.3g} (sampled lower bound); gamma {cert.gamma:.3g}")
+    Console().print(f"data: E[C]<0 on {d['C_neg_fraction']:.1%} (max {d['C_max']:.3g}, p95 {d['C_p95']:.3g}); "
+                    f"rho<1 on {d['rho_lt_1_fraction']:.1%} (max {d['rho_max']:.3g}, p95 {d['rho_p95']:.3g})")
+    Console().print(f"uniform X: E[C]<0 on {u['C_neg_fraction']:.1%}; rho<1 on {u['rho_lt_1_fraction']:.1%} "
+                    f"(max {u['rho_max']:.3g}); min sigma(Theta) {min(d['sigma_min_theta'], u['sigma_min_theta']):.3g}")
+    for k, v in cert.verdict.items():
+        Console().print(f"{k}: {v}")
+
+
+@app.command()
 def reproduce(
     system: str = typer.Option("car", help="car, drone, pendulum or all"),
     quick: bool = typer.Option(False, help="a small, fast variant for a first look"),

@@ -83,6 +83,13 @@ def reverse_weibull(values: np.ndarray, *, batch: int = 50, bootstrap: int = 100
     if p < 0.05:
         note = f"poor reverse-Weibull fit (KS p = {p:.3g}); upper value = sampled max"
         upper = sampled
+    elif not np.isfinite(se) or se > 0.5 * abs(loc):
+        # a flat tail leaves the location unidentified: the bootstrap scatters it over orders of magnitude
+        note = f"unstable location (bootstrap s.e. {se:.3g} for location {loc:.3g}); upper value = location"
+        upper = max(sampled, float(loc))
+    if naive_bound is not None and upper > naive_bound:
+        note = (note + "; " if note else "") + "clamped to the naive bound, which is valid"
+        upper = float(naive_bound)
     return LipschitzEstimate(sampled, float(loc), float(c), p, float(upper), naive_bound, int(values.size), note)
 
 
