@@ -3,11 +3,22 @@
 Importing contractlearn turns on JAX's float64 support, as diffilqrax (the iLQR solver) does on import
 anyway: the true dynamics and iLQR run in float64, while every network runs in float32 (``DTYPE``),
 about twice as fast on a CPU.
+
+OpenBLAS runs single-threaded. XLA calls LAPACK (eigvalsh, Cholesky: the contraction rate) from its own
+worker threads, and with OpenBLAS's thread pool on top, drone training runs deadlocked on this 2-core
+CPU: every thread waiting on a futex, nothing running (seen three times, see docs/design.md).
 """
 
-import jax
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # takes effect if numpy/scipy are not loaded yet
+
+import jax  # noqa: E402
+import scipy.linalg  # noqa: E402,F401  (loads the LAPACK that jaxlib's kernels call, so that it is limited below)
+from threadpoolctl import threadpool_limits  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+threadpool_limits(limits=1, user_api="blas")  # for libraries already loaded before this import
 
 from .contraction import PolicyConfig, PolicyTrainingResult, contraction_rate, sample_ball, train_policy  # noqa: E402
 from .controllers import AbstractController, PolicyController  # noqa: E402
