@@ -69,7 +69,7 @@ class CQLConfig(FrozenConfig):
     """Settings of :func:`train_cql` (d3rlpy's defaults unless stated)."""
 
     #: Gradient steps; the default finishes in well under 10 minutes here (docs/baselines.md).
-    steps: int = 10000
+    steps: int = 5000
     batch_size: int = 256
     gamma: float = 0.99
     actor_learning_rate: float = 1e-4
