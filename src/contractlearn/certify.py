@@ -250,8 +250,10 @@ def certify(system, model: LearnedDynamics, policy: Policy, metric: ContractionM
         return jnp.mean(jax.vmap(one)(dz))
 
     ec_b = jax.jit(jax.vmap(expected_c))
-    rho_b = jax.jit(jax.vmap(lambda x: contraction_rate(metric, g, scaling, x)))
-    smin_b = jax.jit(jax.vmap(lambda x: jnp.sqrt(jnp.maximum(jnp.linalg.eigvalsh(metric(x).T @ metric(x))[0], 0.0))))
+    # LAPACK (Cholesky, eigvalsh) in chunks of 128: large batched calls have deadlocked XLA here
+    rho_b = jax.jit(lambda p: jax.lax.map(lambda x: contraction_rate(metric, g, scaling, x), p, batch_size=128))
+    smin_b = jax.jit(lambda p: jax.lax.map(
+        lambda x: jnp.sqrt(jnp.maximum(jnp.linalg.eigvalsh(metric(x).T @ metric(x))[0], 0.0)), p, batch_size=128))
     contraction: dict[str, dict[str, Any]] = {}
     c_data = None
     for label, xs in points.items():

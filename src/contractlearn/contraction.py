@@ -112,6 +112,9 @@ class PolicyConfig(FrozenConfig):
     n_starts: int = 64
     batch_size: int = 1024
     margin: float = 0.02
+    #: ``loss="rate"``: how many of the batch's points carry the rate penalty, in chunks of ``rate_chunk``.
+    rate_points: int = 256
+    rate_chunk: int = 128
     #: Ablation: rollout horizon and discount of its cumulative tracking loss.
     ablation_horizon: int = 60
     ablation_discount: float = 1.0
@@ -182,7 +185,10 @@ def policy_losses(params, dynamics, system_scaling, z_ref, x_data, x0s, dz, conf
     elif config.loss == "ratio":
         l_c = jnp.mean(jax.nn.relu(after / (before + 1e-12) - (1.0 - config.margin)))
     else:
-        rho = jax.vmap(lambda x: contraction_rate(metric, g, system_scaling, x))(x_data)
+        # lax.map in chunks: batched LAPACK calls (Cholesky, eigvalsh) over 1024 points inside a long
+        # scan deadlocked XLA on this 2-core CPU, while chunks of 128 ran (docs/design.md)
+        pts = x_data[: config.rate_points]
+        rho = jax.lax.map(lambda x: contraction_rate(metric, g, system_scaling, x), pts, batch_size=config.rate_chunk)
         l_c = jnp.mean(jax.nn.relu(rho**2 - (1.0 - config.margin) ** 2))
         info["frac_rho_lt_1"] = jnp.mean(rho < 1.0)
     return l_c + config.alpha * l_tr, info
@@ -252,7 +258,7 @@ def train_policy(
     @eqx.filter_jit
     def sampled_rate(pol, met, xs):
         g = closed_loop(dynamics, pol)
-        return jnp.mean(jax.vmap(lambda x: contraction_rate(met, g, scaling, x))(xs) < 1.0)
+        return jnp.mean(jax.lax.map(lambda x: contraction_rate(met, g, scaling, x), xs, batch_size=128) < 1.0)
 
     rate_points = data[jax.random.choice(jax.random.PRNGKey(config.seed + 1), n_data, (min(256, n_data),), replace=False)]
     log: list[dict[str, float]] = []
