@@ -67,6 +67,7 @@ class Evaluation:
             "initial_error_median": float(np.median(self.initial_error)),
             "stabilizing": bool(self.stabilizing),
             "diverged_fraction": float(np.mean(~finite)),
+            "n_starts": int(len(self.rmse)),
         }
         if self.position_error is not None:
             conv_pos = self.position_error[:, -self.criterion.converged_window:].mean(axis=1)

@@ -41,14 +41,16 @@ def system_figures(folder: Path, system, curves: dict[str, Any], family_rows, pe
             e = c[key]
             if e is None:
                 continue
-            e = np.where(np.isfinite(e), e, np.nan)
-            mean, std = np.nanmean(e, 0), np.nanstd(e, 0)
-            ax.plot(t, mean, label=LABELS.get(method, method))
-            ax.fill_between(t, np.maximum(mean - std, 1e-6), mean + std, alpha=0.2)
+            # mean and std of log10(error): on a log axis an arithmetic mean - std is often negative,
+            # and the band would fall off the plot
+            log_e = np.log10(np.maximum(np.where(np.isfinite(e), e, np.nan), 1e-12))
+            mean, std = np.nanmean(log_e, 0), np.nanstd(log_e, 0)
+            ax.plot(t, 10**mean, label=LABELS.get(method, method))
+            ax.fill_between(t, 10 ** (mean - std), 10 ** (mean + std), alpha=0.2)
         ax.set_yscale("log")
         ax.set_xlabel("time (s)")
         ax.set_ylabel(title)
-        ax.set_title(f"{system.name}: tracking error, mean ± std over starts")
+        ax.set_title(f"{system.name}: error over starts, mean ± std of log10")
         ax.grid(True, which="both", alpha=0.3)
     axes[0][0].legend(fontsize=8)
     names.append(_save(fig, folder / f"{system.name}_error_vs_time.png"))
@@ -107,6 +109,10 @@ def system_figures(folder: Path, system, curves: dict[str, Any], family_rows, pe
     return names
 
 
+def _pct(v) -> str:
+    return "—" if v is None or not np.isfinite(v) else f"{v:.1%}"
+
+
 def _cell(s: dict) -> str:
     return f"{s['rmse_mean']:.3f} ± {s['rmse_std']:.3f}" if s["stabilizing"] else "N/A"
 
@@ -127,7 +133,7 @@ def write_report(out: Path, results: dict, config) -> None:
         for m, s in r["methods"].items():
             lines.append(f"| {LABELS.get(m, m)} | {_cell(s)} | {s['stabilized_fraction']:.1%} | {s['converged_error_median']:.3g} | "
                          f"{s.get('converged_position_error_median', float('nan')):.3g} | "
-                         f"{s.get('rho_lt_1_fraction', float('nan')):.1%} | {s.get('C_neg_fraction', float('nan')):.1%} |")
+                         f"{_pct(s.get('rho_lt_1_fraction'))} | {_pct(s.get('C_neg_fraction'))} |")
         lines.append("")
         if name == "car":
             lines += ["The car is nonholonomic: no smooth static feedback drives it to a point (Brockett), so the "
@@ -159,8 +165,13 @@ def _claims(r: dict) -> list[tuple[str, str]]:
     m = r["methods"]
     c, nc = m["contraction"], m["no_contraction"]
     out = []
+    n = int(c.get("n_starts", 256))
+    se = float(np.hypot(c["rmse_std"], nc["rmse_std"]) / np.sqrt(n))
+    diff = nc["rmse_mean"] - c["rmse_mean"]
+    verdict = ("holds" if diff > 2 * se else "does not hold" if diff < -2 * se else
+               "not distinguishable (difference within 2 standard errors)")
     out.append(("lower tracking RMSE than no contraction",
-                f"{'holds' if c['rmse_mean'] < nc['rmse_mean'] else 'does not hold'} ({c['rmse_mean']:.3f} vs {nc['rmse_mean']:.3f})"))
+                f"{verdict} ({c['rmse_mean']:.3f} vs {nc['rmse_mean']:.3f}; 2 s.e. = {2 * se:.3f})"))
     out.append(("lower converged error", f"{'holds' if c['converged_error_median'] < nc['converged_error_median'] else 'does not hold'} "
                 f"({c['converged_error_median']:.3g} vs {nc['converged_error_median']:.3g} median)"))
     out.append(("lower variance", f"{'holds' if c['rmse_std'] < nc['rmse_std'] else 'does not hold'} (RMSE std {c['rmse_std']:.3f} vs {nc['rmse_std']:.3f})"))
