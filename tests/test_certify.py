@@ -92,3 +92,14 @@ def test_certificate_says_not_contracting_where_the_averaged_criterion_passes():
     assert cert.verdict["contraction_of_learned_closed_loop"].startswith("NOT contracting")
     assert cert.data_fit["e_max_train"] < 1e-5  # the "learned" model is exact here
     assert cert.lipschitz["fprime"]["sampled_max"] == pytest.approx(1.2, rel=1e-5)
+
+
+def test_nearest_distance_brute_force_matches_kdtree():
+    from scipy.spatial import cKDTree
+
+    from contractlearn.certify import _nearest_distance
+
+    rng = np.random.default_rng(2)
+    data, queries = rng.uniform(-1, 1, (700, 14)), rng.uniform(-1, 1, (1500, 14))
+    exact = cKDTree(data).query(queries)[0]
+    np.testing.assert_allclose(_nearest_distance(data)(queries), exact, rtol=1e-9, atol=1e-9)

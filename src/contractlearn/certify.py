@@ -168,20 +168,18 @@ def certify(system, model: LearnedDynamics, policy: Policy, metric: ContractionM
 
     # --- coverage D ------------------------------------------------------------------------------
     say("coverage")
-    from scipy.spatial import cKDTree
-
     data_zw = np.concatenate([(np.concatenate([train.states, held_out.states]) - cx) / hx,
                               (np.concatenate([train.controls, held_out.controls]) - cu) / hu], axis=1)
-    tree = cKDTree(data_zw)
+    nearest = _nearest_distance(data_zw)
     samples = rng.uniform(-1, 1, (config.coverage_samples, n + m))
-    dist, _ = tree.query(samples)
+    dist = nearest(samples)
     sampled_d = float(dist.max())
     top = samples[np.argsort(dist)[-config.refine_top:]]
     best = dist[np.argsort(dist)[-config.refine_top:]]
     step = 0.1
     for _ in range(config.refine_steps):
         trial = np.clip(top + step * rng.normal(size=top.shape), -1, 1)
-        d_trial, _ = tree.query(trial)
+        d_trial = nearest(trial)
         better = d_trial > best
         top[better], best[better] = trial[better], d_trial[better]
         step *= 0.95
@@ -228,7 +226,9 @@ def certify(system, model: LearnedDynamics, policy: Policy, metric: ContractionM
     j_t = np.asarray(jax.jit(jax.vmap(jax.jacfwd(theta_scaled)))(zs_u))  # [N, n*n, n]
     entry_norms = np.linalg.norm(j_t, axis=2)  # gradient norm of each entry, [N, n*n]
     entry_sampled = entry_norms.max(axis=0)
-    entry_evt = np.array([reverse_weibull(entry_norms[:, e], seed=config.seed).evt_upper for e in range(n * n)])
+    # 20 bootstrap refits per entry: with n^2 = 100 entries on the drone, 100 refits each took minutes
+    entry_evt = np.array([reverse_weibull(entry_norms[:, e], seed=config.seed, bootstrap=20).evt_upper
+                          for e in range(n * n)])
     entry_naive = np.array([metric.gamma * mlp_bound(metric.mlp, "tanh", rows=e) for e in range(n * n)])
     tau = {"sampled": float(np.sqrt(np.sum(entry_sampled**2))), "evt": float(np.sqrt(np.sum(entry_evt**2))),
            "naive": float(np.sqrt(np.sum(entry_naive**2)))}
@@ -289,7 +289,6 @@ def certify(system, model: LearnedDynamics, policy: Policy, metric: ContractionM
     say("Proposition 2")
     d_cov = coverage["D"]
     zs_data = (c_data[0] - cx) / hx
-    data_tree = cKDTree(zs_data)
     zs_check = np.concatenate([rng.uniform(-1, 1, (config.state_samples, n)), zs_data])
     zeta, epsilon, prop2, verdict = {}, {}, {}, {}
     for which in CHOICES:
@@ -300,7 +299,7 @@ def certify(system, model: LearnedDynamics, policy: Policy, metric: ContractionM
         if l_c is None:
             zeta[which], epsilon[which], prop2[which] = None, None, {"holds": None}
             continue
-        zeta[which] = _zeta(zs_check, data_tree, c_data[1], l_c)
+        zeta[which] = _zeta(zs_check, zs_data, c_data[1], l_c)
         epsilon[which] = e_max + l_ffp * d_cov
         l_g, l_u = lips["g"].choice(which), lips["u"].choice(which)
         if l_g is None:
@@ -331,22 +330,48 @@ def certify(system, model: LearnedDynamics, policy: Policy, metric: ContractionM
         time_s=time.perf_counter() - t0)
 
 
-def _zeta(zs_check: np.ndarray, tree, c_values: np.ndarray, l_c: float) -> float:
-    """max over checked x of min over data x_t of (C(x_t) + L_C ||x_t - x||), exactly per x.
+def _nearest_distance(data: np.ndarray, low_dim: int = 8):
+    """Exact distance from query points to their nearest data point.
 
-    Candidates come from the KD-tree's nearest neighbours; a point beyond the k-th neighbour's distance
-    d_k scores at least min(C) + L_C d_k, so the search widens until that bound cannot win.
+    scipy's KD-tree below ``low_dim`` dimensions. Above that (the drone's X x U has 14), queries far
+    from the data visit nearly every node, and a 50000-point query ran for minutes. There, a chunked
+    brute-force pass on the accelerator is used instead: ||a - b||^2 = |a|^2 + |b|^2 - 2 a.b.
     """
-    c_min = float(c_values.min())
-    out = -np.inf
-    k = min(32, len(c_values))
-    for z in zs_check:
-        while True:
-            d, idx = tree.query(z, k=k)
-            d, idx = np.atleast_1d(d), np.atleast_1d(idx)
-            val = float(np.min(c_values[idx] + l_c * d))
-            if k >= len(c_values) or val <= c_min + l_c * d[-1]:
-                break
-            k = min(2 * k, len(c_values))
-        out = max(out, val)
-    return out
+    if data.shape[1] <= low_dim:
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(data)
+        return lambda q: tree.query(q)[0]
+    d = jnp.asarray(data, jnp.float64)
+    d2 = jnp.sum(d * d, axis=1)
+
+    @jax.jit
+    def chunk(q):
+        sq = jnp.sum(q * q, axis=1, keepdims=True) + d2[None] - 2.0 * q @ d.T
+        return jnp.sqrt(jnp.maximum(jnp.min(sq, axis=1), 0.0))
+
+    def query(q):
+        q = np.asarray(q, np.float64)
+        out = [np.asarray(chunk(jnp.asarray(_pad(q[i:i + 1024], 1024))))[: len(q[i:i + 1024])] for i in range(0, len(q), 1024)]
+        return np.concatenate(out) if out else np.zeros(0)
+
+    return query
+
+
+def _pad(a: np.ndarray, rows: int) -> np.ndarray:
+    # one compiled shape for every chunk
+    return a if len(a) == rows else np.concatenate([a, np.repeat(a[-1:], rows - len(a), axis=0)])
+
+
+def _zeta(zs_check: np.ndarray, zs_data: np.ndarray, c_values: np.ndarray, l_c: float) -> float:
+    """max over checked x of min over data x_t of (C(x_t) + L_C ||x_t - x||), exactly (chunked brute force)."""
+    d = jnp.asarray(zs_data, jnp.float64)
+    c = jnp.asarray(c_values, jnp.float64)
+
+    @jax.jit
+    def chunk(q):
+        dist = jnp.sqrt(jnp.maximum(jnp.sum(q * q, 1, keepdims=True) + jnp.sum(d * d, 1)[None] - 2.0 * q @ d.T, 0.0))
+        return jnp.max(jnp.min(c[None] + l_c * dist, axis=1))
+
+    q = np.asarray(zs_check, np.float64)
+    return float(max(float(chunk(jnp.asarray(_pad(q[i:i + 1024], 1024)))) for i in range(0, len(q), 1024)))

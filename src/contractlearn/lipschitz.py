@@ -52,7 +52,7 @@ def spectral_norms(jacobians: np.ndarray) -> np.ndarray:
     return np.sqrt(np.maximum(np.linalg.eigvalsh(gram)[:, -1], 0.0))
 
 
-def reverse_weibull(values: np.ndarray, *, batch: int = 50, bootstrap: int = 100, seed: int = 0,
+def reverse_weibull(values: np.ndarray, *, batch: int = 50, bootstrap: int = 50, seed: int = 0,
                     naive_bound: float | None = None) -> LipschitzEstimate:
     """Fit the batch maxima of ``values`` (slopes or Jacobian norms) with a reverse Weibull."""
     values = np.asarray(values, np.float64).ravel()
