@@ -98,3 +98,16 @@ def test_tampered_model_file_is_not_unpickled(tmp_path):
         (tmp_path / "cql.d3").unlink()
         save_cql(tmp_path / "cql", train_cql(ds, car, cfg).algo, car, cfg)
         load_cql(tmp_path / "cql", m=4)
+
+
+def test_same_seed_gives_the_same_cql_policy():
+    from contractlearn.cql import CQLConfig, train_cql
+
+    ds, car = _tiny()
+    cfg = CQLConfig(steps=20, batch_size=16, hidden=(16,), seed=3)
+    xs = np.asarray(ds.states[:8], np.float32)
+    a = train_cql(ds, car, cfg).algo.predict(xs)
+    b = train_cql(ds, car, cfg).algo.predict(xs)
+    c = train_cql(ds, car, cfg.replace(seed=4)).algo.predict(xs)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
