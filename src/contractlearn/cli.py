@@ -269,6 +269,8 @@ def reproduce(
     quick: bool = typer.Option(False, help="a small, fast variant for a first look"),
     out: Path = typer.Option(Path("study"), help="output folder"),
     force: bool = typer.Option(False, help="redo every stage, ignoring the cache"),
+    family: bool = typer.Option(True, help="train the graded model family (the drone's model-mismatch study)"),
+    baselines: str = typer.Option("mpc,cql", help="comma-separated baselines: mpc, cql (empty for none)"),
     seed: int = typer.Option(0),
 ):
     """Run the whole study: data, dynamics (family), policies, baselines, evaluation and report."""
@@ -278,6 +280,11 @@ def reproduce(
     for n in names:
         _system(n)
     cfg = StudyConfig.quick(seed=seed) if quick else StudyConfig(seed=seed)
+    chosen = tuple(b for b in (x.strip() for x in baselines.split(",")) if b)
+    unknown = sorted(set(chosen) - {"mpc", "cql"})
+    if unknown:
+        raise typer.BadParameter(f"unknown baseline {unknown[0]!r}; expected mpc or cql", param_hint="--baselines")
+    cfg = cfg.replace(baselines=chosen, **({} if family else {"family_systems": ()}))
     with _progress() as bar:
         result = run_study(names, cfg, out, force=force, progress=bar)
     table = Table(title="tracking-error RMSE on the true dynamics")
