@@ -99,13 +99,13 @@ def dynamics(work: Path, quick: bool) -> dict:
             "test_mse": report.test_mse, "peak_mib": _peak_mib()}
 
 
-def policy(work: Path, quick: bool) -> dict:
+def policy(work: Path, quick: bool, loss: str = "paper") -> dict:
     from contractlearn.contraction import PolicyConfig, train_policy
     from contractlearn.systems import Drone
 
     ds = _drone_data(work, quick)
     model = _drone_model(work, quick)
-    cfg = PolicyConfig(steps=300 if quick else 800, log_every=100, checkpoint_every=10**9)
+    cfg = PolicyConfig(loss=loss, steps=300 if quick else 800, log_every=100, checkpoint_every=10**9)  # type: ignore[arg-type]
     clock = _Clock()
     train_policy(Drone(), model, ds.states, cfg, progress=clock)
     r = clock.rates()
@@ -160,7 +160,12 @@ def rollout_stage(work: Path, quick: bool) -> dict:
             "start_steps_per_s": starts * steps / timing["median_s"], "peak_mib": _peak_mib()}
 
 
-STAGES = {"ilqr": ilqr, "dynamics": dynamics, "policy": policy, "mpc": mpc, "rollout": rollout_stage}
+def policy_rate(work: Path, quick: bool) -> dict:
+    return policy(work, quick, loss="rate")
+
+
+STAGES = {"ilqr": ilqr, "dynamics": dynamics, "policy": policy, "policy_rate": policy_rate, "mpc": mpc,
+          "rollout": rollout_stage}
 
 
 def main(argv=None) -> int:

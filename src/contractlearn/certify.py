@@ -230,8 +230,12 @@ def certify(system, model: LearnedDynamics, policy: Policy, metric: ContractionM
     entry_evt = np.array([reverse_weibull(entry_norms[:, e], seed=config.seed, bootstrap=20).evt_upper
                           for e in range(n * n)])
     entry_naive = np.array([metric.gamma * mlp_bound(metric.mlp, "tanh", rows=e) for e in range(n * n)])
+    entry_evt = np.minimum(entry_evt, entry_naive)  # the naive bound is valid; an EVT value above it is not
     tau = {"sampled": float(np.sqrt(np.sum(entry_sampled**2))), "evt": float(np.sqrt(np.sum(entry_evt**2))),
            "naive": float(np.sqrt(np.sum(entry_naive**2)))}
+    theta_entries = {"sampled_max": entry_sampled.reshape(n, n).tolist(), "evt_upper": entry_evt.reshape(n, n).tolist(),
+                     "naive_bound": entry_naive.reshape(n, n).tolist(),
+                     "note": "Lipschitz constants of the entries Theta_ij of the top block; the w_lb I block is constant"}
 
     # --- contraction on the data and on X --------------------------------------------------------
     say("contraction (C and rho)")
@@ -324,7 +328,8 @@ def certify(system, model: LearnedDynamics, policy: Policy, metric: ContractionM
         f"E[C] < 0 at {contraction['data']['C_neg_fraction']:.1%} of data points "
         "(the averaged criterion; it does not imply contraction)")
     return Certificate(
-        data_fit=fit, coverage=coverage, lipschitz={k: v.to_json() for k, v in lips.items()}, gamma=gamma, tau=tau,
+        data_fit=fit, coverage=coverage,
+        lipschitz={**{k: v.to_json() for k, v in lips.items()}, "theta_entries": theta_entries}, gamma=gamma, tau=tau,
         epsilon=epsilon, contraction=contraction, zeta=zeta, proposition2=prop2, verdict=verdict,
         settings={**config.to_json(), "units": "box-scaled states z and inputs w", "n": n, "m": m},
         time_s=time.perf_counter() - t0)
