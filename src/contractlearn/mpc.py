@@ -71,6 +71,7 @@ class MPCController(AbstractController):
     control_box: Box
     x_ref: jax.Array
     u_ref: jax.Array
+    v_ref: jax.Array
     terminal_matrix: jax.Array
     config: MPCConfig = eqx.field(static=True)
     dt: float = eqx.field(static=True)
@@ -80,6 +81,7 @@ class MPCController(AbstractController):
         self.x_ref = jnp.asarray(x_ref, jnp.float64)
         self.u_ref = jnp.asarray(u_ref, jnp.float64)
         self.config, self.dt = config, float(dt)
+        self.v_ref = self._from_input(self.u_ref)
         self.terminal_matrix = self._terminal_matrix()
 
     @classmethod
@@ -100,9 +102,8 @@ class MPCController(AbstractController):
             return jnp.diag(scale / self.state_box.half_width**2)
         import numpy as np
 
-        v_ref = self._from_input(self.u_ref)
         f = lambda x, v: self.model(x, self._to_input(v)).astype(jnp.float64)  # noqa: E731
-        a, b = (np.asarray(j, np.float64) for j in jax.jacfwd(f, argnums=(0, 1))(self.x_ref, v_ref))
+        a, b = (np.asarray(j, np.float64) for j in jax.jacfwd(f, argnums=(0, 1))(self.x_ref, self.v_ref))
         q, r = np.diag(np.asarray(q_diag)), np.diag(np.asarray(r_diag))
         p = q
         for _ in range(cfg.terminal_steps):
@@ -116,22 +117,16 @@ class MPCController(AbstractController):
 
     # --- the optimal-control problem ----------------------------------------------------------
     def _to_input(self, v):
-        if self.config.constraint == "squash":
-            c, h = self.control_box.center, self.control_box.half_width
-            return c + h * jnp.tanh((v - c) / h)
-        return v
+        return self.control_box.squash(v) if self.config.constraint == "squash" else v
 
     def _from_input(self, u):
-        if self.config.constraint == "squash":
-            c, h = self.control_box.center, self.control_box.half_width
-            # stay strictly inside U so that the inverse is finite
-            return c + h * jnp.arctanh(jnp.clip((u - c) / h, -0.999, 0.999))
-        return u
+        # stay strictly inside U so that the inverse is finite
+        return self.control_box.unsquash(u, limit=0.999) if self.config.constraint == "squash" else u
 
     def problem(self) -> System:
         cfg = self.config
         q_diag, r_diag = self._weights()
-        v_ref = self._from_input(self.u_ref)
+        v_ref = self.v_ref
         p_final = self.terminal_matrix
 
         def cost(t, x, v, theta):
@@ -163,14 +158,12 @@ class MPCController(AbstractController):
     # --- the controller interface ------------------------------------------------------------------
     def reset(self, x0s) -> dict[str, Any]:
         b = x0s.shape[0]
-        v_ref = self._from_input(self.u_ref)
-        return {"v": jnp.broadcast_to(v_ref, (b, self.config.horizon, v_ref.shape[0])).astype(jnp.float64),
+        return {"v": jnp.broadcast_to(self.v_ref, (b, self.config.horizon, self.v_ref.shape[0])).astype(jnp.float64),
                 "iters": jnp.zeros((b,), jnp.int32)}
 
     def act(self, state, xs):
         x = xs.astype(jnp.float64)
         _, vs, _, iters = self.plan(x, state["v"])
         u = jnp.clip(self._to_input(vs[:, 0]), self.control_box.low, self.control_box.high)
-        v_ref = self._from_input(self.u_ref)
-        shifted = jnp.concatenate([vs[:, 1:], jnp.broadcast_to(v_ref, vs[:, :1].shape)], axis=1)
+        shifted = jnp.concatenate([vs[:, 1:], jnp.broadcast_to(self.v_ref, vs[:, :1].shape)], axis=1)
         return u.astype(xs.dtype), {"v": shifted, "iters": iters.astype(jnp.int32)}

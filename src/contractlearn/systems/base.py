@@ -51,6 +51,18 @@ class Box(eqx.Module):
     def sample(self, key: PRNGKeyArray, n: int) -> Float[Array, "n d"]:
         return jax.random.uniform(key, (n, self.dim), minval=self.low, maxval=self.high, dtype=self.low.dtype)
 
+    def squash(self, v: Float[Array, "... d"]) -> Float[Array, "... d"]:
+        """Smooth map of R^d onto the open box: ``c + h tanh((v - c) / h)`` (the identity near c)."""
+        c, h = self.center, self.half_width
+        return c + h * jnp.tanh((v - c) / h)
+
+    def unsquash(self, u: Float[Array, "... d"], limit: float = 1.0) -> Float[Array, "... d"]:
+        """Inverse of :meth:`squash`. With ``limit < 1`` the point is first pulled inside the fraction
+        ``limit`` of the box, so that the result stays finite on the boundary."""
+        c, h = self.center, self.half_width
+        r = (u - c) / h
+        return c + h * jnp.arctanh(jnp.clip(r, -limit, limit) if limit < 1.0 else r)
+
     def to_json(self) -> dict:
         return {"low": np.asarray(self.low).tolist(), "high": np.asarray(self.high).tolist()}
 
@@ -124,9 +136,8 @@ class AbstractSystem(eqx.Module):
         return jnp.clip(u, self.control_box.low, self.control_box.high)
 
     def squash_control(self, v: Float[Array, "... m"]) -> Float[Array, "... m"]:
-        """Smooth map of R^m onto the open box U: ``c + h tanh((v - c) / h)``."""
-        c, h = self.control_box.center, self.control_box.half_width
-        return c + h * jnp.tanh((v - c) / h)
+        """Smooth map of R^m onto the open box U (:meth:`Box.squash`)."""
+        return self.control_box.squash(v)
 
     def warm_start_control(self, x: Float[Array, " n"]) -> Float[Array, " m"]:
         """A crude feedback whose rollout seeds the data generator's iLQR (default: u_ref)."""
@@ -134,8 +145,7 @@ class AbstractSystem(eqx.Module):
 
     def unsquash_control(self, u: Float[Array, "... m"]) -> Float[Array, "... m"]:
         """Inverse of :meth:`squash_control` on the open box U."""
-        c, h = self.control_box.center, self.control_box.half_width
-        return c + h * jnp.arctanh((u - c) / h)
+        return self.control_box.unsquash(u)
 
     def describe(self) -> dict:
         """A JSON-serialisable card of the system."""
