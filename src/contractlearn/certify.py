@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import FrozenConfig
-from .contraction import _norm, closed_loop, contraction_rate, sample_ball
+from .contraction import LAPACK_CHUNK, closed_loop, contraction_rates, contraction_terms, sample_ball
 from .dynamics import DTYPE, LearnedDynamics
 from .lipschitz import LipschitzEstimate, mlp_bound, pair_slopes, reverse_weibull, spectral_norms
 from .policy import ContractionMetric, Policy
@@ -245,19 +245,14 @@ def certify(system, model: LearnedDynamics, policy: Policy, metric: ContractionM
 
     def expected_c(x, k):
         dz = sample_ball(k, (config.displacements,), n, lam)
-
-        def one(d):
-            x_next = g(x)
-            after = _norm(metric(x_next) @ scaling.displacement_to_scaled(g(x + d * scaling.half_width) - x_next))
-            return after - _norm(metric(x) @ d)
-
-        return jnp.mean(jax.vmap(one)(dz))
+        after, before = jax.vmap(lambda d: contraction_terms(metric, g, scaling, x, d))(dz)
+        return jnp.mean(after - before)
 
     ec_b = jax.jit(jax.vmap(expected_c))
-    # LAPACK (Cholesky, eigvalsh) in chunks of 128: large batched calls have deadlocked XLA here
-    rho_b = jax.jit(lambda p: jax.lax.map(lambda x: contraction_rate(metric, g, scaling, x), p, batch_size=128))
+    rho_b = jax.jit(lambda p: contraction_rates(metric, g, scaling, p))
     smin_b = jax.jit(lambda p: jax.lax.map(
-        lambda x: jnp.sqrt(jnp.maximum(jnp.linalg.eigvalsh(metric(x).T @ metric(x))[0], 0.0)), p, batch_size=128))
+        lambda x: jnp.sqrt(jnp.maximum(jnp.linalg.eigvalsh(metric(x).T @ metric(x))[0], 0.0)), p,
+        batch_size=LAPACK_CHUNK))
     contraction: dict[str, dict[str, Any]] = {}
     c_data = None
     for label, xs in points.items():

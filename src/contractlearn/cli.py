@@ -198,7 +198,6 @@ def certify(
 
     from ._io import write_json
     from .certify import CHOICES, CertifyConfig, certify as run_certify
-    from .data import Dataset
     from .dynamics import LearnedDynamics
     from .errors import InputError
     from .policy import load_policy

@@ -79,6 +79,16 @@ def contraction_rate(metric: ContractionMetric, g, scaling: StateScaling, x) -> 
     return rate_from_parts(metric(x), metric(g(x)), jac)
 
 
+#: Points per batched LAPACK call (Cholesky, triangular solve, eigvalsh). A vmap of the rate over 1024
+#: points inside a long lax.scan deadlocked XLA on a 2-core CPU; chunks of 128 ran (docs/design.md).
+LAPACK_CHUNK = 128
+
+
+def contraction_rates(metric: ContractionMetric, g, scaling: StateScaling, xs, chunk: int = LAPACK_CHUNK) -> jax.Array:
+    """:func:`contraction_rate` at each row of ``xs``, batched in chunks of ``chunk`` points."""
+    return jax.lax.map(lambda x: contraction_rate(metric, g, scaling, x), xs, batch_size=chunk)
+
+
 def rate_from_parts(theta, theta_next, jac):
     """rho = sigma_max(Theta' J Theta^+) for full-column-rank Theta (see :func:`contraction_rate`)."""
     m = theta.T @ theta
@@ -185,10 +195,7 @@ def policy_losses(params, dynamics, system_scaling, z_ref, x_data, x0s, dz, conf
     elif config.loss == "ratio":
         l_c = jnp.mean(jax.nn.relu(after / (before + 1e-12) - (1.0 - config.margin)))
     else:
-        # lax.map in chunks: batched LAPACK calls (Cholesky, eigvalsh) over 1024 points inside a long
-        # scan deadlocked XLA on this 2-core CPU, while chunks of 128 ran (docs/design.md)
-        pts = x_data[: config.rate_points]
-        rho = jax.lax.map(lambda x: contraction_rate(metric, g, system_scaling, x), pts, batch_size=config.rate_chunk)
+        rho = contraction_rates(metric, g, system_scaling, x_data[: config.rate_points], config.rate_chunk)
         l_c = jnp.mean(jax.nn.relu(rho**2 - (1.0 - config.margin) ** 2))
         info["frac_rho_lt_1"] = jnp.mean(rho < 1.0)
     return l_c + config.alpha * l_tr, info
@@ -258,7 +265,7 @@ def train_policy(
     @eqx.filter_jit
     def sampled_rate(pol, met, xs):
         g = closed_loop(dynamics, pol)
-        return jnp.mean(jax.lax.map(lambda x: contraction_rate(met, g, scaling, x), xs, batch_size=128) < 1.0)
+        return jnp.mean(contraction_rates(met, g, scaling, xs) < 1.0)
 
     rate_points = data[jax.random.choice(jax.random.PRNGKey(config.seed + 1), n_data, (min(256, n_data),), replace=False)]
     log: list[dict[str, float]] = []

@@ -22,12 +22,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jaxtyping import Array, Float, PRNGKeyArray
+from jaxtyping import Array, Float
 
 from .checkpoint import read_header, rebuild, save_checkpoint
 from .config import FrozenConfig
 from .data import Dataset
-from .errors import CheckpointError, InputError, TrainingDiverged
+from .errors import InputError, TrainingDiverged
 
 ACTIVATIONS = {"silu": jax.nn.silu, "tanh": jnp.tanh, "relu": jax.nn.relu}
 DTYPE = jnp.float32  # networks run in float32: about twice as fast as float64 here

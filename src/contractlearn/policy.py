@@ -8,7 +8,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float, PRNGKeyArray
 
 from .checkpoint import rebuild, save_checkpoint
-from .dynamics import ACTIVATIONS, DTYPE
+from .dynamics import DTYPE
 from .scaling import StateScaling
 
 

@@ -22,7 +22,7 @@ import numpy as np
 
 from ._io import write_json
 from .config import FrozenConfig
-from .contraction import PolicyConfig, closed_loop, contraction_rate, train_policy
+from .contraction import PolicyConfig, closed_loop, contraction_rates, train_policy
 from .controllers import PolicyController
 from .data import Dataset
 from .data.generate import ILQRDataConfig, generate_dataset
@@ -275,7 +275,7 @@ def _rate_on_data(system, model, policy, metric, states, seed, n_points: int = 1
     xs = jnp.asarray(states[rng.choice(len(states), min(n_points, len(states)), replace=False)], DTYPE)
     scaling = StateScaling.from_box(system.state_box)
     g = closed_loop(model, policy)
-    rho = np.asarray(jax.jit(lambda p: jax.lax.map(lambda x: contraction_rate(metric, g, scaling, x), p, batch_size=128))(xs))
+    rho = np.asarray(jax.jit(lambda p: contraction_rates(metric, g, scaling, p))(xs))
     dz = sample_ball(jax.random.PRNGKey(seed), (xs.shape[0],), system.n, 0.1)
     after, before = jax.jit(jax.vmap(lambda x, d: contraction_terms(metric, g, scaling, x, d)))(xs, dz)
     return {"rho_lt_1_fraction": float(np.mean(rho < 1.0)), "rho_median": float(np.median(rho)),

@@ -65,7 +65,7 @@ class ILQRDataConfig(FrozenConfig):
 
 
 def _problem(system: AbstractSystem, config: ILQRDataConfig) -> System:
-    h_x, h_u = system.state_box.half_width, system.control_box.half_width
+    h_x = system.state_box.half_width
     center = system.state_box.center
     x_ref, v_ref = system.x_ref, system.unsquash_control(system.u_ref)
 
@@ -125,10 +125,10 @@ def _solve_fn(system: AbstractSystem, config: ILQRDataConfig) -> Callable:
         def body(x, inputs):
             x_plan, v_plan, gain, eps = inputs
             v = v_plan + gain @ (x - x_plan) + eps
-            return system.step(x, system.squash_control(v)), v
+            x_next = system.step(x, system.squash_control(v))
+            return x_next, (x_next, v)
 
-        vs = jax.lax.scan(body, x0, (xs_plan[:-1], vs_plan, gains.K, noise))[1]
-        xs = jax.lax.scan(lambda x, v: (system.step(x, system.squash_control(v)),) * 2, x0, vs)[1]
+        xs, vs = jax.lax.scan(body, x0, (xs_plan[:-1], vs_plan, gains.K, noise))[1]
         return jnp.concatenate([x0[None], xs]), vs
 
     @jax.jit
