@@ -4,9 +4,10 @@ Importing contractlearn turns on JAX's float64 support, as diffilqrax (the iLQR 
 anyway: the true dynamics and iLQR run in float64, while every network runs in float32 (``DTYPE``),
 about twice as fast on a CPU.
 
-OpenBLAS runs single-threaded. XLA calls LAPACK (eigvalsh, Cholesky: the contraction rate) from its own
-worker threads, and with OpenBLAS's thread pool on top, drone training runs deadlocked on this 2-core
-CPU: every thread waiting on a futex, nothing running (seen three times, see docs/design.md).
+OpenBLAS runs single-threaded, so that its own thread pool does not compete with XLA's two worker
+threads, which call LAPACK (the contraction rate) on this 2-core CPU. This was the first suspect of
+a deadlock, which turned out to need its own fix (batched rates in chunks,
+:data:`contractlearn.contraction.LAPACK_CHUNK`; see docs/design.md).
 """
 
 import os

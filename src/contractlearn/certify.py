@@ -335,7 +335,7 @@ def _nearest_distance(data: np.ndarray, low_dim: int = 8):
 
     scipy's KD-tree below ``low_dim`` dimensions. Above that (the drone's X x U has 14), queries far
     from the data visit nearly every node, and a 50000-point query ran for minutes. There, a chunked
-    brute-force pass on the accelerator is used instead: ||a - b||^2 = |a|^2 + |b|^2 - 2 a.b.
+    brute-force pass is used instead.
     """
     if data.shape[1] <= low_dim:
         from scipy.spatial import cKDTree
@@ -343,35 +343,30 @@ def _nearest_distance(data: np.ndarray, low_dim: int = 8):
         tree = cKDTree(data)
         return lambda q: tree.query(q)[0]
     d = jnp.asarray(data, jnp.float64)
-    d2 = jnp.sum(d * d, axis=1)
-
-    @jax.jit
-    def chunk(q):
-        sq = jnp.sum(q * q, axis=1, keepdims=True) + d2[None] - 2.0 * q @ d.T
-        return jnp.sqrt(jnp.maximum(jnp.min(sq, axis=1), 0.0))
-
-    def query(q):
-        q = np.asarray(q, np.float64)
-        out = [np.asarray(chunk(jnp.asarray(_pad(q[i:i + 1024], 1024))))[: len(q[i:i + 1024])] for i in range(0, len(q), 1024)]
-        return np.concatenate(out) if out else np.zeros(0)
-
-    return query
-
-
-def _pad(a: np.ndarray, rows: int) -> np.ndarray:
-    # one compiled shape for every chunk
-    return a if len(a) == rows else np.concatenate([a, np.repeat(a[-1:], rows - len(a), axis=0)])
+    chunk = jax.jit(lambda q: jnp.min(_distances(q, d), axis=1))
+    return lambda q: _rowwise(chunk, q)
 
 
 def _zeta(zs_check: np.ndarray, zs_data: np.ndarray, c_values: np.ndarray, l_c: float) -> float:
     """max over checked x of min over data x_t of (C(x_t) + L_C ||x_t - x||), exactly (chunked brute force)."""
     d = jnp.asarray(zs_data, jnp.float64)
     c = jnp.asarray(c_values, jnp.float64)
+    chunk = jax.jit(lambda q: jnp.min(c[None] + l_c * _distances(q, d), axis=1))
+    return float(_rowwise(chunk, zs_check).max())
 
-    @jax.jit
-    def chunk(q):
-        dist = jnp.sqrt(jnp.maximum(jnp.sum(q * q, 1, keepdims=True) + jnp.sum(d * d, 1)[None] - 2.0 * q @ d.T, 0.0))
-        return jnp.max(jnp.min(c[None] + l_c * dist, axis=1))
 
-    q = np.asarray(zs_check, np.float64)
-    return float(max(float(chunk(jnp.asarray(_pad(q[i:i + 1024], 1024)))) for i in range(0, len(q), 1024)))
+def _distances(q, d):
+    """All pairwise Euclidean distances [len(q), len(d)], as |a|^2 + |b|^2 - 2 a.b."""
+    sq = jnp.sum(q * q, axis=1, keepdims=True) + jnp.sum(d * d, axis=1)[None] - 2.0 * q @ d.T
+    return jnp.sqrt(jnp.maximum(sq, 0.0))
+
+
+def _rowwise(fn, q: np.ndarray, rows: int = 1024) -> np.ndarray:
+    """``fn`` over ``q`` in chunks of ``rows``, each padded to one compiled shape."""
+    q = np.asarray(q, np.float64)
+    out = []
+    for i in range(0, len(q), rows):
+        part = q[i:i + rows]
+        padded = part if len(part) == rows else np.concatenate([part, np.repeat(part[-1:], rows - len(part), axis=0)])
+        out.append(np.asarray(fn(jnp.asarray(padded)))[: len(part)])
+    return np.concatenate(out) if out else np.zeros(0)

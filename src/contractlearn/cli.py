@@ -36,15 +36,16 @@ def _system(name: str):
 def _load_dataset(data: Path, system: Optional[str], *, required: bool = True):
     """Load and validate a data set against its system, and report states and inputs outside the boxes."""
     from .data import Dataset
+    from .data.dataset import check_dimensions
 
-    ds = Dataset.load(data)
+    ds = Dataset.load(data)  # loaded once; the system, named by the card or --system, is checked after
     name = system or ds.system_name
     if not name:
         if required:
             raise typer.BadParameter("the data-set card names no system; pass one", param_hint="--system")
         return ds, None
     sys_ = _system(name)
-    ds = Dataset.load(data, system=sys_)
+    check_dimensions(ds.states, ds.controls, sys_, str(data))
     for label, entry in ds.box_report(sys_).items():
         if entry["outside"]:
             console.print(f"[yellow]warning:[/yellow] {data}: {entry['outside']} of {entry['total']} {label} lie outside "

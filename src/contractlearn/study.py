@@ -170,8 +170,7 @@ def _run_system(name: str, config: StudyConfig, out: Path, force: bool, say) -> 
         if met is not None:
             summary.update(_rate_on_data(system, models[0], pol, met, ds.states, config.seed))
         methods_out[method] = summary
-        curves[method] = {"error": ev.error, "initial": ev.initial_error, "converged": ev.converged_error,
-                          "position_error": ev.position_error, "states": traj.states}
+        curves[method] = _curves(ev, traj)
     timings["policies_and_evaluation"] = time.perf_counter() - t
 
     def evaluate_mpc(model_index: int):
@@ -186,8 +185,7 @@ def _run_system(name: str, config: StudyConfig, out: Path, force: bool, say) -> 
         t = time.perf_counter()
         summary, ev, traj = evaluate_mpc(0)
         methods_out["mpc"] = summary
-        curves["mpc"] = {"error": ev.error, "initial": ev.initial_error, "converged": ev.converged_error,
-                         "position_error": ev.position_error, "states": traj.states}
+        curves["mpc"] = _curves(ev, traj)
         timings["mpc"] = time.perf_counter() - t
     if "cql" in config.baselines:
         t = time.perf_counter()
@@ -197,8 +195,7 @@ def _run_system(name: str, config: StudyConfig, out: Path, force: bool, say) -> 
         else:
             summary, ev, traj = got
             methods_out["cql"] = summary
-            curves["cql"] = {"error": ev.error, "initial": ev.initial_error, "converged": ev.converged_error,
-                             "position_error": ev.position_error, "states": traj.states}
+            curves["cql"] = _curves(ev, traj)
         timings["cql"] = time.perf_counter() - t
 
     family_rows = []
@@ -237,6 +234,12 @@ def _run_system(name: str, config: StudyConfig, out: Path, force: bool, say) -> 
         "notes": notes,
         "timings_s": timings,
     }
+
+
+def _curves(ev, traj) -> dict[str, Any]:
+    """What the figures need of one method's evaluation."""
+    return {"error": ev.error, "initial": ev.initial_error, "converged": ev.converged_error,
+            "position_error": ev.position_error, "states": traj.states}
 
 
 def _cql(system, ds, data_key, config: StudyConfig, folder: Path, force: bool, say, criterion):

@@ -242,10 +242,13 @@ def validate_arrays(arrays: dict[str, Any], *, source: str, system=None) -> dict
                                                 f"{int(ids[i])} (next_states[{i}] != states[{i + 1}])")
     out["episode_ids"] = ids
     if system is not None:
-        if out["states"].shape[1] != system.n:
-            raise InputError(source, "states", f"has dimension {out['states'].shape[1]}; system "
-                                               f"{system.name!r} has n = {system.n}")
-        if out["controls"].shape[1] != system.m:
-            raise InputError(source, "controls", f"has dimension {out['controls'].shape[1]}; system "
-                                                 f"{system.name!r} has m = {system.m}")
+        check_dimensions(out["states"], out["controls"], system, source)
     return out
+
+
+def check_dimensions(states: np.ndarray, controls: np.ndarray, system, source: str) -> None:
+    """Raise :class:`InputError` unless the state and control dimensions are ``system``'s."""
+    if states.shape[1] != system.n:
+        raise InputError(source, "states", f"has dimension {states.shape[1]}; system {system.name!r} has n = {system.n}")
+    if controls.shape[1] != system.m:
+        raise InputError(source, "controls", f"has dimension {controls.shape[1]}; system {system.name!r} has m = {system.m}")
