@@ -25,26 +25,47 @@ def _progress() -> Progress:
                     TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=False)
 
 
-def _system(name: str):
+SYSTEM_HELP = "car, drone, pendulum, an import path pkg.module:name, a file robots.py:name, or a system card .json"
+
+
+def _system(spec: str):
     from .systems import make_system
     try:
-        return make_system(name)
+        return make_system(spec)
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--system") from None
 
 
-def _load_dataset(data: Path, system: Optional[str], *, required: bool = True):
+def _system_for_data(ds, spec: Optional[str], data: Path, data_only: bool = False):
+    """The system of a data set: ``--system``, else the one its card names, else a card it carries, else
+    boxes and reference inferred from the data (dataset-only mode)."""
+    from .systems import DataSystem
+
+    if spec:
+        sys_ = _system(spec)
+    elif ds.system_name and not data_only:
+        sys_ = _system(ds.system_name)
+    elif isinstance(ds.info.get("system_card"), dict):
+        sys_ = DataSystem.from_card(ds.info["system_card"], f"{data}: system_card")
+    else:
+        sys_ = DataSystem.infer(ds, name=Path(data).stem if Path(data).suffix else Path(data).name,
+                                **({"dt": ds.info["dt"]} if isinstance(ds.info.get("dt"), float) else {}))
+        console.print(f"[yellow]note:[/yellow] {data}: no system given; boxes and reference inferred from the data "
+                      f"(x_r = mean final state). Pass --system card.json to set them.")
+    if data_only and sys_.has_true_dynamics:
+        sys_ = DataSystem.from_card(sys_.describe(), "system card")
+    return sys_
+
+
+def _load_dataset(data: Path, system: Optional[str], *, required: bool = True, data_only: bool = False):
     """Load and validate a data set against its system, and report states and inputs outside the boxes."""
     from .data import Dataset
     from .data.dataset import check_dimensions
 
     ds = Dataset.load(data)  # loaded once; the system, named by the card or --system, is checked after
-    name = system or ds.system_name
-    if not name:
-        if required:
-            raise typer.BadParameter("the data-set card names no system; pass one", param_hint="--system")
+    if not required and not system and not ds.system_name:
         return ds, None
-    sys_ = _system(name)
+    sys_ = _system_for_data(ds, system, data, data_only)
     check_dimensions(ds.states, ds.controls, sys_, str(data))
     for label, entry in ds.box_report(sys_).items():
         if entry["outside"]:
@@ -53,13 +74,33 @@ def _load_dataset(data: Path, system: Optional[str], *, required: bool = True):
     return ds, sys_
 
 
+def _run_system_of(run: Path):
+    """The system a ``reproduce`` folder was run with (its ``system.json``), else the data card's."""
+    from .errors import InputError
+    from .systems import DataSystem
+
+    path = run / "system.json"
+    if not path.exists():
+        return None
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(path, None, f"not readable JSON ({exc})") from None
+    card = doc.get("card") if isinstance(doc, dict) else None
+    if not isinstance(card, dict):
+        raise InputError(path, "card", "expected the system card this run was made with")
+    if doc.get("spec") and card.get("has_true_dynamics", True):
+        return _system(doc["spec"])
+    return DataSystem.from_card(card, str(path))
+
+
 def _fmt(info: dict) -> str:
     return " ".join(f"{k}={v:.3g}" for k, v in info.items())
 
 
 @app.command()
 def data(
-    system: str = typer.Option(..., help="car, drone or pendulum"),
+    system: str = typer.Option(..., help=SYSTEM_HELP),
     episodes: int = typer.Option(200, min=1, help="number of iLQR episodes"),
     seed: int = typer.Option(0, help="seed of the initial states"),
     out: Path = typer.Option(..., help="output folder; writes dataset.npz and dataset.json"),
@@ -72,7 +113,7 @@ def data(
         task = bar.add_task(f"iLQR {system}", total=episodes, info="")
         ds = generate_dataset(sys_, ILQRDataConfig(episodes=episodes, seed=seed),
                               progress=lambda done, total: bar.update(task, completed=done))
-    ds = type(ds)(**{**ds.__dict__, "info": {**ds.info, "system_card": sys_.describe()}})
+    ds = type(ds)(**{**ds.__dict__, "system_name": system, "info": {**ds.info, "system_card": sys_.describe()}})
     ds.save(out)
     i = ds.info
     console.print(f"wrote {out / 'dataset.npz'}: {i['episodes']} episodes, reached {i['reached_fraction']:.1%} "
@@ -203,7 +244,13 @@ def certify(
     from .errors import InputError
     from .policy import load_policy
 
-    ds, sys_ = _load_dataset(run / "data" / "dataset.npz", None)
+    from .data import Dataset
+
+    run_sys = _run_system_of(run)
+    if run_sys is None:
+        ds, sys_ = _load_dataset(run / "data" / "dataset.npz", None)
+    else:
+        ds, sys_ = Dataset.load(run / "data" / "dataset.npz", system=run_sys), run_sys
     dyn_dir = run / "dynamics_0"
     model = LearnedDynamics.load(dyn_dir / "model", n=sys_.n, m=sys_.m)
     try:
@@ -266,8 +313,14 @@ def _print_certificate(name, cert, choices) -> None:
 
 @app.command()
 def reproduce(
-    system: str = typer.Option("car", help="car, drone, pendulum or all"),
+    system: Optional[str] = typer.Option(None, help=SYSTEM_HELP + ", or all (the three built-in systems); "
+                                                    "default car, or with --data the data card's system"),
+    data: Optional[Path] = typer.Option(None, help="start from these trajectories (.npz, .csv or a Minari folder) "
+                                                   "instead of generating iLQR data"),
+    data_only: bool = typer.Option(False, "--data-only", help="with --data: ignore any true dynamics; evaluate on "
+                                                              "the learned model and held-out episodes"),
     quick: bool = typer.Option(False, help="a small, fast variant for a first look"),
+    smoke: bool = typer.Option(False, hidden=True, help="a tiny study whose numbers mean nothing (for tests)"),
     out: Path = typer.Option(Path("study"), help="output folder"),
     force: bool = typer.Option(False, help="redo every stage, ignoring the cache"),
     family: bool = typer.Option(True, help="train the graded model family (the drone's model-mismatch study)"),
@@ -277,18 +330,31 @@ def reproduce(
     """Run the whole study: data, dynamics (family), policies, baselines, evaluation and report."""
     from .study import StudyConfig, run_study
 
-    names = ["car", "drone", "pendulum"] if system == "all" else [system]
-    for n in names:
-        _system(n)
-    cfg = StudyConfig.quick(seed=seed) if quick else StudyConfig(seed=seed)
+    given = None
+    if data is not None:
+        if system == "all":
+            raise typer.BadParameter("a data set belongs to one system; pass its spec or leave --system out",
+                                     param_hint="--system")
+        given, sys_ = _load_dataset(data, system, data_only=data_only)
+        names = [sys_]
+        spec = None if data_only or not sys_.has_true_dynamics else (system or given.system_name)
+    else:
+        if data_only:
+            raise typer.BadParameter("--data-only needs --data", param_hint="--data-only")
+        system = system or "car"
+        names = ["car", "drone", "pendulum"] if system == "all" else [system]
+        spec = None
+        for n in names:
+            _system(n)
+    cfg = StudyConfig.smoke(seed=seed) if smoke else StudyConfig.quick(seed=seed) if quick else StudyConfig(seed=seed)
     chosen = tuple(b for b in (x.strip() for x in baselines.split(",")) if b)
     unknown = sorted(set(chosen) - {"mpc", "cql"})
     if unknown:
         raise typer.BadParameter(f"unknown baseline {unknown[0]!r}; expected mpc or cql", param_hint="--baselines")
     cfg = cfg.replace(baselines=chosen, **({} if family else {"family_systems": ()}))
     with _progress() as bar:
-        result = run_study(names, cfg, out, force=force, progress=bar)
-    table = Table(title="tracking-error RMSE on the true dynamics")
+        result = run_study(names, cfg, out, force=force, progress=bar, dataset=given, spec=spec)
+    table = Table(title="tracking-error RMSE (" + "; ".join(sorted({r.get("evaluated_on", "true dynamics") for r in result["systems"].values()})) + ")")
     for col in ("system", "method", "RMSE", "stabilised", "median converged"):
         table.add_column(col)
     for name, sysres in result["systems"].items():

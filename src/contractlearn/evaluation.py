@@ -124,8 +124,10 @@ def evaluate_trajectories(traj: Trajectories, x_ref, position_indices=(), criter
 
 
 def evaluate(system, controller, *, n_starts: int = 256, seed: int = 0, step: Callable | None = None,
-             criterion: Criterion = Criterion()) -> tuple[Evaluation, Trajectories]:
-    """Evaluate ``controller`` on ``step`` (default: the true dynamics) from ``n_starts`` seeded starts."""
-    x0s = system.sample_initial(jax.random.PRNGKey(seed), n_starts)
+             criterion: Criterion = Criterion(), x0s=None) -> tuple[Evaluation, Trajectories]:
+    """Evaluate ``controller`` on ``step`` (default: the true dynamics) from ``n_starts`` seeded starts in
+    X0, or from the given starts ``x0s``."""
+    if x0s is None:
+        x0s = system.sample_initial(jax.random.PRNGKey(seed), n_starts)
     traj = rollout(step or system.step, controller, x0s, system.horizon)
     return evaluate_trajectories(traj, system.x_ref, system.position_indices, criterion), traj

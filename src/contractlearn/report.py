@@ -119,15 +119,18 @@ def _cell(s: dict) -> str:
 
 def write_report(out: Path, results: dict, config) -> None:
     lines = ["# contractlearn study", "", f"Settings: `{config.to_json()}`", "",
-             "Evaluated on the true dynamics from seeded starts in X0. A start is stabilised when its converged "
+             "Each system's section says where its controllers were evaluated (the true dynamics from seeded "
+             "starts in X0, unless the system is known only from data). A start is stabilised when its converged "
              "error (mean of the last 10 steps) is below 10% of its initial error; a method is N/A when fewer "
              "than 90% of its starts are.", ""]
     for name, r in results["systems"].items():
         lines += [f"## {name}", "", f"Boxes and reference: `{r['settings']['state_box']}` (X), "
                   f"`{r['settings']['control_box']}` (U), `{r['settings']['initial_box']}` (X0), x_r = `{r['settings']['x_ref']}`.", "",
-                  f"Data: {r['data'].get('episodes')} iLQR episodes, reached fraction {r['data'].get('reached_fraction', float('nan')):.3f}. "
+                  (f"Data: {r['data'].get('episodes')} iLQR episodes, reached fraction {r['data'].get('reached_fraction', float('nan')):.3f}. "
+                   if "reached_fraction" in r["data"] else f"Data: {r['data'].get('episodes')} given episodes. ") +
                   f"Dynamics: one-step test MSE {r['dynamics']['test_mse']:.3g}, 100-step rollout error "
-                  f"{r['dynamics']['rollout_error'].get('100', float('nan')):.3g}.", "",
+                  f"{r['dynamics']['rollout_error'].get('100', float('nan')):.3g} (open-loop, held-out test episodes).", "",
+                  f"Evaluated on: {r.get('evaluated_on', 'true dynamics, starts drawn from X0')}.", "",
                   "| method | RMSE | stabilised | median converged error | median converged position error | rho<1 on data | C<0 on data |",
                   "|---|---|---|---|---|---|---|"]
         for m, s in r["methods"].items():
@@ -150,6 +153,16 @@ def write_report(out: Path, results: dict, config) -> None:
                       "| test loss | contraction | no contraction | MPC |", "|---|---|---|---|"]
             lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in PAPER_TABLE]
             lines.append("")
+        if not r.get("has_true_dynamics", True):
+            lines += ["### What this study cannot check", "",
+                      "This system is known only from its data, so:", "",
+                      "- every closed-loop figure above is on the learned model, not on the robot: a policy that "
+                      "stabilises the model may not stabilise the robot, by as much as the model is wrong off the data;",
+                      "- the model's error is measured only on held-out episodes (open-loop prediction), not on the "
+                      "states a new controller visits;",
+                      "- the certificate's L_{f-f'} and e_max come from held-out transitions; they are estimates, "
+                      "not bounds, and Proposition 2 is no guarantee for the robot (see docs/certificate.md);",
+                      "- the boxes X, U and X0 are the data's ranges unless a system card gave them.", ""]
         for note in r.get("notes", []):
             lines += [f"Note: {note}", ""]
         lines += ["### The paper's claims, as measured here", "", "| claim | verdict |", "|---|---|"]

@@ -31,7 +31,7 @@ from .evaluation import Criterion, evaluate
 from .mpc import MPCConfig, MPCController
 from .policy import load_policy, save_policy
 from .scaling import StateScaling
-from .systems import make_system
+from .systems import DoublePendulum, make_system
 
 METHODS = {
     "contraction": PolicyConfig(method="contraction", loss="paper"),
@@ -80,8 +80,18 @@ class _Stage:
         write_json(self.folder / "stage.json", {"key": self.key, **info})
 
 
-def run_study(systems: list[str], config: StudyConfig, out: Path, *, force: bool = False, progress=None) -> dict:
+def run_study(systems: list, config: StudyConfig, out: Path, *, force: bool = False, progress=None,
+              dataset: Dataset | None = None, spec: str | None = None) -> dict:
+    """Run the study for each system (a spec or an :class:`AbstractSystem`) into ``out``.
+
+    With ``dataset`` (one system only) the study starts from those trajectories instead of generating
+    iLQR data. A system without true dynamics (:class:`~contractlearn.systems.DataSystem`) is then
+    evaluated closed-loop on the learned model from held-out episodes' first states, and the report says
+    what that cannot check.
+    """
     out = Path(out)
+    if dataset is not None and len(systems) != 1:
+        raise ValueError("a given dataset belongs to one system")
     t_start = time.perf_counter()
     task = progress.add_task("study", total=None, info="") if progress is not None else None
 
@@ -90,33 +100,53 @@ def run_study(systems: list[str], config: StudyConfig, out: Path, *, force: bool
             progress.update(task, description=msg)
 
     results: dict[str, Any] = {"systems": {}}
-    for name in systems:
-        results["systems"][name] = _run_system(name, config, out / name, force, say)
+    for item in systems:
+        system = make_system(item) if isinstance(item, str) else item
+        results["systems"][system.name] = _run_system(system, config, out / system.name, force, say, dataset,
+                                                      spec if spec is not None else (item if isinstance(item, str) else None))
     results["timings_s"] = {"total": time.perf_counter() - t_start}
-    doc = results if len(systems) > 1 else {**results["systems"][systems[0]], "timings_s": results["timings_s"]}
+    doc = results if len(systems) > 1 else {**next(iter(results["systems"].values())), "timings_s": results["timings_s"]}
     write_json(out / "metrics.json", doc)
     from .report import write_report
     write_report(out, results, config)
     return results
 
 
-def _run_system(name: str, config: StudyConfig, out: Path, force: bool, say) -> dict:
-    system = make_system(name)
+def _dataset_digest(ds: Dataset) -> str:
+    h = hashlib.sha256()
+    for k in ("states", "controls", "next_states", "episode_ids"):
+        h.update(np.ascontiguousarray(getattr(ds, k)).tobytes())
+    return h.hexdigest()[:16]
+
+
+def _run_system(system, config: StudyConfig, out: Path, force: bool, say, given: Dataset | None = None,
+                spec: str | None = None) -> dict:
+    name = system.name
     timings: dict[str, float] = {}
     criterion = Criterion()
+    write_json(out / "system.json", {"spec": spec, "card": system.describe()})
 
     # --- data --------------------------------------------------------------------------------
-    data_cfg = ILQRDataConfig(episodes=config.episodes, seed=config.seed)
-    data_key = _key(name, data_cfg.to_json())
-    stage = _Stage(out / "data", data_key, force)
     t = time.perf_counter()
-    if stage.cached:
-        ds = Dataset.load(out / "data" / "dataset.npz", system=system)
+    if given is not None:
+        data_key = _key(name, "given", _dataset_digest(given), system.describe())
+        stage = _Stage(out / "data", data_key, force)
+        ds = dataclasses.replace(given, system_name=spec, info={**given.info, "system_card": system.describe()})
+        if not stage.cached:
+            ds.save(out / "data")
+            stage.done()
     else:
-        say(f"{name}: iLQR data ({config.episodes} episodes)")
-        ds = generate_dataset(system, data_cfg)
-        ds.save(out / "data")
-        stage.done()
+        data_cfg = ILQRDataConfig(episodes=config.episodes, seed=config.seed)
+        data_key = _key(name, data_cfg.to_json()) if spec in (None, name) else _key(spec, data_cfg.to_json())
+        stage = _Stage(out / "data", data_key, force)
+        if stage.cached:
+            ds = Dataset.load(out / "data" / "dataset.npz", system=system)
+        else:
+            say(f"{name}: iLQR data ({config.episodes} episodes)")
+            ds = generate_dataset(system, data_cfg)
+            ds = dataclasses.replace(ds, system_name=spec or name)
+            ds.save(out / "data")
+            stage.done()
     timings["data"] = time.perf_counter() - t
 
     # --- dynamics (and family) ---------------------------------------------------------------
@@ -143,6 +173,19 @@ def _run_system(name: str, config: StudyConfig, out: Path, force: bool, say) -> 
         dyn_keys.append(key)
     timings["dynamics"] = time.perf_counter() - t
 
+    # --- where evaluation runs ----------------------------------------------------------------------
+    if system.has_true_dynamics:
+        eval_kw: dict[str, Any] = {"n_starts": config.n_starts, "seed": config.seed + 1000}
+        evaluated_on = "true dynamics, starts drawn from X0"
+    else:  # dataset-only: the learned model, from the first states of episodes it was not trained on
+        _, val, test = ds.split(seed=base.split_seed)
+        firsts = np.stack([x[0] for d in (val, test) for x, _ in d.episodes()])
+        eval_kw = {"x0s": jax.numpy.asarray(firsts, DTYPE), "step": models[0]}
+        evaluated_on = f"learned model 0, from the first states of the {len(firsts)} held-out episodes"
+
+    def run_eval(ctrl):
+        return evaluate(system, ctrl, criterion=criterion, **eval_kw)
+
     # --- policies and evaluation ---------------------------------------------------------------
     def policy_for(method: str, model_index: int):
         cfg = METHODS[method].replace(steps=config.policy_steps, seed=config.seed)
@@ -164,7 +207,7 @@ def _run_system(name: str, config: StudyConfig, out: Path, force: bool, say) -> 
     for method in METHODS:
         pol, met, train_time = policy_for(method, 0)
         say(f"{name}: evaluating {method}")
-        ev, traj = evaluate(system, PolicyController(pol), n_starts=config.n_starts, seed=config.seed + 1000, criterion=criterion)
+        ev, traj = run_eval(PolicyController(pol))
         summary = ev.summary()
         summary["train_time_s"] = train_time
         if met is not None:
@@ -176,7 +219,7 @@ def _run_system(name: str, config: StudyConfig, out: Path, force: bool, say) -> 
     def evaluate_mpc(model_index: int):
         say(f"{name}: MPC on model {model_index + 1}")
         ctrl = MPCController.for_system(system, models[model_index], config.mpc)
-        ev, traj = evaluate(system, ctrl, n_starts=config.n_starts, seed=config.seed + 1000, criterion=criterion)
+        ev, traj = run_eval(ctrl)
         summary = {**ev.summary(), "config": config.mpc.to_json()}  # its wall time is in timings_s
         return summary, ev, traj
 
@@ -189,7 +232,7 @@ def _run_system(name: str, config: StudyConfig, out: Path, force: bool, say) -> 
         timings["mpc"] = time.perf_counter() - t
     if "cql" in config.baselines:
         t = time.perf_counter()
-        got = _cql(system, ds, data_key, config, out / "cql", force, say, criterion)
+        got = _cql(system, ds, data_key, config, out / "cql", force, say, run_eval)
         if isinstance(got, str):
             notes.append(got)
         else:
@@ -211,13 +254,13 @@ def _run_system(name: str, config: StudyConfig, out: Path, force: bool, say) -> 
                     row["methods"][method] = evaluate_mpc(i)[0]
                     continue
                 pol, met, _ = policy_for(method, i)
-                ev, _ = evaluate(system, PolicyController(pol), n_starts=config.n_starts, seed=config.seed + 1000, criterion=criterion)
+                ev, _ = run_eval(PolicyController(pol))
                 row["methods"][method] = ev.summary()
             family_rows.append(row)
         timings["family"] = time.perf_counter() - t
 
     pendulum_traces = None
-    if name == "pendulum":
+    if isinstance(system, DoublePendulum):
         pendulum_traces = _pendulum_traces(system, models[0], policy_for("contraction", 0)[0], config.seed)
 
     from .report import system_figures
@@ -225,9 +268,12 @@ def _run_system(name: str, config: StudyConfig, out: Path, force: bool, say) -> 
     return {
         "system": name,
         "settings": system.describe(),
-        "data": {k: v for k, v in ds.info.items() if k != "generator_settings"},
+        "data": {"episodes": ds.num_episodes, "transitions": len(ds),
+                 **{k: v for k, v in ds.info.items() if k not in ("generator_settings", "system_card")}},
         "dynamics": dyn_reports[0],
         "criterion": criterion.to_json(),
+        "evaluated_on": evaluated_on,
+        "has_true_dynamics": bool(system.has_true_dynamics),
         "methods": methods_out,
         "model_family": family_rows,
         "figures": figures,
@@ -242,7 +288,7 @@ def _curves(ev, traj) -> dict[str, Any]:
             "position_error": ev.position_error, "states": traj.states}
 
 
-def _cql(system, ds, data_key, config: StudyConfig, folder: Path, force: bool, say, criterion):
+def _cql(system, ds, data_key, config: StudyConfig, folder: Path, force: bool, say, run_eval):
     """Train (or load the cached) CQL and evaluate it; a string explains why it was skipped."""
     from .errors import MissingExtra
 
@@ -264,8 +310,7 @@ def _cql(system, ds, data_key, config: StudyConfig, folder: Path, force: bool, s
         stage.done(train_time_s=res.train_time_s)
         algo, train_time = res.algo, res.train_time_s
     say(f"{system.name}: evaluating CQL")
-    ev, traj = evaluate(system, CQLController(algo, system), n_starts=config.n_starts, seed=config.seed + 1000,
-                        criterion=criterion)
+    ev, traj = run_eval(CQLController(algo, system))
     return {**ev.summary(), "train_time_s": train_time, "config": cfg.to_json()}, ev, traj
 
 

@@ -138,6 +138,13 @@ class Dataset:
         write_json(directory / "dataset.json", card)
         return directory / "dataset.npz"
 
+    def to_csv(self, path: str | os.PathLike, system=None) -> Path:
+        """Write the trajectory CSV of :mod:`contractlearn.data.csv_io`."""
+        from .csv_io import save_csv
+
+        return save_csv(self, path, getattr(system, "state_names", ()), getattr(system, "control_names", ()),
+                        dt=getattr(system, "dt", None))
+
     def to_minari(self, out: str | os.PathLike, *, dataset_id: str | None = None, system=None,
                   overwrite: bool = False) -> Path:
         """Export as a Minari (HDF5) dataset folder; needs the ``minari`` extra."""
@@ -147,14 +154,19 @@ class Dataset:
 
     @classmethod
     def load(cls, path: str | os.PathLike, *, system=None) -> "Dataset":
-        """Load and validate ``dataset.npz`` (a directory holding one is accepted too), or a Minari
-        dataset folder (see :mod:`contractlearn.data.minari_io`).
+        """Load and validate ``dataset.npz`` (a directory holding one is accepted too), a trajectory CSV
+        (see :mod:`contractlearn.data.csv_io`), or a Minari dataset folder (see
+        :mod:`contractlearn.data.minari_io`).
 
         Raises :class:`InputError` naming the file, the field and the problem.
         """
         from .minari_io import is_minari_path, load_minari
 
         path = Path(path)
+        if path.suffix.lower() == ".csv":
+            from .csv_io import load_csv
+
+            return load_csv(path, system=system)
         if is_minari_path(path):
             return load_minari(path, system=system)
         if path.is_dir():

@@ -105,6 +105,8 @@ class AbstractSystem(eqx.Module):
     position_indices: ClassVar[tuple[int, ...]] = ()
     #: Per-state weights of the data generator's iLQR cost (SI units); empty means all ones.
     cost_weights: ClassVar[tuple[float, ...]] = ()
+    #: False for a system known only from data (dataset-only mode): ``step`` is then unavailable.
+    has_true_dynamics: ClassVar[bool] = True
 
     @abc.abstractmethod
     def vector_field(self, x: Float[Array, " n"], u: Float[Array, " m"]) -> Float[Array, " n"]:
@@ -164,4 +166,5 @@ class AbstractSystem(eqx.Module):
             "u_ref": np.asarray(self.u_ref).tolist(),
             "angle_indices": list(self.angle_indices),
             "position_indices": list(self.position_indices),
+            "has_true_dynamics": bool(self.has_true_dynamics),
         }
