@@ -281,6 +281,48 @@ def certify(
     console.print(f"wrote {out_path}")
 
 
+@app.command()
+def export(
+    run: Path = typer.Option(..., help="a system folder of `reproduce`, or a `train` output folder"),
+    policy: str = typer.Option("contraction_rate", help="with a reproduce folder: contraction, contraction_rate or no_contraction"),
+    format: str = typer.Option("numpy", help="numpy (dependency-free weights plus a NumPy forward function)"),
+    out: Optional[Path] = typer.Option(None, help="output folder (default RUN/export/POLICY)"),
+    system: Optional[str] = typer.Option(None, help=SYSTEM_HELP + " (default: the run's)"),
+):
+    """Export a trained policy (and its metric) for deployment without JAX or contractlearn."""
+    import numpy as np
+    import jax
+
+    from .errors import InputError
+    from .export import export_numpy, verify_numpy
+    from .policy import load_policy
+    from .checkpoint import read_header
+
+    if format != "numpy":
+        raise typer.BadParameter(f"expected numpy, got {format!r} (ONNX is not offered yet; see docs/export.md)",
+                                 param_hint="--format")
+    if (run / "policy.json").exists():
+        path, label = run / "policy", run.name
+    else:
+        path, label = run / f"policy_{policy}_0" / "policy", policy
+        if not path.with_suffix(".json").exists():
+            raise InputError(run, None, f"holds neither policy.json (a `train` folder) nor policy_{policy}_0/ "
+                                        "(a `reproduce` system folder)")
+    sys_ = _system(system) if system else _run_system_of(run)
+    if sys_ is None:
+        name = read_header(path, kind="policy").get("system")
+        if not name:
+            raise typer.BadParameter("the policy names no system; pass one", param_hint="--system")
+        sys_ = _system(name)
+    pol, met, header = load_policy(path, sys_)
+    folder = out or run / "export" / label
+    export_numpy(pol, folder, met, info={"system": sys_.describe(), "source": str(path)})
+    check = verify_numpy(folder, pol, met, np.asarray(sys_.state_box.sample(jax.random.PRNGKey(0), 1024)))
+    console.print(f"wrote {folder / 'policy.npz'} and {folder / 'policy_numpy.py'}; on 1024 states of X the NumPy "
+                  f"policy differs from the same network in float64 by {check['u_vs_float64_jax']:.2g} and from the "
+                  f"float32 JAX policy by {check['u_vs_float32_jax']:.2g} (float32 rounding)")
+
+
 def _print_certificate(name, cert, choices) -> None:
     t = Table(title=f"certificate: {name} (box-scaled units)")
     t.add_column("quantity")

@@ -43,7 +43,7 @@ class Policy(eqx.Module):
                                (self.mlp.layers[-1].weight * 0.01, jnp.zeros(system.m, DTYPE)))
 
     def raw(self, x):
-        v = self.mlp(self.scaling.to_scaled(x.astype(DTYPE)))
+        v = self.mlp(self.scaling.to_scaled(x.astype(self.u_center.dtype)))  # the networks' dtype (DTYPE)
         if self.exact_equilibrium:
             v = v - self.mlp(self.scaling.to_scaled(self.x_ref))
         return v + self.v_ref
@@ -79,8 +79,9 @@ class ContractionMetric(eqx.Module):
         self.mlp = eqx.nn.MLP(system.n, system.n * system.n, width, depth, activation=jnp.tanh, key=key, dtype=DTYPE)
 
     def __call__(self, x: Float[Array, " n"]) -> Float[Array, "2n n"]:
-        a = self.mlp(self.scaling.to_scaled(x.astype(DTYPE))).reshape(self.n, self.n)
-        return jnp.concatenate([self.gamma * jnp.tanh(a), self.w_lb * jnp.eye(self.n, dtype=DTYPE)], axis=0)
+        dtype = self.scaling.center.dtype  # the networks' dtype (DTYPE)
+        a = self.mlp(self.scaling.to_scaled(x.astype(dtype))).reshape(self.n, self.n)
+        return jnp.concatenate([self.gamma * jnp.tanh(a), self.w_lb * jnp.eye(self.n, dtype=dtype)], axis=0)
 
 
 def save_policy(path, policy: Policy, metric: ContractionMetric | None, system, extra=None) -> None:

@@ -82,6 +82,14 @@ def load_csv(path: str | os.PathLike, *, system=None) -> Dataset:
     episodes, times, X, U = np.asarray(episodes), np.asarray(times), np.asarray(X), np.asarray(U)
 
     last_of_episode = np.append(episodes[1:] != episodes[:-1], True)
+    starts = np.flatnonzero(np.insert(last_of_episode[:-1], 0, True))
+    seen: dict[int, int] = {}
+    for i in starts:
+        if int(episodes[i]) in seen:
+            raise InputError(path, "episode", f"row {i + 2}: episode {episodes[i]} is split into several blocks (it "
+                                              f"began at row {seen[int(episodes[i])] + 2}); each episode must be one "
+                                              "contiguous block of rows in time order")
+        seen[int(episodes[i])] = int(i)
     keep = ~last_of_episode
     for i in np.flatnonzero(keep):
         if not np.all(np.isfinite(U[i])):

@@ -31,8 +31,13 @@ from diffilqrax.lqr import lqr_backward_pass
 from diffilqrax.typs import iLQRParams, ModelDims, System
 
 from ..config import FrozenConfig
+from ..errors import ContractLearnError
 from ..systems import AbstractSystem
 from .dataset import Dataset
+
+
+class DataGenerationFailed(ContractLearnError, RuntimeError):
+    """No iLQR episode stayed inside X."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -167,6 +172,7 @@ def generate_dataset(
     key = jax.random.PRNGKey(config.seed)
     kept_x, kept_u = [], []
     rejected = 0
+    worst_excess = np.zeros(system.n)  # per state, how far rejected episodes left X (SI units)
     reached = 0
     n_kept = 0
     t0 = time.perf_counter()
@@ -182,6 +188,10 @@ def generate_dataset(
             xs, us, _, _ = solve(x0s[start : start + chunk * 4], noise_key)
             xs, us = np.asarray(xs), np.asarray(us)
             inside = np.asarray(system.state_box.contains(xs)).all(axis=1) & np.isfinite(xs).all(axis=(1, 2))
+            low, high = np.asarray(system.state_box.low), np.asarray(system.state_box.high)
+            with np.errstate(invalid="ignore"):
+                excess = np.nan_to_num(np.maximum(low - xs, xs - high), nan=np.inf).max(axis=(0, 1))
+            worst_excess = np.maximum(worst_excess, excess)
             for i in range(xs.shape[0]):
                 if not inside[i]:
                     rejected += 1
@@ -197,7 +207,13 @@ def generate_dataset(
                 progress(n_kept, config.episodes)
     elapsed = time.perf_counter() - t0
     if n_kept == 0:
-        raise RuntimeError(f"iLQR produced no episode inside the state box for system {system.name!r}")
+        names = system.state_names or tuple(f"x{i}" for i in range(system.n))
+        j = int(np.argmax(worst_excess))
+        raise DataGenerationFailed(
+            f"iLQR produced no episode inside the state box X of system {system.name!r} ({rejected} solves, all "
+            f"rejected). The state most often out of bounds is {names[j]}, by up to {worst_excess[j]:.3g} beyond "
+            f"[{float(system.state_box.low[j]):.3g}, {float(system.state_box.high[j]):.3g}]: widen X, shrink X0, or "
+            "lower exploration_noise")
     states = np.stack(kept_x)
     controls = np.stack(kept_u)
     info = {
