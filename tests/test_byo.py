@@ -253,3 +253,10 @@ def test_tutorial_runs_at_smoke_size_and_its_system_fits_in_30_lines():
     assert set(out["certificate"]["verdict"]) >= {"contraction_of_learned_closed_loop"}
     # the same system by its file path
     assert make_system(f"{path}:cartpole").n == 4
+
+
+def test_api_reference_is_current():
+    import subprocess
+
+    result = subprocess.run([sys.executable, str(ROOT / "scripts" / "api_docs.py"), "--check"], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr

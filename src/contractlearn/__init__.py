@@ -28,12 +28,12 @@ from .dynamics import DynamicsConfig, DynamicsReport, LearnedDynamics, fit_dynam
 from .errors import CheckpointError, ContractLearnError, InputError, TrainingDiverged  # noqa: E402
 from .evaluation import Criterion, Evaluation, evaluate  # noqa: E402
 from .policy import ContractionMetric, Policy  # noqa: E402
-from .systems import AbstractSystem, Box, Car, DoublePendulum, Drone, make_system  # noqa: E402
+from .systems import AbstractSystem, Box, Car, DataSystem, DoublePendulum, Drone, define_system, load_system, make_system  # noqa: E402
 
 __all__ = [
     "AbstractController", "AbstractSystem", "Box", "Car", "CheckpointError", "ContractLearnError",
-    "ContractionMetric", "Criterion", "Dataset", "DoublePendulum", "Drone", "DynamicsConfig", "DynamicsReport",
+    "ContractionMetric", "Criterion", "DataSystem", "Dataset", "DoublePendulum", "Drone", "DynamicsConfig", "DynamicsReport",
     "Evaluation", "InputError", "LearnedDynamics", "Policy", "PolicyConfig", "PolicyController",
-    "PolicyTrainingResult", "TrainingDiverged", "contraction_rate", "evaluate", "fit_dynamics", "make_system",
+    "PolicyTrainingResult", "TrainingDiverged", "contraction_rate", "define_system", "evaluate", "fit_dynamics", "load_system", "make_system",
     "sample_ball", "train_policy",
 ]
