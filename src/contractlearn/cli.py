@@ -111,7 +111,7 @@ def data(
     sys_ = _system(system)
     with _progress() as bar:
         task = bar.add_task(f"iLQR {system}", total=episodes, info="")
-        ds = generate_dataset(sys_, ILQRDataConfig(episodes=episodes, seed=seed),
+        ds = generate_dataset(sys_, ILQRDataConfig(episodes=episodes, seed=seed), checkpoint_dir=out,
                               progress=lambda done, total: bar.update(task, completed=done))
     ds = type(ds)(**{**ds.__dict__, "system_name": system, "info": {**ds.info, "system_card": sys_.describe()}})
     ds.save(out)
@@ -147,6 +147,7 @@ def fit_dynamics_cmd(
     system: Optional[str] = typer.Option(None, help="system (default: from the data-set card)"),
     family: int = typer.Option(0, min=0, max=6, help="also train a graded family of this many models"),
     steps: Optional[int] = typer.Option(None, min=1, help="Adam steps (default from the config)"),
+    checkpoint_every: int = typer.Option(500, min=1, help="steps between checkpoints (a rerun resumes from the last)"),
     seed: int = typer.Option(0),
 ):
     """Train the learned dynamics f'(x,u) with the discounted multi-step loss."""
@@ -154,7 +155,9 @@ def fit_dynamics_cmd(
     from .dynamics import DynamicsConfig, family_configs, fit_dynamics
 
     ds, sys_ = _load_dataset(data, system)
-    base = DynamicsConfig(seed=seed) if steps is None else DynamicsConfig(seed=seed, steps=steps)
+    base = DynamicsConfig(seed=seed, checkpoint_every=checkpoint_every)
+    if steps is not None:
+        base = base.replace(steps=steps)
     configs = family_configs(base, family) if family else [base]
     reports = []
     for i, cfg in enumerate(configs):
@@ -181,6 +184,7 @@ def train(
     out: Path = typer.Option(..., help="output folder"),
     system: Optional[str] = typer.Option(None),
     steps: Optional[int] = typer.Option(None, min=1),
+    checkpoint_every: int = typer.Option(500, min=1, help="steps between checkpoints (a rerun resumes from the last)"),
     seed: int = typer.Option(0),
 ):
     """Train a policy: Algorithm 1, the contraction-free ablation (both on a frozen learned model), or CQL."""
@@ -213,7 +217,7 @@ def train(
         raise typer.BadParameter(f"--method {method} trains on a learned model; pass its folder", param_hint="--dynamics")
     ds, sys_ = _load_dataset(data, system)
     model = LearnedDynamics.load(Path(dynamics) / "model", n=sys_.n, m=sys_.m)
-    cfg = PolicyConfig(method=method, loss=loss, seed=seed)  # type: ignore[arg-type]
+    cfg = PolicyConfig(method=method, loss=loss, seed=seed, checkpoint_every=checkpoint_every)  # type: ignore[arg-type]
     if steps is not None:
         cfg = cfg.replace(steps=steps)
     out.mkdir(parents=True, exist_ok=True)
@@ -417,6 +421,12 @@ def main() -> None:
     except KeyboardInterrupt:
         console.print("interrupted; completed stages and checkpoints are kept")
         sys.exit(130)
+    except OSError as exc:  # an unwritable folder, a full disk: the environment's fault, not a bug
+        where = f" {exc.filename}" if exc.filename else ""
+        console.print(f"[red]error:[/red] cannot write or read{escape(where)}: {escape(exc.strerror or str(exc))}. "
+                      "Files written before this point are complete and kept; nothing half-written was left.",
+                      soft_wrap=True)
+        sys.exit(3)
 
 
 if __name__ == "__main__":

@@ -143,7 +143,7 @@ def _run_system(system, config: StudyConfig, out: Path, force: bool, say, given:
             ds = Dataset.load(out / "data" / "dataset.npz", system=system)
         else:
             say(f"{name}: iLQR data ({config.episodes} episodes)")
-            ds = generate_dataset(system, data_cfg)
+            ds = generate_dataset(system, data_cfg, checkpoint_dir=out / "data")
             ds = dataclasses.replace(ds, system_name=spec or name)
             ds.save(out / "data")
             stage.done()

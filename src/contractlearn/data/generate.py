@@ -18,7 +18,9 @@ solver in measurements here, and the reference-seeking cost rarely leaves X from
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
+from pathlib import Path
 from typing import Callable
 
 import diffilqrax  # noqa: F401  (switches on float64 for the solver)
@@ -31,7 +33,8 @@ from diffilqrax.lqr import lqr_backward_pass
 from diffilqrax.typs import iLQRParams, ModelDims, System
 
 from ..config import FrozenConfig
-from ..errors import ContractLearnError
+from .._io import write_npz
+from ..errors import ContractLearnError, InputError
 from ..systems import AbstractSystem
 from .dataset import Dataset
 
@@ -112,6 +115,21 @@ def _warm_start(system: AbstractSystem, x0):
     return jax.lax.scan(body, x0, None, length=system.horizon)[1]
 
 
+def _load_progress(path: Path, tag: str, system) -> dict | None:
+    """The saved generator state, if it belongs to this system and config; a corrupt file is an error."""
+    if not path.exists():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            st = {k: f[k] for k in f.files}
+    except Exception as exc:
+        raise InputError(path, None, f"unreadable generator checkpoint ({type(exc).__name__}: {exc}); delete it to "
+                                     "start over") from None
+    if str(st.get("tag")) != tag:
+        return None  # another system or config: start afresh (the file is overwritten)
+    return {k: (v.item() if v.ndim == 0 else v) for k, v in st.items()}
+
+
 def _solve_fn(system: AbstractSystem, config: ILQRDataConfig) -> Callable:
     problem = _problem(system, config)
 
@@ -163,32 +181,45 @@ def generate_dataset(
     config: ILQRDataConfig = ILQRDataConfig(),
     *,
     progress: Callable[[int, int], None] | None = None,
+    checkpoint_dir: str | Path | None = None,
 ) -> Dataset:
     """Run batched iLQR from ``config.episodes`` starts in X0 and return the trajectories.
 
-    ``progress(done, total)`` is called after every chunk of solves.
+    ``progress(done, total)`` is called after every chunk of solves. With ``checkpoint_dir`` the
+    episodes solved so far and the generator's position are saved after every chunk
+    (``data_progress.npz``), and a rerun with the same system and config continues from there; the
+    result is bit-identical to an uninterrupted run.
     """
     solve = _solve_fn(system, config)
-    key = jax.random.PRNGKey(config.seed)
-    kept_x, kept_u = [], []
-    rejected = 0
-    worst_excess = np.zeros(system.n)  # per state, how far rejected episodes left X (SI units)
-    reached = 0
-    n_kept = 0
-    t0 = time.perf_counter()
     chunk = max(1, config.chunk)
-    for _ in range(config.max_rounds):
-        need = config.episodes - n_kept
-        if need <= 0:
-            break
-        key, sub = jax.random.split(key)
-        x0s = system.sample_initial(sub, need).astype(jnp.float64)
-        for start in range(0, need, chunk * 4):
+    ckpt = Path(checkpoint_dir) / "data_progress.npz" if checkpoint_dir is not None else None
+    tag = json.dumps({"system": system.describe(), "config": config.to_json()}, sort_keys=True, default=str)
+    st = _load_progress(ckpt, tag, system) if ckpt is not None else None
+    if st is None:
+        st = {"key": np.asarray(jax.random.PRNGKey(config.seed)), "round": 0, "next_start": 0, "need": 0,
+              "round_key": np.zeros(2, np.uint32), "rejected": 0, "reached": 0, "elapsed": 0.0,
+              "worst_excess": np.zeros(system.n), "kept_x": np.zeros((0, system.horizon + 1, system.n)),
+              "kept_u": np.zeros((0, system.horizon, system.m))}
+    kept_x, kept_u = list(st["kept_x"]), list(st["kept_u"])
+    rejected, reached, worst_excess = int(st["rejected"]), int(st["reached"]), np.asarray(st["worst_excess"])
+    key = jnp.asarray(st["key"], jnp.uint32)
+    n_kept = len(kept_x)
+    t0 = time.perf_counter() - float(st["elapsed"])
+    low, high = np.asarray(system.state_box.low), np.asarray(system.state_box.high)
+    round_, start, need, round_key = int(st["round"]), int(st["next_start"]), int(st["need"]), st["round_key"]
+    while round_ < config.max_rounds:
+        if start == 0:  # a new round: fresh starts for the episodes still missing
+            need = config.episodes - n_kept
+            if need <= 0:
+                break
+            key, sub = jax.random.split(key)
+            round_key = np.asarray(sub)
+        x0s = system.sample_initial(jnp.asarray(round_key, jnp.uint32), need).astype(jnp.float64)
+        while start < need:
             key, noise_key = jax.random.split(key)
             xs, us, _, _ = solve(x0s[start : start + chunk * 4], noise_key)
             xs, us = np.asarray(xs), np.asarray(us)
             inside = np.asarray(system.state_box.contains(xs)).all(axis=1) & np.isfinite(xs).all(axis=(1, 2))
-            low, high = np.asarray(system.state_box.low), np.asarray(system.state_box.high)
             with np.errstate(invalid="ignore"):
                 excess = np.nan_to_num(np.maximum(low - xs, xs - high), nan=np.inf).max(axis=(0, 1))
             worst_excess = np.maximum(worst_excess, excess)
@@ -203,8 +234,18 @@ def generate_dataset(
                 n_kept += 1
                 final = np.linalg.norm(xs[i, -1] - np.asarray(system.x_ref))
                 reached += int(final < config.reach_tolerance)
+            start += chunk * 4
+            if ckpt is not None:
+                at_end = start >= need
+                write_npz(ckpt, tag=np.asarray(tag), key=np.asarray(key), round=np.asarray(round_ + at_end),
+                          next_start=np.asarray(0 if at_end else start), need=np.asarray(need),
+                          round_key=np.asarray(round_key), rejected=np.asarray(rejected), reached=np.asarray(reached),
+                          elapsed=np.asarray(time.perf_counter() - t0), worst_excess=worst_excess,
+                          kept_x=np.asarray(kept_x).reshape(-1, system.horizon + 1, system.n),
+                          kept_u=np.asarray(kept_u).reshape(-1, system.horizon, system.m))
             if progress is not None:
                 progress(n_kept, config.episodes)
+        round_, start = round_ + 1, 0
     elapsed = time.perf_counter() - t0
     if n_kept == 0:
         names = system.state_names or tuple(f"x{i}" for i in range(system.n))

@@ -1,0 +1,127 @@
+"""SIGKILL at a random point of each long stage, then the same command again: the result equals an
+uninterrupted run's, bit for bit, and at most one checkpoint interval of work is lost."""
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+CLI = [sys.executable, "-c", "from contractlearn.cli import main; main()"]
+ENV = {**os.environ, "PYTHONHASHSEED": "0"}
+
+
+def _run(args, timeout=600):
+    result = subprocess.run(CLI + args, capture_output=True, text=True, env=ENV, timeout=timeout)
+    assert result.returncode == 0, result.stdout + result.stderr
+    return result
+
+
+def _kill_when(args, ready, delay_range=(0.0, 2.0), timeout=300):
+    """Start the command, wait until ``ready()`` (a checkpoint exists), wait a random extra delay, SIGKILL."""
+    proc = subprocess.Popen(CLI + args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=ENV)
+    t0 = time.monotonic()
+    while not ready():
+        if proc.poll() is not None:
+            pytest.fail(f"finished before the kill point: {proc.stderr.read().decode()[-2000:]}")
+        if time.monotonic() - t0 > timeout:
+            proc.kill()
+            pytest.fail("no checkpoint appeared")
+        time.sleep(0.05)
+    delay = random.Random(os.getpid()).uniform(*delay_range)
+    time.sleep(delay)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, "the command ended before it was killed; the test proves nothing"
+    return delay
+
+
+def _no_temporaries(folder: Path):
+    left = [p for p in folder.rglob("*") if ".tmp" in p.name]
+    return left
+
+
+@pytest.fixture(scope="module")
+def car_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("data")
+    _run(["data", "--system", "car", "--episodes", "12", "--seed", "0", "--out", str(out)])
+    return out
+
+
+def test_data_generation(tmp_path):
+    ref, run = tmp_path / "ref", tmp_path / "run"
+    args = ["data", "--system", "car", "--episodes", "96", "--seed", "1", "--out"]
+    _run(args + [str(ref)])
+    _kill_when(args + [str(run)], lambda: (run / "data_progress.npz").exists(), (0.0, 1.5))
+    assert not (run / "dataset.npz").exists()
+    with np.load(run / "data_progress.npz") as f:  # what survived the kill: whole chunks only
+        saved = f["kept_x"].shape[0]
+    assert saved % 32 == 0 or saved == 96
+    _run(args + [str(run)])
+    with np.load(ref / "dataset.npz") as a, np.load(run / "dataset.npz") as b:
+        for k in ("states", "controls", "next_states", "episode_ids"):
+            np.testing.assert_array_equal(a[k], b[k])
+    assert _no_temporaries(run) == []
+
+
+def test_dynamics_training(tmp_path, car_data):
+    ref, run = tmp_path / "ref", tmp_path / "run"
+    args = ["fit-dynamics", "--data", str(car_data), "--steps", "1500", "--checkpoint-every", "250", "--out"]
+    _run(args + [str(ref)])
+    ck = run / "dynamics_train.json"
+    _kill_when(args + [str(run)], ck.exists, (0.0, 3.0))
+    assert not (run / "model.eqx").exists()
+    step_at_kill = json.loads(ck.read_text())["step"]
+    assert step_at_kill >= 250
+    _run(args + [str(run)])
+    assert (ref / "model.eqx").read_bytes() == (run / "model.eqx").read_bytes()
+    assert _no_temporaries(run) == []
+
+
+def test_policy_training(tmp_path, car_data):
+    dyn = tmp_path / "dyn"
+    _run(["fit-dynamics", "--data", str(car_data), "--steps", "100", "--out", str(dyn)])
+    ref, run = tmp_path / "ref", tmp_path / "run"
+    args = ["train", "--method", "contraction", "--loss", "paper", "--dynamics", str(dyn), "--data", str(car_data),
+            "--steps", "900", "--checkpoint-every", "100", "--out"]
+    _run(args + [str(ref)])
+    ck = run / "policy_train.json"
+    _kill_when(args + [str(run)], ck.exists, (0.0, 3.0))
+    assert not (run / "policy.eqx").exists()
+    # the log is written every 100 steps, the checkpoint every 100: at most one interval is lost
+    logged = [json.loads(line)["step"] for line in (run / "train.jsonl").read_text().splitlines()]
+    assert max(logged) - json.loads(ck.read_text())["step"] <= 100
+    _run(args + [str(run)])
+    assert (ref / "policy.eqx").read_bytes() == (run / "policy.eqx").read_bytes()
+    ref_log = [json.loads(line) for line in (ref / "train.jsonl").read_text().splitlines()]
+    run_log = [json.loads(line) for line in (run / "train.jsonl").read_text().splitlines()]
+    assert [e["step"] for e in ref_log] == [e["step"] for e in run_log]
+    assert _no_temporaries(run) == []
+
+
+def test_reproduce(tmp_path):
+    ref, run = tmp_path / "ref", tmp_path / "run"
+    args = ["reproduce", "--system", "car", "--smoke", "--no-family", "--baselines", "mpc", "--out"]
+    _run(args + [str(ref)])
+    _kill_when(args + [str(run)], (run / "car" / "dynamics_0" / "stage.json").exists, (0.0, 4.0))
+    assert not (run / "metrics.json").exists()
+    _run(args + [str(run)])
+    a = json.loads((ref / "metrics.json").read_text())
+    b = json.loads((run / "metrics.json").read_text())
+    assert _strip_times(a) == _strip_times(b)
+    assert _no_temporaries(run) == []
+
+
+def _strip_times(doc):
+    if isinstance(doc, dict):
+        return {k: _strip_times(v) for k, v in doc.items()
+                if not (k.endswith("time_s") or k.endswith("_per_s") or k == "timings_s" or k == "elapsed_s")}
+    if isinstance(doc, list):
+        return [_strip_times(v) for v in doc]
+    return doc
