@@ -166,12 +166,18 @@ def test_ilqr_that_does_not_converge_is_counted(small_data):
 
 
 def test_no_reader_unpickles():
-    """Every np.load refuses pickles, and pickle or torch.load appear only behind the CQL hash check."""
+    """Every np.load refuses pickles; pickle, torch.load and d3rlpy's loader appear only in cql.py, behind
+    the hash check of a file contractlearn wrote."""
+    unpicklers = re.compile(r"import pickle|pickle\.loads?\(|torch\.load\(|load_learnable\(|allow_pickle=True|"
+                            r"import dill|joblib\.load")
     for path in SRC.rglob("*.py"):
         text = path.read_text()
         for call in re.findall(r"np\.load\([^)]*\)", text):
             assert "allow_pickle=False" in call, f"{path}: {call}"
-        if path.name != "cql.py":
-            assert "pickle" not in text.replace("pickles", "").replace("pickled", "").replace("unpickle", "") \
-                or "never" in text, path
-            assert "torch.load" not in text and "load_learnable" not in text, path
+        found = unpicklers.findall(text)
+        if path.name == "cql.py":
+            assert found == ["load_learnable("], found
+            body = text[text.index("def load_cql"):]
+            assert body.index("_sha256(file_path) != header.get(\"sha256\")") < body.index("load_learnable(")
+        else:
+            assert not found, f"{path}: {found}"

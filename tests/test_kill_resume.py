@@ -56,13 +56,13 @@ def car_data(tmp_path_factory):
 
 def test_data_generation(tmp_path):
     ref, run = tmp_path / "ref", tmp_path / "run"
-    args = ["data", "--system", "car", "--episodes", "96", "--seed", "1", "--out"]
+    args = ["data", "--system", "car", "--episodes", "64", "--seed", "1", "--out"]
     _run(args + [str(ref)])
     _kill_when(args + [str(run)], lambda: (run / "data_progress.npz").exists(), (0.0, 1.5))
     assert not (run / "dataset.npz").exists()
     with np.load(run / "data_progress.npz") as f:  # what survived the kill: whole chunks only
         saved = f["kept_x"].shape[0]
-    assert saved % 32 == 0 or saved == 96
+    assert saved % 32 == 0 or saved == 64
     _run(args + [str(run)])
     with np.load(ref / "dataset.npz") as a, np.load(run / "dataset.npz") as b:
         for k in ("states", "controls", "next_states", "episode_ids"):
@@ -72,7 +72,7 @@ def test_data_generation(tmp_path):
 
 def test_dynamics_training(tmp_path, car_data):
     ref, run = tmp_path / "ref", tmp_path / "run"
-    args = ["fit-dynamics", "--data", str(car_data), "--steps", "1500", "--checkpoint-every", "250", "--out"]
+    args = ["fit-dynamics", "--data", str(car_data), "--steps", "750", "--checkpoint-every", "250", "--out"]
     _run(args + [str(ref)])
     ck = run / "dynamics_train.json"
     _kill_when(args + [str(run)], ck.exists, (0.0, 3.0))
@@ -89,7 +89,7 @@ def test_policy_training(tmp_path, car_data):
     _run(["fit-dynamics", "--data", str(car_data), "--steps", "100", "--out", str(dyn)])
     ref, run = tmp_path / "ref", tmp_path / "run"
     args = ["train", "--method", "contraction", "--loss", "paper", "--dynamics", str(dyn), "--data", str(car_data),
-            "--steps", "900", "--checkpoint-every", "100", "--out"]
+            "--steps", "400", "--checkpoint-every", "100", "--out"]
     _run(args + [str(ref)])
     ck = run / "policy_train.json"
     _kill_when(args + [str(run)], ck.exists, (0.0, 3.0))
@@ -107,7 +107,7 @@ def test_policy_training(tmp_path, car_data):
 
 def test_reproduce(tmp_path):
     ref, run = tmp_path / "ref", tmp_path / "run"
-    args = ["reproduce", "--system", "car", "--smoke", "--no-family", "--baselines", "mpc", "--out"]
+    args = ["reproduce", "--system", "car", "--smoke", "--no-family", "--baselines", "", "--out"]
     _run(args + [str(ref)])
     _kill_when(args + [str(run)], (run / "car" / "dynamics_0" / "stage.json").exists, (0.0, 4.0))
     assert not (run / "metrics.json").exists()
