@@ -103,6 +103,7 @@ def rebuild(path: str | os.PathLike, kind: str, build: Callable[[dict[str, Any]]
     check_dims(header, path, **dims)
     try:
         skeleton = build(header)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise CheckpointError(Path(path).with_suffix(".json"), None, f"header does not describe a valid {kind} ({exc})") from None
+    except Exception as exc:  # an edited header can make the constructors fail in many ways (negative sizes...)
+        raise CheckpointError(Path(path).with_suffix(".json"), None,
+                              f"header does not describe a valid {kind} ({type(exc).__name__}: {exc})") from None
     return load_checkpoint(path, skeleton), header

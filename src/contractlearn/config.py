@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import math
 import json
 import types
 import typing
@@ -76,10 +77,14 @@ def _coerce(hint: Any, value: Any, source: str, name: str) -> Any:
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise InputError(source, name, f"expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise InputError(source, name, f"expected a finite number, got {value!r}")
         return float(value)
     if isinstance(hint, type) and issubclass(hint, FrozenConfig):
         if isinstance(value, hint):
             return value
+        if not isinstance(value, dict):
+            raise InputError(source, name, f"expected a JSON object for {hint.__name__}, got {value!r}")
         return hint.from_json(value, source=f"{source}: {name}")
     if hint is str:
         if not isinstance(value, str):

@@ -128,14 +128,14 @@ def load_minari(path: str | os.PathLike, *, system=None) -> Dataset:
             md = minari.MinariDataset(data_dir)
         else:
             md = minari.load_dataset(str(path))
-    except (FileNotFoundError, ValueError, KeyError, OSError) as exc:
-        raise InputError(path, None, f"not a readable Minari dataset ({exc})") from None
+    except Exception as exc:  # h5py and minari raise many types (RuntimeError, OSError, KeyError...) on corrupt files
+        raise InputError(path, None, f"not a readable Minari dataset ({type(exc).__name__}: {exc})") from None
     try:
         xs, us, ids = _read_episodes(md, path)
-    except (OSError, KeyError, ValueError) as exc:
-        if isinstance(exc, InputError):
-            raise
-        raise InputError(path, None, f"not a readable Minari dataset ({exc})") from None
+    except InputError:
+        raise
+    except Exception as exc:
+        raise InputError(path, None, f"not a readable Minari dataset ({type(exc).__name__}: {exc})") from None
     if not xs:
         raise InputError(path, "episodes", "the Minari dataset holds no transitions")
     arrays = {
