@@ -32,3 +32,38 @@ def test_schema_rejects_missing_keys():
     with pytest.raises(ValueError, match="methods.contraction.rmse_std"):
         validate_metrics({"system": "car", "criterion": {}, "timings_s": {},
                           "model_family": [], "methods": {"contraction": {"rmse_mean": 1.0}}})
+
+
+def _strip_times(doc):
+    if isinstance(doc, dict):
+        return {k: _strip_times(v) for k, v in doc.items()
+                if not (k.endswith("time_s") or k.endswith("_per_s") or k in ("timings_s", "elapsed_s"))}
+    if isinstance(doc, list):
+        return [_strip_times(v) for v in doc]
+    return doc
+
+
+def test_smoke_study_is_deterministic(tmp_path):
+    """Two runs from scratch, every stage (iLQR data, the family, three policies, MPC, CQL): identical
+    metrics.json apart from wall times."""
+    config = StudyConfig.smoke().replace(family_systems=("car",))
+    run_study(["car"], config, tmp_path / "a")
+    run_study(["car"], config, tmp_path / "b")
+    a = json.loads((tmp_path / "a" / "metrics.json").read_text())
+    b = json.loads((tmp_path / "b" / "metrics.json").read_text())
+    assert "cql" in a["methods"] or any("CQL skipped" in n for n in a["notes"])
+    assert _strip_times(a) == _strip_times(b)
+
+
+@pytest.mark.slow
+def test_quick_study_is_deterministic(tmp_path):
+    """The quick study (`reproduce --quick`), twice: about 8 minutes, so run with `pytest -m slow`."""
+    import subprocess
+    import sys
+
+    for name in ("a", "b"):
+        subprocess.run([sys.executable, "-c", "from contractlearn.cli import main; main()", "reproduce", "--system",
+                        "car", "--quick", "--out", str(tmp_path / name)], check=True, capture_output=True)
+    a = json.loads((tmp_path / "a" / "metrics.json").read_text())
+    b = json.loads((tmp_path / "b" / "metrics.json").read_text())
+    assert _strip_times(a) == _strip_times(b)
