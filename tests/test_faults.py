@@ -169,15 +169,17 @@ def test_no_reader_unpickles():
     """Every np.load refuses pickles; pickle, torch.load and d3rlpy's loader appear only in cql.py, behind
     the hash check of a file contractlearn wrote."""
     unpicklers = re.compile(r"import pickle|pickle\.loads?\(|torch\.load\(|load_learnable\(|allow_pickle=True|"
-                            r"import dill|joblib\.load")
+                            r"import dill|joblib\.load|load_model\(")
     for path in SRC.rglob("*.py"):
         text = path.read_text()
         for call in re.findall(r"np\.load\([^)]*\)", text):
             assert "allow_pickle=False" in call, f"{path}: {call}"
         found = unpicklers.findall(text)
         if path.name == "cql.py":
-            assert found == ["load_learnable("], found
+            assert sorted(found) == ["load_learnable(", "load_model("], found
             body = text[text.index("def load_cql"):]
             assert body.index("_sha256(file_path) != header.get(\"sha256\")") < body.index("load_learnable(")
+            body = text[text.index("def train_cql"):]
+            assert body.index("_sha256(ckpt.with_suffix(\".pt\")) != header.get(\"sha256\")") < body.index("load_model(")
         else:
             assert not found, f"{path}: {found}"

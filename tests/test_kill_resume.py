@@ -125,3 +125,43 @@ def _strip_times(doc):
     if isinstance(doc, list):
         return [_strip_times(v) for v in doc]
     return doc
+
+
+CQL_SCRIPT = """
+import sys
+import numpy as np
+import contractlearn as cl
+from contractlearn.cql import CQLConfig, train_cql
+from contractlearn.data import Dataset
+out = sys.argv[1]
+system = cl.make_system("car")
+ds = Dataset.load(sys.argv[2])
+cfg = CQLConfig(steps=600, checkpoint_every=100, batch_size=32, hidden=(32, 32), log_every=100)
+res = train_cql(ds, system, cfg, checkpoint_dir=out)
+x = np.linspace(np.asarray(system.state_box.low), np.asarray(system.state_box.high), 50).astype(np.float32)
+np.save(out + "/pred.npy", res.algo.predict(x))
+"""
+
+
+def test_cql_training(tmp_path, car_data):
+    pytest.importorskip("d3rlpy")
+    script = [sys.executable, "-c", CQL_SCRIPT]
+
+    def run(out):
+        result = subprocess.run(script + [str(out), str(car_data)], capture_output=True, text=True, env=ENV, timeout=600)
+        assert result.returncode == 0, result.stderr
+
+    ref, killed = tmp_path / "ref", tmp_path / "run"
+    run(ref)
+    proc = subprocess.Popen(script + [str(killed), str(car_data)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=ENV)
+    while not (killed / "cql_train.json").exists():
+        assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+        time.sleep(0.05)
+    time.sleep(random.Random(os.getpid()).uniform(0.0, 1.0))
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL and not (killed / "pred.npy").exists()
+    assert json.loads((killed / "cql_train.json").read_text())["step"] < 600
+    run(killed)
+    np.testing.assert_array_equal(np.load(ref / "pred.npy"), np.load(killed / "pred.npy"))
+    assert _no_temporaries(killed) == []

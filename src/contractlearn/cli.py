@@ -199,12 +199,15 @@ def train(
 
         require_extra()  # a missing extra is reported before any work
         ds, sys_ = _load_dataset(data, system)
-        cfg = CQLConfig(seed=seed) if steps is None else CQLConfig(seed=seed, steps=steps)
+        cfg = CQLConfig(seed=seed, checkpoint_every=checkpoint_every)
+        if steps is not None:
+            cfg = cfg.replace(steps=steps)
         out.mkdir(parents=True, exist_ok=True)
         write_json(out / "config.json", cfg.to_json())
         with _progress() as bar:
             task = bar.add_task("CQL", total=cfg.steps, info="")
-            res = train_cql(ds, sys_, cfg, progress=lambda s, t, i: bar.update(task, completed=s, info=_fmt(i)))
+            res = train_cql(ds, sys_, cfg, checkpoint_dir=out,
+                            progress=lambda s, t, i: bar.update(task, completed=s, info=_fmt(i)))
         path = save_cql(out / "cql", res.algo, sys_, cfg, {"data": str(data)})
         console.print(f"wrote {path} ({res.train_time_s:.1f} s, {res.steps_per_s:.1f} steps/s). "
                       "It is a pickle (d3rlpy's format): load it only from a trusted source.")

@@ -56,12 +56,13 @@ def _import():
 
 
 def _quiet_d3rlpy() -> None:
-    # d3rlpy logs every model build and epoch through structlog at info level; keep warnings only
+    # d3rlpy logs every model build and epoch through structlog, and warns on each resumed segment
+    # ("skip building models"); keep errors only
     import logging
 
     import structlog
 
-    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
+    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.ERROR))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,6 +78,8 @@ class CQLConfig(FrozenConfig):
     conservative_weight: float = 5.0
     hidden: tuple[int, ...] = (256, 256)
     log_every: int = 500
+    #: Steps per training segment, each ending in a checkpoint when a folder is given.
+    checkpoint_every: int = 1000
     seed: int = 0
 
 
@@ -116,25 +119,82 @@ def _algo_config(system, config: CQLConfig):
 
 
 def train_cql(data: Dataset, system, config: CQLConfig = CQLConfig(), *,
-              progress: Callable[[int, int, dict[str, float]], None] | None = None) -> CQLTrainingResult:
-    """Train CQL on ``data``; ``progress(step, total, info)`` every ``config.log_every`` steps."""
+              progress: Callable[[int, int, dict[str, float]], None] | None = None,
+              checkpoint_dir: str | os.PathLike | None = None) -> CQLTrainingResult:
+    """Train CQL on ``data``; ``progress(step, total, info)`` every ``config.log_every`` steps.
+
+    Training runs in segments of ``config.checkpoint_every`` steps. With ``checkpoint_dir`` each
+    segment ends in a checkpoint (``cql_train.pt``, d3rlpy's networks and optimisers, and
+    ``cql_train.json``: step, the numpy and torch generator states, and the SHA-256 of the ``.pt``),
+    and a rerun with the same config resumes from it, bit-identical to an uninterrupted run.
+    """
     d3rlpy, torch = _import()
     d3rlpy.seed(config.seed)
     torch.manual_seed(config.seed)
     dataset = to_mdp_dataset(data, system)
     algo = _algo_config(system, config).create(device="cpu:0")
+    ckpt = Path(checkpoint_dir) / "cql_train" if checkpoint_dir is not None else None
+    done, elapsed_before = 0, 0.0
+    if ckpt is not None and ckpt.with_suffix(".json").exists():
+        header = _read_train_header(ckpt)
+        if header.get("config") == config.to_json():
+            algo.build_with_dataset(dataset)
+            if _sha256(ckpt.with_suffix(".pt")) != header.get("sha256"):
+                raise CheckpointError(ckpt.with_suffix(".pt"), "sha256", "does not match its header; refusing to "
+                                                                        "unpickle it (delete it to start over)")
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                algo.load_model(str(ckpt.with_suffix(".pt")))
+            np.random.set_state(("MT19937", np.asarray(header["numpy_state"][0], np.uint32), *header["numpy_state"][1:]))
+            torch.set_rng_state(torch.tensor(header["torch_state"], dtype=torch.uint8))
+            algo.set_grad_step(int(header["grad_step"]))  # d3rlpy keeps it outside the saved model
+            done, elapsed_before = int(header["step"]), float(header["elapsed_s"])
     t0 = time.perf_counter()
 
     def callback(_algo, epoch, step):
-        if progress is not None and (step % config.log_every == 0 or step == config.steps):
-            progress(step, config.steps, {"steps_per_s": step / max(time.perf_counter() - t0, 1e-9)})
+        total = done + step
+        if progress is not None and (total % config.log_every == 0 or total == config.steps):
+            progress(total, config.steps, {"steps_per_s": (total) / max(elapsed_before + time.perf_counter() - t0, 1e-9)})
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        algo.fit(dataset, n_steps=config.steps, n_steps_per_epoch=min(config.steps, 10000), show_progress=False,
-                 logger_adapter=d3rlpy.logging.NoopAdapterFactory(), callback=callback, save_interval=10**9)
-    elapsed = time.perf_counter() - t0
+    while done < config.steps:
+        n = min(config.checkpoint_every, config.steps - done)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            algo.fit(dataset, n_steps=n, n_steps_per_epoch=n, show_progress=False,
+                     logger_adapter=d3rlpy.logging.NoopAdapterFactory(), callback=callback, save_interval=10**9)
+        done += n
+        if ckpt is not None:
+            _save_train_checkpoint(ckpt, algo, config, done, elapsed_before + time.perf_counter() - t0, torch)
+    elapsed = elapsed_before + time.perf_counter() - t0
     return CQLTrainingResult(algo, elapsed, config.steps, config.steps / max(elapsed, 1e-9))
+
+
+def _save_train_checkpoint(ckpt: Path, algo, config: CQLConfig, step: int, elapsed: float, torch) -> None:
+    ckpt.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(ckpt.with_suffix(".pt")) as tmp:
+        algo.save_model(str(tmp))
+        np_state = np.random.get_state()
+        header = {"kind": "cql_train", "format_version": FORMAT_VERSION, "config": config.to_json(), "step": step,
+                  "grad_step": int(algo.grad_step), "elapsed_s": elapsed, "sha256": _sha256(tmp),
+                  "numpy_state": [np_state[1].tolist(), int(np_state[2]), int(np_state[3]), float(np_state[4])],
+                  "torch_state": torch.get_rng_state().tolist()}
+        write_json(ckpt.with_suffix(".next.json"), header)
+    write_json(ckpt.with_suffix(".json"), header)
+    ckpt.with_suffix(".next.json").unlink(missing_ok=True)
+
+
+def _read_train_header(ckpt: Path) -> dict:
+    """The header that matches ``cql_train.pt`` (``.next.json`` after a kill between the two renames)."""
+    digest = _sha256(ckpt.with_suffix(".pt")) if ckpt.with_suffix(".pt").exists() else None
+    for path in (ckpt.with_suffix(".json"), ckpt.with_suffix(".next.json")):
+        try:
+            header = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+            continue
+        if isinstance(header, dict) and header.get("sha256") == digest:
+            return header
+    raise CheckpointError(ckpt.with_suffix(".pt"), "sha256", "no header matches this CQL checkpoint; refusing to "
+                                                           "unpickle it (delete it to start over)")
 
 
 def _sha256(path: Path) -> str:

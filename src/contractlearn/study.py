@@ -305,7 +305,7 @@ def _cql(system, ds, data_key, config: StudyConfig, folder: Path, force: bool, s
         train_time = json.loads((folder / "stage.json").read_text())["train_time_s"]
     else:
         say(f"{system.name}: CQL ({cfg.steps} steps)")
-        res = train_cql(ds, system, cfg)
+        res = train_cql(ds, system, cfg, checkpoint_dir=folder)
         save_cql(folder / "cql", res.algo, system, cfg)
         stage.done(train_time_s=res.train_time_s)
         algo, train_time = res.algo, res.train_time_s
