@@ -102,14 +102,20 @@ def jax_train_step(batch=1024, n=10, k=40, n_starts=64, repeats=20, drone=True):
         return optax.apply_updates(params, updates), opt_state, loss
 
     step = jax.jit(pure)
-    state = {"p": params, "opt": opt_state}
+    inner = 10  # as in train_policy, steps run inside one lax.scan: no dispatch between them
+
+    @jax.jit
+    def steps(params, opt_state):
+        def body(carry, _):
+            p, o, loss = pure(*carry, x, dz, x0s)
+            return (p, o), loss
+        return jax.lax.scan(body, (params, opt_state), None, length=inner)
 
     def once():
-        p, op, loss = step(state["p"], state["opt"], x, dz, x0s)
-        loss.block_until_ready()
+        jax.block_until_ready(steps(params, opt_state))
 
-    med, compile_s = _median_time(once, repeats)
-    out = {"median_s": med, "compile_s": compile_s}
+    med, compile_s = _median_time(once, max(3, repeats // 2))
+    out = {"median_s": med / inner, "compile_s": compile_s, "steps_per_call": inner}
     cost = step.lower(params, opt_state, x, dz, x0s).compile().cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
     out["xla_flops"] = float(cost.get("flops", float("nan")))
@@ -117,6 +123,68 @@ def jax_train_step(batch=1024, n=10, k=40, n_starts=64, repeats=20, drone=True):
     # the loss at the initial weights, for the check against torch
     out["loss"] = float(step(params, opt_state, x, dz, x0s)[2])
     return out
+
+
+def jax_train_parts(batch=1024, k=40, n_starts=64, repeats=10):
+    """Forward and backward of each half of the loss alone: where the step's time goes."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    from contractlearn.contraction import _norm, _trainable, _with_trainable, closed_loop, contraction_terms, tracking_rollout
+    from contractlearn.dynamics import DTYPE
+    from contractlearn.scaling import StateScaling
+
+    system, dyn, pol, met = _models()
+    scaling = StateScaling.from_box(system.state_box)
+    z_ref = scaling.to_scaled(jnp.asarray(system.x_ref, DTYPE))
+    x, dz, x0s = _batch(system, batch, n_starts)
+    params, static = eqx.partition(_trainable(pol, met), eqx.is_array)
+
+    def l_u(p):
+        po, me = _with_trainable(pol, met, eqx.combine(p, static))
+        after, before = jax.vmap(lambda a, d: contraction_terms(me, closed_loop(dyn, po), scaling, a, d))(x, dz)
+        return jnp.mean(after - before)
+
+    def l_tr(p):
+        po, _ = _with_trainable(pol, met, eqx.combine(p, static))
+        final = jax.vmap(lambda a: tracking_rollout(dyn, po, a, k)[-1])(x0s)
+        return jnp.mean(_norm(scaling.to_scaled(final) - z_ref))
+
+    out = {}
+    for name, f in (("L_u_1024", l_u), (f"L_tr_{n_starts}x{k}", l_tr)):
+        g = jax.jit(jax.value_and_grad(f))
+        out[name] = _median_time(lambda: jax.block_until_ready(g(params)), repeats)[0]
+    return out
+
+
+def torch_train_parts(batch=1024, k=40, n_starts=64, repeats=10, threads=1):
+    import numpy as np
+    import torch
+
+    from .torch_reference import Reference
+
+    torch.set_num_threads(threads)
+    system, dyn, pol, met = _models()
+    ref = Reference(pol, met, dyn)
+    x, dz, x0s = (torch.tensor(np.asarray(a)) for a in _batch(system, batch, n_starts))
+    z_ref = (torch.tensor(np.asarray(system.x_ref), dtype=torch.float32) - ref.x_c) / ref.x_h
+    norm = lambda v: torch.sqrt((v * v).sum(-1) + 1e-20)  # noqa: E731
+
+    def l_u():
+        x_next = ref.g(x)
+        dz_next = (ref.g(x + dz * ref.x_h) - x_next) / ref.x_h
+        after = norm((ref.metric(x_next) @ dz_next[..., None])[..., 0])
+        before = norm((ref.metric(x) @ dz[..., None])[..., 0])
+        (after - before).mean().backward()
+
+    def l_tr():
+        y = x0s
+        for _ in range(k):
+            y = ref.g(y)
+        norm((y - ref.x_c) / ref.x_h - z_ref).mean().backward()
+
+    return {"L_u_1024": _median_time(l_u, repeats)[0], f"L_tr_{n_starts}x{k}": _median_time(l_tr, repeats)[0]}
 
 
 def torch_train_step(batch=1024, k=40, n_starts=64, repeats=20, threads=1):
@@ -216,7 +284,7 @@ def matmul_peak(size=2048, repeats=10):
     return {"size": size, "jax_flops_per_s": flops / med, "numpy_flops_per_s": flops / med_np}
 
 
-PIECES = {f.__name__: f for f in (jax_train_step, torch_train_step, jax_rollout, torch_rollout, mpc_batch_vs_loop,
+PIECES = {f.__name__: f for f in (jax_train_step, jax_train_parts, torch_train_parts, torch_train_step, jax_rollout, torch_rollout, mpc_batch_vs_loop,
                                   matmul_peak)}
 
 
@@ -248,6 +316,8 @@ def main(quick: bool) -> dict:
         t["jax_rollout"] = _child("jax_rollout", threads, {"repeats": max(3, rep // 2)})
         t["torch_rollout"] = _child("torch_rollout", threads, {"repeats": max(3, rep // 2), "threads": threads})
         t["matmul"] = _child("matmul_peak", threads, {})
+        t["jax_parts"] = _child("jax_train_parts", threads, {"repeats": max(3, rep // 2)})
+        t["torch_parts"] = _child("torch_train_parts", threads, {"repeats": max(3, rep // 2), "threads": threads})
         for what in ("train_step", "rollout"):
             j, p = t[f"jax_{what}"], t[f"torch_{what}"]
             if "median_s" in j and "median_s" in p:
