@@ -306,10 +306,11 @@ def _slope(xs, ys) -> float:
     return float(np.polyfit(np.log(xs), np.log(ys), 1)[0])
 
 
-def main(quick: bool) -> dict:
+def main(quick: bool, parts=("ratios", "mpc", "scaling"), previous: dict | None = None) -> dict:
     rep = 5 if quick else 20
-    out: dict = {"command": "python -m benchmarks.ratios" + (" --quick" if quick else "")}
-    for threads in (1, 2):
+    out: dict = dict(previous or {})
+    out["command"] = "python -m benchmarks.ratios" + (" --quick" if quick else "")
+    for threads in ((1, 2) if "ratios" in parts else ()):
         t = {}
         t["jax_train_step"] = _child("jax_train_step", threads, {"repeats": rep})
         t["torch_train_step"] = _child("torch_train_step", threads, {"repeats": rep, "threads": threads})
@@ -328,14 +329,15 @@ def main(quick: bool) -> dict:
             j["percent_of_matmul_peak"] = 100.0 * j["achieved_flops_per_s"] / t["matmul"]["jax_flops_per_s"]
         out[f"threads_{threads}"] = t
         print(json.dumps({threads: {k: v for k, v in t.items() if "ratio" in k}}), flush=True)
-    out["mpc"] = _child("mpc_batch_vs_loop", 2, {"batch": 64 if quick else 256})
-    if "batched_s" in out["mpc"]:
+    if "mpc" in parts:
+        out["mpc"] = _child("mpc_batch_vs_loop", 2, {"batch": 64 if quick else 256})
+    if "batched_s" in out.get("mpc", {}):
         out["mpc"]["ratio_batched_over_loop"] = out["mpc"]["batched_s"] / out["mpc"]["loop_s"]
     scaling = {}
     grids = {"batch": [256, 1024, 4096, 8192], "n": [4, 10, 20, 40], "k": [10, 40, 100]}
     if quick:
         grids = {"batch": [256, 1024], "n": [4, 10], "k": [10, 40]}
-    for axis, values in grids.items():
+    for axis, values in (grids.items() if "scaling" in parts else ()):
         rows = []
         for v in values:
             kw = {"repeats": 3 if quick else 5, "drone": False, "n": 10}
@@ -354,7 +356,8 @@ def main(quick: bool) -> dict:
         scaling[axis] = {"rows": rows,
                          "train_step_exponent": _slope(xs, [r["train_step_s"] for r in rows]),
                          "rollout_exponent": _slope(xs, [r["rollout_s"] for r in rows])}
-    out["scaling"] = scaling
+    if scaling:
+        out["scaling"] = {**out.get("scaling", {}), **scaling}
     return out
 
 
@@ -364,10 +367,13 @@ if __name__ == "__main__":
     parser.add_argument("--kwargs", default="{}")
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--out", default=str(ROOT / "ratios.json"))
+    parser.add_argument("--parts", nargs="+", default=["ratios", "mpc", "scaling"],
+                        help="ratios, mpc, scaling; the others are kept from an existing --out file")
     args = parser.parse_args()
     if args.piece:
         print(json.dumps(PIECES[args.piece](**json.loads(args.kwargs))))
     else:
-        result = main(args.quick)
+        previous = json.loads(Path(args.out).read_text()) if Path(args.out).exists() else None
+        result = main(args.quick, tuple(args.parts), previous)
         Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
         print(f"wrote {args.out}")

@@ -164,8 +164,40 @@ def policy_rate(work: Path, quick: bool) -> dict:
     return policy(work, quick, loss="rate")
 
 
+def certify_stage(work: Path, quick: bool) -> dict:
+    """Total time of the certificate of a briefly trained drone policy, at the CLI's --quick sizes or full."""
+    from contractlearn.certify import CertifyConfig, certify
+    from contractlearn.contraction import PolicyConfig, train_policy
+    from contractlearn.systems import Drone
+
+    sys_ = Drone()
+    ds = _drone_data(work, quick)
+    model = _drone_model(work, quick)
+    res = train_policy(sys_, model, ds.states, PolicyConfig(steps=100))
+    train, val, _ = ds.split()
+    cfg = CertifyConfig(coverage_samples=10000, state_samples=1024, data_points=1024, displacements=8) if quick \
+        else CertifyConfig()
+    t0 = time.perf_counter()
+    certify(sys_, model, res.policy, res.metric, train, val, cfg)
+    return {"system": "drone", "config": cfg.to_json(), "total_s": time.perf_counter() - t0, "peak_mib": _peak_mib()}
+
+
+def cql_stage(work: Path, quick: bool) -> dict:
+    from contractlearn.cql import CQLConfig, train_cql
+    from contractlearn.systems import Drone
+
+    ds = _drone_data(work, quick)
+    cfg = CQLConfig(steps=300 if quick else 1500, log_every=100, checkpoint_every=10**9)
+    clock = _Clock()
+    train_cql(ds, Drone(), cfg, progress=clock)
+    r = clock.rates()
+    return {"system": "drone", "steps": cfg.steps, "batch": cfg.batch_size, "hidden": list(cfg.hidden),
+            "steps_per_s": r["median_rate"], "first_interval_extra_s": r["compile_s"], "torch_threads": 1,
+            "peak_mib": _peak_mib()}
+
+
 STAGES = {"ilqr": ilqr, "dynamics": dynamics, "policy": policy, "policy_rate": policy_rate, "mpc": mpc,
-          "rollout": rollout_stage}
+          "rollout": rollout_stage, "certify": certify_stage, "cql": cql_stage}
 
 
 def main(argv=None) -> int:
