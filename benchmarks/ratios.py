@@ -220,10 +220,11 @@ def jax_rollout(batch=256, horizon=100, repeats=10, n=10, drone=True):
     holder = {}
 
     def once():
-        holder["t"] = rollout(step, PolicyController(pol), x0s, horizon)
+        holder["t"] = rollout(step, PolicyController(pol, "float32"), x0s, horizon)  # as the torch reference
 
     med, compile_s = _median_time(once, repeats)
-    return {"median_s": med, "compile_s": compile_s, "final_state_sum": float(holder["t"].states[:, -1].sum())}
+    return {"median_s": med, "compile_s": compile_s, "final_state_sum": float(holder["t"].states[:, -1].sum()),
+            "policy_precision": "float32"}
 
 
 def torch_rollout(batch=256, horizon=100, repeats=10, threads=1):

@@ -228,6 +228,8 @@ def test_trained_policy_runs_in_its_environment_and_exports_to_numpy(tmp_path):
     exported = mod.load(tmp_path / "exp" / "policy.npz")
     X = np.asarray(system.state_box.sample(jax.random.PRNGKey(3), 2048))
     ref = np.asarray(jax.vmap(as_float64(res.policy))(X))
+    from contractlearn.controllers import PolicyController
+    np.testing.assert_array_equal(np.asarray(PolicyController(res.policy).act(None, jnp.asarray(X))[0]), ref)
     assert np.max(np.abs(exported(X) - ref)) < 1e-6
     assert np.max(np.abs(exported(X[7]) - ref[7])) < 1e-6
     theta = np.asarray(jax.vmap(as_float64(res.metric))(X))

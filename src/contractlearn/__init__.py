@@ -1,8 +1,8 @@
 """contractlearn: contraction policies, with honest certificates, from offline robot data.
 
 Importing contractlearn turns on JAX's float64 support, as diffilqrax (the iLQR solver) does on import
-anyway: the true dynamics and iLQR run in float64, while every network runs in float32 (``DTYPE``),
-about twice as fast on a CPU.
+anyway: the true dynamics and iLQR run in float64, while every network trains in float32 (``DTYPE``),
+about twice as fast on a CPU. Controllers run a trained policy in float64 (:class:`PolicyController`).
 
 OpenBLAS runs single-threaded, so that its own thread pool does not compete with XLA's two worker
 threads, which call LAPACK (the contraction rate) on this 2-core CPU. This was the first suspect of

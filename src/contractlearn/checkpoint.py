@@ -62,7 +62,7 @@ def read_header(path: str | os.PathLike, *, kind: str | None = None) -> dict[str
             header = _read_json(next_path) if next_path.exists() else {}
             if header.get("eqx_sha256") != digest:
                 raise CheckpointError(path.with_suffix(".eqx"), "eqx_sha256",
-                                      f"does not match its header {meta_path.name}: the file was changed or cut short")
+                                      f"does not match its header {meta_path.name}: the file is corrupt (changed or cut short)")
     version = header.get("format_version")
     if version != FORMAT_VERSION:
         raise CheckpointError(meta_path, "format_version", f"is {version!r}; this version of contractlearn reads {FORMAT_VERSION}")

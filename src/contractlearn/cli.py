@@ -169,8 +169,10 @@ def fit_dynamics_cmd(
         model.save(folder / "model", system=sys_.name)
         write_json(folder / "dynamics.json", report.to_json())
         reports.append(report)
-        console.print(f"model {i}: one-step test MSE {report.test_mse:.3g}, 100-step rollout error "
-                      f"{report.rollout_error['100']:.3g}, {report.train_time_s:.1f} s")
+        from .report import rollout_error_text
+
+        console.print(f"model {i}: one-step test MSE {report.test_mse:.3g}, {rollout_error_text(report.to_json())}, "
+                      f"{report.train_time_s:.1f} s")
     if family:
         write_json(out / "family.json", [r.to_json() for r in reports])
 
@@ -326,8 +328,9 @@ def export(
     export_numpy(pol, folder, met, info={"system": sys_.describe(), "source": str(path)})
     check = verify_numpy(folder, pol, met, np.asarray(sys_.state_box.sample(jax.random.PRNGKey(0), 1024)))
     console.print(f"wrote {folder / 'policy.npz'} and {folder / 'policy_numpy.py'}; on 1024 states of X the NumPy "
-                  f"policy differs from the same network in float64 by {check['u_vs_float64_jax']:.2g} and from the "
-                  f"float32 JAX policy by {check['u_vs_float32_jax']:.2g} (float32 rounding)")
+                  f"policy differs from the policy as contractlearn's controllers run it (float64) by "
+                  f"{check['u_vs_float64_jax']:.2g}, and from its float32 training-time evaluation by "
+                  f"{check['u_vs_float32_jax']:.2g} (float32 rounding)")
 
 
 def _print_certificate(name, cert, choices) -> None:

@@ -14,7 +14,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .policy import Policy
+from .policy import Policy, cast_floats
 
 
 class AbstractController(eqx.Module):
@@ -30,12 +30,25 @@ class AbstractController(eqx.Module):
 
 
 class PolicyController(AbstractController):
-    """A static state feedback u(x) (contraction policy, ablation)."""
+    """A static state feedback u(x) (contraction policy, ablation).
+
+    The networks train in float32 (about twice as fast here), but a controller runs them in float64 by
+    default, the precision of the dynamics it drives: the float32 rounding of a width-128 network is
+    about 1e-5 on u, and in float64 the same function is what an exported policy computes
+    (:mod:`contractlearn.export`) to 1e-14. ``precision="float32"`` runs them as trained.
+    """
 
     policy: Policy
+    precision: str = eqx.field(static=True)
+
+    def __init__(self, policy: Policy, precision: str = "float64"):
+        if precision not in ("float32", "float64"):
+            raise ValueError(f"precision must be float32 or float64, got {precision!r}")
+        self.policy = cast_floats(policy, jnp.dtype(precision))
+        self.precision = precision
 
     def reset(self, x0s):
         return None
 
     def act(self, state, xs):
-        return jax.vmap(self.policy)(xs.astype(jnp.float32)).astype(xs.dtype), state
+        return jax.vmap(self.policy)(xs.astype(self.precision)).astype(xs.dtype), state

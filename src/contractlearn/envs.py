@@ -78,8 +78,11 @@ class ContractLearnEnv(gymnasium.Env if gymnasium is not None else object):  # t
 
 def policy_actor(policy):
     """A NumPy function ``obs -> action`` from a trained :class:`~contractlearn.policy.Policy`."""
+    from .policy import cast_floats
+
+    policy = cast_floats(policy, jax.numpy.float64)  # as PolicyController runs it
     f = eqx.filter_jit(lambda p, x: p(x))
-    return lambda obs: np.asarray(f(policy, np.asarray(obs)), dtype=np.float64)
+    return lambda obs: np.asarray(f(policy, np.asarray(obs, dtype=np.float64)), dtype=np.float64)
 
 
 def register() -> None:

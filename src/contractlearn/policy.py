@@ -84,6 +84,12 @@ class ContractionMetric(eqx.Module):
         return jnp.concatenate([self.gamma * jnp.tanh(a), self.w_lb * jnp.eye(self.n, dtype=dtype)], axis=0)
 
 
+def cast_floats(module, dtype):
+    """``module`` with every floating-point array leaf in ``dtype`` (the same function, another precision)."""
+    return jax.tree_util.tree_map(
+        lambda a: a.astype(dtype) if eqx.is_array(a) and jnp.issubdtype(a.dtype, jnp.floating) else a, module)
+
+
 def save_policy(path, policy: Policy, metric: ContractionMetric | None, system, extra=None) -> None:
     header = {"kind": "policy", "n": system.n, "m": system.m, "system": system.name,
               "policy": {"width": policy.width, "depth": policy.depth, "exact_equilibrium": policy.exact_equilibrium},

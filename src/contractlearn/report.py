@@ -109,6 +109,19 @@ def system_figures(folder: Path, system, curves: dict[str, Any], family_rows, pe
     return names
 
 
+def _num(v) -> str:
+    return "—" if v is None or not np.isfinite(v) else f"{v:.3g}"
+
+
+def rollout_error_text(dyn: dict) -> str:
+    """The open-loop error at the longest horizon the held-out episodes allow."""
+    finite = {int(k): v for k, v in dyn.get("rollout_error", {}).items() if v is not None and np.isfinite(v)}
+    if not finite:
+        return "no multi-step rollout error (episodes too short)"
+    h = max(finite)
+    return f"{h}-step rollout error {finite[h]:.3g}"
+
+
 def _pct(v) -> str:
     return "—" if v is None or not np.isfinite(v) else f"{v:.1%}"
 
@@ -128,14 +141,14 @@ def write_report(out: Path, results: dict, config) -> None:
                   f"`{r['settings']['control_box']}` (U), `{r['settings']['initial_box']}` (X0), x_r = `{r['settings']['x_ref']}`.", "",
                   (f"Data: {r['data'].get('episodes')} iLQR episodes, reached fraction {r['data'].get('reached_fraction', float('nan')):.3f}. "
                    if "reached_fraction" in r["data"] else f"Data: {r['data'].get('episodes')} given episodes. ") +
-                  f"Dynamics: one-step test MSE {r['dynamics']['test_mse']:.3g}, 100-step rollout error "
-                  f"{r['dynamics']['rollout_error'].get('100', float('nan')):.3g} (open-loop, held-out test episodes).", "",
+                  f"Dynamics: one-step test MSE {r['dynamics']['test_mse']:.3g}, {rollout_error_text(r['dynamics'])} "
+                  "(open-loop, held-out test episodes).", "",
                   f"Evaluated on: {r.get('evaluated_on', 'true dynamics, starts drawn from X0')}.", "",
                   "| method | RMSE | stabilised | median converged error | median converged position error | rho<1 on data | C<0 on data |",
                   "|---|---|---|---|---|---|---|"]
         for m, s in r["methods"].items():
             lines.append(f"| {LABELS.get(m, m)} | {_cell(s)} | {s['stabilized_fraction']:.1%} | {s['converged_error_median']:.3g} | "
-                         f"{s.get('converged_position_error_median', float('nan')):.3g} | "
+                         f"{_num(s.get('converged_position_error_median'))} | "
                          f"{_pct(s.get('rho_lt_1_fraction'))} | {_pct(s.get('C_neg_fraction'))} |")
         lines.append("")
         if name == "car":

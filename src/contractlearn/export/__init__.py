@@ -54,18 +54,17 @@ def onnx_available() -> bool:
 
 
 def as_float64(module):
-    """The same network with every float32 leaf in float64: the reference an export is compared with."""
-    import equinox as eqx
-    import jax
+    """The same network with every float leaf in float64, as :class:`~contractlearn.PolicyController` runs it."""
     import jax.numpy as jnp
 
-    return jax.tree_util.tree_map(lambda a: a.astype(jnp.float64) if eqx.is_array(a) and a.dtype == jnp.float32 else a,
-                                  module)
+    from ..policy import cast_floats
+
+    return cast_floats(module, jnp.float64)
 
 
 def verify_numpy(folder: str | os.PathLike, policy, metric, states: np.ndarray) -> dict[str, float]:
-    """Largest differences on ``states`` between the exported NumPy policy and the JAX policy: in float64
-    (the same function, both sides exact up to float64 rounding) and against the float32 policy as trained."""
+    """Largest differences on ``states`` between the exported NumPy policy and the JAX policy: as
+    contractlearn's controllers run it (float64), and as it trains (float32, about 1e-5 of rounding)."""
     import jax
 
     exported = runtime.load(Path(folder) / "policy.npz")
