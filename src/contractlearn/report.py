@@ -50,7 +50,8 @@ def system_figures(folder: Path, system, curves: dict[str, Any], family_rows, pe
         ax.set_yscale("log")
         ax.set_xlabel("time (s)")
         ax.set_ylabel(title)
-        ax.set_title(f"{system.name}: error over starts, mean ± std of log10")
+        where = "" if system.has_true_dynamics else " (on the learned model)"
+        ax.set_title(f"{system.name}: error over starts{where}, mean ± std of log10")
         ax.grid(True, which="both", alpha=0.3)
     axes[0][0].legend(fontsize=8)
     names.append(_save(fig, folder / f"{system.name}_error_vs_time.png"))
@@ -61,7 +62,8 @@ def system_figures(folder: Path, system, curves: dict[str, Any], family_rows, pe
     ax.set_yscale("log")
     ax.set_xlabel("initial error ||x_0 - x_r||")
     ax.set_ylabel("converged error (mean of last 10 steps)")
-    ax.set_title(f"{system.name}: converged against initial error")
+    ax.set_title(f"{system.name}: converged against initial error"
+                 + ("" if system.has_true_dynamics else " (on the learned model)"))
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     names.append(_save(fig, folder / f"{system.name}_converged_vs_initial.png"))
