@@ -262,3 +262,14 @@ def test_api_reference_is_current():
 
     result = subprocess.run([sys.executable, str(ROOT / "scripts" / "api_docs.py"), "--check"], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
+
+
+def test_file_specs_are_recorded_absolute(tmp_path, monkeypatch):
+    from contractlearn.systems.custom import portable_spec
+
+    monkeypatch.chdir(ROOT)
+    spec = portable_spec("examples/cartpole.py:cartpole")
+    assert spec == f"{ROOT / 'examples' / 'cartpole.py'}:cartpole"
+    monkeypatch.chdir(tmp_path)  # a run folder's spec still loads from elsewhere
+    assert make_system(spec).name == "cartpole"
+    assert portable_spec("car") == "car" and portable_spec("pkg.mod:arm") == "pkg.mod:arm" and portable_spec(None) is None

@@ -113,7 +113,9 @@ def data(
         task = bar.add_task(f"iLQR {system}", total=episodes, info="")
         ds = generate_dataset(sys_, ILQRDataConfig(episodes=episodes, seed=seed), checkpoint_dir=out,
                               progress=lambda done, total: bar.update(task, completed=done))
-    ds = type(ds)(**{**ds.__dict__, "system_name": system, "info": {**ds.info, "system_card": sys_.describe()}})
+    from .systems.custom import portable_spec
+
+    ds = type(ds)(**{**ds.__dict__, "system_name": portable_spec(system), "info": {**ds.info, "system_card": sys_.describe()}})
     ds.save(out)
     i = ds.info
     console.print(f"wrote {out / 'dataset.npz'}: {i['episodes']} episodes, reached {i['reached_fraction']:.1%} "

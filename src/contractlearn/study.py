@@ -32,6 +32,7 @@ from .mpc import MPCConfig, MPCController
 from .policy import load_policy, save_policy
 from .scaling import StateScaling
 from .systems import DoublePendulum, make_system
+from .systems.custom import portable_spec
 
 METHODS = {
     "contraction": PolicyConfig(method="contraction", loss="paper"),
@@ -124,6 +125,7 @@ def _run_system(system, config: StudyConfig, out: Path, force: bool, say, given:
     name = system.name
     timings: dict[str, float] = {}
     criterion = Criterion()
+    spec = portable_spec(spec)
     write_json(out / "system.json", {"spec": spec, "card": system.describe()})
 
     # --- data --------------------------------------------------------------------------------

@@ -236,6 +236,14 @@ def equilibrium_gap(system: AbstractSystem) -> float:
     return float(jnp.linalg.norm(system.step(system.x_ref, system.u_ref) - system.x_ref))
 
 
+def portable_spec(spec: str | None) -> str | None:
+    """A file spec ``robots.py:name`` made absolute, so that a run folder or data card names it from anywhere."""
+    if spec and ".py:" in spec:
+        path, _, attr = spec.rpartition(":")
+        return f"{Path(path).resolve()}:{attr}"
+    return spec
+
+
 def load_system(spec: str) -> AbstractSystem:
     """Resolve a system spec (see the module docstring) into a checked system."""
     from . import BUILTIN_SYSTEMS
