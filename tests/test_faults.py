@@ -178,8 +178,8 @@ def test_no_reader_unpickles():
         if path.name == "cql.py":
             assert sorted(found) == ["load_learnable(", "load_model("], found
             body = text[text.index("def load_cql"):]
-            assert body.index("_sha256(file_path) != header.get(\"sha256\")") < body.index("load_learnable(")
+            assert body.index("file_sha256(file_path) != header.get(\"sha256\")") < body.index("load_learnable(")
             body = text[text.index("def train_cql"):]
-            assert body.index("_sha256(ckpt.with_suffix(\".pt\")) != header.get(\"sha256\")") < body.index("load_model(")
+            assert body.index("file_sha256(ckpt.with_suffix(\".pt\")) != header.get(\"sha256\")") < body.index("load_model(")
         else:
             assert not found, f"{path}: {found}"

@@ -8,7 +8,6 @@ so nothing in the file is ever executed.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from pathlib import Path
@@ -16,37 +15,51 @@ from typing import Any, Callable, TypeVar
 
 import equinox as eqx
 
-from ._io import atomic_path, write_json
+from ._io import atomic_path, file_sha256, write_json
 from .errors import CheckpointError
 
 FORMAT_VERSION = 1
 T = TypeVar("T")
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+def write_hashed(data_path: Path, header_path: Path, write: Callable[[Path], None], header: dict[str, Any],
+                 key: str) -> dict[str, Any]:
+    """Write a data file and its JSON header (which carries the data's SHA-256 under ``key``) so that a
+    kill at any instant leaves a consistent pair.
+
+    Order: the data go to a temporary file; the new header is written to ``*.next.json``; the data are
+    renamed onto ``data_path``; the header onto ``header_path``. A reader whose header does not match
+    the data (a kill between the two renames) takes ``*.next.json``, which then does
+    (:func:`read_hashed`).
+    """
+    next_path = header_path.with_suffix(".next.json")
+    with atomic_path(data_path) as tmp:
+        write(tmp)
+        full = {**header, key: file_sha256(tmp)}
+        write_json(next_path, full)
+    write_json(header_path, full)
+    next_path.unlink(missing_ok=True)
+    return full
+
+
+def read_hashed(data_path: Path, header_path: Path, key: str) -> dict[str, Any] | None:
+    """The header (``header_path`` or its ``.next.json``) whose ``key`` matches the data's SHA-256, or None."""
+    digest = file_sha256(data_path) if data_path.exists() else None
+    for path in (header_path, header_path.with_suffix(".next.json")):
+        try:
+            header = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+            continue
+        if isinstance(header, dict) and header.get(key) == digest:
+            return header
+    return None
 
 
 def save_checkpoint(path: str | os.PathLike, tree: Any, header: dict[str, Any]) -> None:
-    """Write ``path.eqx`` and ``path.json`` so that a kill at any instant leaves a consistent pair.
-
-    The header carries the SHA-256 of its ``.eqx``. Order: the new leaves go to a temporary file; the
-    new header is written to ``path.next.json``; the leaves are renamed onto ``path.eqx``; the header
-    onto ``path.json``. A reader whose ``path.json`` does not match ``path.eqx`` (a kill between the two
-    renames) takes ``path.next.json``, which then does.
-    """
+    """Write ``path.eqx`` and ``path.json`` (see :func:`write_hashed`); the header carries ``eqx_sha256``."""
     path = Path(path)
-    eqx_path, next_path = path.with_suffix(".eqx"), path.with_suffix(".next.json")
-    with atomic_path(eqx_path) as tmp:
-        eqx.tree_serialise_leaves(tmp, tree)
-        full = {"format_version": FORMAT_VERSION, **header, "eqx_sha256": _sha256(tmp)}
-        write_json(next_path, full)
-    write_json(path.with_suffix(".json"), full)
-    next_path.unlink(missing_ok=True)
+    write_hashed(path.with_suffix(".eqx"), path.with_suffix(".json"), lambda tmp: eqx.tree_serialise_leaves(tmp, tree),
+                 {"format_version": FORMAT_VERSION, **header}, "eqx_sha256")
 
 
 def read_header(path: str | os.PathLike, *, kind: str | None = None) -> dict[str, Any]:
@@ -55,14 +68,11 @@ def read_header(path: str | os.PathLike, *, kind: str | None = None) -> dict[str
     if not meta_path.exists() or not path.with_suffix(".eqx").exists():
         raise CheckpointError(path, None, "checkpoint not found (expected .json and .eqx files)")
     header = _read_json(meta_path)
-    if "eqx_sha256" in header:
-        digest = _sha256(path.with_suffix(".eqx"))
-        if header["eqx_sha256"] != digest:
-            next_path = path.with_suffix(".next.json")
-            header = _read_json(next_path) if next_path.exists() else {}
-            if header.get("eqx_sha256") != digest:
-                raise CheckpointError(path.with_suffix(".eqx"), "eqx_sha256",
-                                      f"does not match its header {meta_path.name}: the file is corrupt (changed or cut short)")
+    if "eqx_sha256" in header:  # checkpoints of format 1 written before the hash have none
+        header = read_hashed(path.with_suffix(".eqx"), meta_path, "eqx_sha256")
+        if header is None:
+            raise CheckpointError(path.with_suffix(".eqx"), "eqx_sha256",
+                                  f"does not match its header {meta_path.name}: the file is corrupt (changed or cut short)")
     version = header.get("format_version")
     if version != FORMAT_VERSION:
         raise CheckpointError(meta_path, "format_version", f"is {version!r}; this version of contractlearn reads {FORMAT_VERSION}")

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import hashlib
 import io
 import json
 import os
@@ -29,7 +28,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ._io import atomic_path, write_json
+from ._io import atomic_path, file_sha256, write_json
+from .checkpoint import read_hashed, write_hashed
 from .config import FrozenConfig
 from .data import Dataset
 from .errors import CheckpointError, MissingExtra
@@ -139,7 +139,7 @@ def train_cql(data: Dataset, system, config: CQLConfig = CQLConfig(), *,
         header = _read_train_header(ckpt)
         if header.get("config") == config.to_json():
             algo.build_with_dataset(dataset)
-            if _sha256(ckpt.with_suffix(".pt")) != header.get("sha256"):
+            if file_sha256(ckpt.with_suffix(".pt")) != header.get("sha256"):
                 raise CheckpointError(ckpt.with_suffix(".pt"), "sha256", "does not match its header; refusing to "
                                                                         "unpickle it (delete it to start over)")
             with warnings.catch_warnings():
@@ -171,38 +171,22 @@ def train_cql(data: Dataset, system, config: CQLConfig = CQLConfig(), *,
 
 def _save_train_checkpoint(ckpt: Path, algo, config: CQLConfig, step: int, elapsed: float, torch) -> None:
     ckpt.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(ckpt.with_suffix(".pt")) as tmp:
-        algo.save_model(str(tmp))
-        np_state = np.random.get_state()
-        header = {"kind": "cql_train", "format_version": FORMAT_VERSION, "config": config.to_json(), "step": step,
-                  "grad_step": int(algo.grad_step), "elapsed_s": elapsed, "sha256": _sha256(tmp),
-                  "numpy_state": [np_state[1].tolist(), int(np_state[2]), int(np_state[3]), float(np_state[4])],
-                  "torch_state": torch.get_rng_state().tolist()}
-        write_json(ckpt.with_suffix(".next.json"), header)
-    write_json(ckpt.with_suffix(".json"), header)
-    ckpt.with_suffix(".next.json").unlink(missing_ok=True)
+    np_state = np.random.get_state()
+    header = {"kind": "cql_train", "format_version": FORMAT_VERSION, "config": config.to_json(), "step": step,
+              "grad_step": int(algo.grad_step), "elapsed_s": elapsed,
+              "numpy_state": [np_state[1].tolist(), int(np_state[2]), int(np_state[3]), float(np_state[4])],
+              "torch_state": torch.get_rng_state().tolist()}
+    write_hashed(ckpt.with_suffix(".pt"), ckpt.with_suffix(".json"), lambda tmp: algo.save_model(str(tmp)), header,
+                 "sha256")
 
 
 def _read_train_header(ckpt: Path) -> dict:
     """The header that matches ``cql_train.pt`` (``.next.json`` after a kill between the two renames)."""
-    digest = _sha256(ckpt.with_suffix(".pt")) if ckpt.with_suffix(".pt").exists() else None
-    for path in (ckpt.with_suffix(".json"), ckpt.with_suffix(".next.json")):
-        try:
-            header = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError, UnicodeDecodeError):
-            continue
-        if isinstance(header, dict) and header.get("sha256") == digest:
-            return header
-    raise CheckpointError(ckpt.with_suffix(".pt"), "sha256", "no header matches this CQL checkpoint; refusing to "
-                                                           "unpickle it (delete it to start over)")
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+    header = read_hashed(ckpt.with_suffix(".pt"), ckpt.with_suffix(".json"), "sha256")
+    if header is None:
+        raise CheckpointError(ckpt.with_suffix(".pt"), "sha256", "no header matches this CQL checkpoint; refusing to "
+                                                               "unpickle it (delete it to start over)")
+    return header
 
 
 def save_cql(path: str | os.PathLike, algo, system, config: CQLConfig, extra: dict | None = None) -> Path:
@@ -211,7 +195,7 @@ def save_cql(path: str | os.PathLike, algo, system, config: CQLConfig, extra: di
     with atomic_path(path.with_suffix(".d3")) as tmp:
         algo.save(str(tmp))
     header = {"format_version": FORMAT_VERSION, "kind": "cql", "system": system.name, "n": system.n, "m": system.m,
-              "sha256": _sha256(path.with_suffix(".d3")), "config": config.to_json(), **(extra or {})}
+              "sha256": file_sha256(path.with_suffix(".d3")), "config": config.to_json(), **(extra or {})}
     write_json(path.with_suffix(".json"), header)
     return path.with_suffix(".d3")
 
@@ -235,7 +219,7 @@ def load_cql(path: str | os.PathLike, *, n: int | None = None, m: int | None = N
     for name, want in (("n", n), ("m", m)):
         if want is not None and header.get(name) != want:
             raise CheckpointError(head_path, name, f"the model has {name} = {header.get(name)}, the system {want}")
-    if _sha256(file_path) != header.get("sha256"):
+    if file_sha256(file_path) != header.get("sha256"):
         raise CheckpointError(file_path, "sha256", "does not match its header; refusing to unpickle a file "
                                                    "that contractlearn did not write")
     with warnings.catch_warnings():
