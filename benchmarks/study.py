@@ -23,10 +23,12 @@ if __name__ == "__main__":
     p.add_argument("--system", default="all")
     p.add_argument("--quick", action="store_true")
     p.add_argument("--out", type=Path, default=None, help="study folder (default: a fresh temporary one)")
+    p.add_argument("--workers", type=int, default=None, help="passed to reproduce (default: its own)")
     a = p.parse_args()
     out = a.out or Path(tempfile.mkdtemp(prefix="study_"))
     cmd = [sys.executable, "-c", "from contractlearn.cli import main; main()", "reproduce", "--system", a.system,
-           "--out", str(out)] + (["--quick"] if a.quick else [])
+           "--out", str(out)] + (["--quick"] if a.quick else []) + (
+        ["--workers", str(a.workers)] if a.workers else [])
     t0 = time.perf_counter()
     rc = subprocess.run(cmd).returncode
     wall = time.perf_counter() - t0

@@ -380,6 +380,8 @@ def reproduce(
     family: bool = typer.Option(True, help="train the graded model family (the drone's model-mismatch study)"),
     baselines: str = typer.Option("mpc,cql", help="comma-separated baselines: mpc, cql (empty for none)"),
     seed: int = typer.Option(0),
+    workers: Optional[int] = typer.Option(None, min=1, help="processes running independent stages side by side "
+                                                            "(default: 2 on a CPU with 2 or more cores, 1 on a GPU)"),
 ):
     """Run the whole study: data, dynamics (family), policies, baselines, evaluation and report."""
     from .study import StudyConfig, run_study
@@ -407,7 +409,7 @@ def reproduce(
         raise typer.BadParameter(f"unknown baseline {unknown[0]!r}; expected mpc or cql", param_hint="--baselines")
     cfg = cfg.replace(baselines=chosen, **({} if family else {"family_systems": ()}))
     with _progress() as bar:
-        result = run_study(names, cfg, out, force=force, progress=bar, dataset=given, spec=spec)
+        result = run_study(names, cfg, out, force=force, progress=bar, dataset=given, spec=spec, workers=workers)
     table = Table(title="tracking-error RMSE (" + "; ".join(sorted({r.get("evaluated_on", "true dynamics") for r in result["systems"].values()})) + ")")
     for col in ("system", "method", "RMSE", "stabilised", "median converged"):
         table.add_column(col)

@@ -15,6 +15,9 @@ class InputError(ContractLearnError, ValueError):
         where = f"{self.source}: field {field!r}" if field is not None else self.source
         super().__init__(f"{where}: {problem}")
 
+    def __reduce__(self):  # so that it crosses from a worker process as itself
+        return type(self), (self.source, self.field, self.problem)
+
 
 class CheckpointError(InputError):
     """A checkpoint that is missing, corrupt, of another format version or of other dimensions."""
@@ -28,7 +31,11 @@ class MissingExtra(ContractLearnError, ImportError):
     """An optional dependency is not installed."""
 
     def __init__(self, extra: str, package: str):
+        self.extra, self.package = extra, package
         super().__init__(
             f"this needs the optional extra {extra!r} ({package} is not installed); "
             f"install it with: pip install 'contractlearn[{extra}]'"
         )
+
+    def __reduce__(self):
+        return type(self), (self.extra, self.package)

@@ -31,7 +31,7 @@ def _save(fig, path: Path) -> str:
     return path.name
 
 
-def system_figures(folder: Path, system, curves: dict[str, Any], family_rows, pendulum) -> list[str]:
+def system_figures(folder: Path, system, curves: dict[str, Any], family_rows, pendulum, ratio: float = 0.1) -> list[str]:
     folder = Path(folder)
     names = []
     t = np.arange(system.horizon + 1) * system.dt
@@ -59,6 +59,9 @@ def system_figures(folder: Path, system, curves: dict[str, Any], family_rows, pe
     fig, ax = plt.subplots(figsize=(6, 4))
     for method, c in curves.items():
         ax.scatter(c["initial"], np.where(np.isfinite(c["converged"]), c["converged"], np.nan), s=8, alpha=0.6, label=LABELS.get(method, method))
+    first = next(iter(curves.values()))["initial"]
+    span = np.array([np.nanmin(first), np.nanmax(first)])
+    ax.plot(span, ratio * span, "k--", lw=0.8, label=f"stabilised below this line ({ratio:.0%} of initial)")
     ax.set_yscale("log")
     ax.set_xlabel("initial error ||x_0 - x_r||")
     ax.set_ylabel("converged error (mean of last 10 steps)")
@@ -75,13 +78,17 @@ def system_figures(folder: Path, system, curves: dict[str, Any], family_rows, pe
             rm = [r["methods"][method]["rmse_mean"] for r in family_rows]
             sd = [r["methods"][method]["rmse_std"] for r in family_rows]
             ok = [r["methods"][method]["stabilizing"] for r in family_rows]
-            line = ax.errorbar(mse, rm, yerr=sd, marker="o", capsize=3, label=LABELS.get(method, method))
+            # the lower bar is capped so that it stays on the log axis (a failed controller's RMSE is
+            # tens of times a stabilising one's, which a linear axis flattens to a line at zero)
+            low = np.minimum(sd, 0.9 * np.asarray(rm))
+            line = ax.errorbar(mse, rm, yerr=[low, sd], marker="o", capsize=3, label=LABELS.get(method, method))
             for x, y, good in zip(mse, rm, ok):
                 if not good:
                     ax.annotate("N/A", (x, y), textcoords="offset points", xytext=(4, 4), fontsize=8, color=line[0].get_color())
         ax.set_xscale("log")
+        ax.set_yscale("log")
         ax.set_xlabel("model one-step test MSE")
-        ax.set_ylabel("tracking-error RMSE")
+        ax.set_ylabel("tracking-error RMSE (mean ± std over starts)")
         ax.set_title(f"{system.name}: RMSE against model quality (N/A: < 90% stabilised)")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
@@ -96,10 +103,13 @@ def system_figures(folder: Path, system, curves: dict[str, Any], family_rows, pe
                 for i, (kind, style) in enumerate((("learned", "--"), ("true", "-"))):
                     xs = pendulum[kind][j]
                     for d in range(2):
-                        ax.plot(t, xs[:, 2 * row + d], style, label=f"{labels[row][d]} ({kind} model)" if kind else None)
+                        # one colour per state, the line style for the model: learned and true side by side
+                        ax.plot(t, xs[:, 2 * row + d], style, color=f"C{d}",
+                                label=f"{labels[row][d]}, {'learned model' if kind == 'learned' else 'true dynamics'}")
                 if row == 0:
                     for d in range(2):
-                        ax.axhline(float(system.x_ref[d]), color="grey", lw=0.8, ls=":")
+                        ax.axhline(float(system.x_ref[d]), color="grey", lw=0.8, ls=":",
+                                   label="reference x_r" if d == 0 else None)
                 ax.set_ylabel("angle (rad)" if row == 0 else "angular velocity (rad/s)")
                 ax.grid(True, alpha=0.3)
                 if row == 1:
@@ -133,7 +143,7 @@ def _cell(s: dict) -> str:
 
 
 def write_report(out: Path, results: dict, config) -> None:
-    lines = ["# contractlearn study", "", f"Settings: `{config.to_json()}`", "",
+    lines = ["# contractlearn study", "", *_budget_note(config), f"Settings: `{config.to_json()}`", "",
              "Each system's section says where its controllers were evaluated (the true dynamics from seeded "
              "starts in X0, unless the system is known only from data). A start is stabilised when its converged "
              "error (mean of the last 10 steps) is below 10% of its initial error; a method is N/A when fewer "
@@ -189,8 +199,23 @@ def write_report(out: Path, results: dict, config) -> None:
     write_text(Path(out) / "report.md", "\n".join(lines) + "\n")
 
 
+def _budget_note(config) -> list[str]:
+    """Say so, first, when a study ran on smaller budgets than the full study's (``--quick``, ``--smoke``)."""
+    full = type(config)(seed=config.seed).to_json()
+    mine = config.to_json()
+    cut = [f"{k} {mine[k]} (full study: {full[k]})" for k in
+           ("episodes", "data_max_iter", "dynamics_steps", "policy_steps", "family_size", "n_starts", "cql_steps",
+            "methods") if k in full and mine[k] != full[k]]
+    if not cut:
+        return []
+    return [f"**A reduced study.** It ran with smaller budgets than the full study: {'; '.join(cut)}. Its numbers "
+            "are a first look, not the study's results; run `contractlearn reproduce` without `--quick` for those.", ""]
+
+
 def _claims(r: dict) -> list[tuple[str, str]]:
     m = r["methods"]
+    if "no_contraction" not in m:
+        return [("every claim", "not measured: the no-contraction ablation was not run")]
     c, nc = m["contraction"], m["no_contraction"]
     out = []
     n = int(c.get("n_starts", 256))
@@ -214,7 +239,9 @@ def _claims(r: dict) -> list[tuple[str, str]]:
         na_nc = [not row["methods"]["no_contraction"]["stabilizing"] for row in fam]
         out.append(("N/A pattern: contraction stabilises where the ablation does not",
                     f"contraction N/A on {sum(na_c)} of {len(fam)} models, no contraction on {sum(na_nc)}"))
+    rate = (f"rate variant: {m['contraction_rate']['rho_lt_1_fraction']:.0%}" if "contraction_rate" in m
+            else "the rate variant was not run")
     out.append(("the paper's averaged criterion certifies contraction",
                 f"C<0 on {c.get('C_neg_fraction', float('nan')):.0%} of data points but rho<1 on only "
-                f"{c.get('rho_lt_1_fraction', float('nan')):.0%} (rate variant: {m.get('contraction_rate', {}).get('rho_lt_1_fraction', float('nan')):.0%})"))
+                f"{c.get('rho_lt_1_fraction', float('nan')):.0%} ({rate})"))
     return out

@@ -27,6 +27,7 @@ from .controllers import PolicyController
 from .data import Dataset
 from .data.generate import ILQRDataConfig, generate_dataset
 from .dynamics import DTYPE, DynamicsConfig, LearnedDynamics, family_configs, fit_dynamics
+from .errors import InputError
 from .evaluation import Criterion, evaluate
 from .mpc import MPCConfig, MPCController
 from .policy import load_policy, save_policy
@@ -44,6 +45,8 @@ METHODS = {
 @dataclasses.dataclass(frozen=True)
 class StudyConfig(FrozenConfig):
     episodes: int = 200
+    #: iLQR iterations per data episode (the solver's default; fewer give rougher but still feedback-tracked data)
+    data_max_iter: int = 100
     dynamics_steps: int = 3000
     policy_steps: int = 2000
     family_size: int = 5
@@ -54,6 +57,14 @@ class StudyConfig(FrozenConfig):
     mpc: MPCConfig = MPCConfig()
     cql_steps: int = 5000
     seed: int = 0
+    #: The policies trained, among the keys of ``METHODS``; the paper's contraction policy is required.
+    methods: tuple[str, ...] = tuple(METHODS)
+
+    def __post_init__(self):
+        unknown = sorted(set(self.methods) - set(METHODS))
+        if unknown or "contraction" not in self.methods:
+            raise InputError("StudyConfig", "methods", f"expected names among {sorted(METHODS)}, including "
+                                                       f"'contraction'; got {list(self.methods)}")
 
     @classmethod
     def smoke(cls, seed: int = 0) -> "StudyConfig":
@@ -63,8 +74,9 @@ class StudyConfig(FrozenConfig):
 
     @classmethod
     def quick(cls, seed: int = 0) -> "StudyConfig":
-        return cls(episodes=40, dynamics_steps=800, policy_steps=400, family_size=3, n_starts=256, cql_steps=1000,
-                   seed=seed)
+        """A first look in about three minutes: less data and training, 64 starts, no rate variant."""
+        return cls(episodes=24, data_max_iter=40, dynamics_steps=400, policy_steps=200, family_size=2, n_starts=64,
+                   cql_steps=150, methods=("contraction", "no_contraction"), seed=seed)
 
 
 def _key(*parts: Any) -> str:
@@ -82,14 +94,22 @@ class _Stage:
 
 
 def run_study(systems: list, config: StudyConfig, out: Path, *, force: bool = False, progress=None,
-              dataset: Dataset | None = None, spec: str | None = None) -> dict:
+              dataset: Dataset | None = None, spec: str | None = None, workers: int | None = 1) -> dict:
     """Run the study for each system (a spec or an :class:`AbstractSystem`) into ``out``.
 
     With ``dataset`` (one system only) the study starts from those trajectories instead of generating
     iLQR data. A system without true dynamics (:class:`~contractlearn.systems.DataSystem`) is then
     evaluated closed-loop on the learned model from held-out episodes' first states, and the report says
     what that cannot check.
+
+    ``workers`` processes run independent stages side by side; a stage's result does not depend on
+    it. ``None`` picks two on a CPU with two or more cores and one on an accelerator
+    (:func:`contractlearn._jobs.default_workers`; ``reproduce`` does this). Workers are spawned, so a
+    script that asks for more than one must call this under ``if __name__ == "__main__":``. Systems
+    given as objects, and a given dataset, run in this process.
     """
+    from ._jobs import default_workers
+
     out = Path(out)
     if dataset is not None and len(systems) != 1:
         raise ValueError("a given dataset belongs to one system")
@@ -100,11 +120,16 @@ def run_study(systems: list, config: StudyConfig, out: Path, *, force: bool = Fa
         if progress is not None:
             progress.update(task, description=msg)
 
+    workers = default_workers() if workers is None else workers
     results: dict[str, Any] = {"systems": {}}
-    for item in systems:
-        system = make_system(item) if isinstance(item, str) else item
-        results["systems"][system.name] = _run_system(system, config, out / system.name, force, say, dataset,
-                                                      spec if spec is not None else (item if isinstance(item, str) else None))
+    if workers > 1 and dataset is None and all(isinstance(item, str) for item in systems):
+        results["systems"] = _run_in_workers(systems, config, out, force, say, workers)
+    else:
+        for item in systems:
+            system = make_system(item) if isinstance(item, str) else item
+            results["systems"][system.name] = _run_system(
+                system, config, out / system.name, force, say, dataset,
+                spec if spec is not None else (item if isinstance(item, str) else None))
     results["timings_s"] = {"total": time.perf_counter() - t_start}
     doc = results if len(systems) > 1 else {**next(iter(results["systems"].values())), "timings_s": results["timings_s"]}
     write_json(out / "metrics.json", doc)
@@ -122,13 +147,89 @@ def _dataset_digest(ds: Dataset) -> str:
 
 def _run_system(system, config: StudyConfig, out: Path, force: bool, say, given: Dataset | None = None,
                 spec: str | None = None) -> dict:
-    name = system.name
-    timings: dict[str, float] = {}
-    criterion = Criterion()
+    """One system's whole study, every stage in this process."""
     spec = portable_spec(spec)
     write_json(out / "system.json", {"spec": spec, "card": system.describe()})
+    ds, data_key, t_data = _data_stage(system, config, out, force, say, given, spec)
+    core = _core_stages(system, config, out, force, say, ds, data_key)
+    cql = _cql_stage(system, ds, data_key, config, out / "cql", force, say) if "cql" in config.baselines else None
+    return _finish(system, config, out, ds, {"data": t_data, **core}, cql, say)
 
-    # --- data --------------------------------------------------------------------------------
+
+def _run_in_workers(specs: list[str], config: StudyConfig, out: Path, force: bool, say, workers: int) -> dict:
+    """The same stages as :func:`_run_system`, as a job graph: per system data, then CQL and the JAX
+    stages side by side, then the evaluation of CQL, the figures and the summary in this process."""
+    from ._jobs import Job, run_jobs
+
+    systems = {}
+    for item in specs:
+        spec = portable_spec(item)
+        system = make_system(spec)
+        write_json(out / system.name / "system.json", {"spec": spec, "card": system.describe()})
+        systems[system.name] = (spec, system)
+    cfg = config.to_json()
+    done: dict[str, Any] = {}  # run_jobs fills it as jobs finish; the summaries read it
+
+    def summary(name: str) -> dict:
+        spec, system = systems[name]
+        ds, _ = _load_data(out / name, system)
+        core = {"data": done[f"{name} data"], **done[f"{name} models"]}
+        return _finish(system, config, out / name, ds, core, done.get(f"{name} CQL"), say)
+
+    jobs = []
+    for name, (spec, system) in systems.items():
+        folder = str(out / name)
+        n_models = config.family_size if name in config.family_systems else 1
+        jobs.append(Job(f"{name} data", _data_job, (spec, cfg, folder, force), cost=1e9))
+        # a rough cost in seconds, so that the longest jobs start first
+        jobs.append(Job(f"{name} models", _core_job, (spec, cfg, folder, force), after=(f"{name} data",),
+                        cost=config.policy_steps * (3 + 2 * (n_models - 1)) * 0.05))
+        after = (f"{name} data", f"{name} models")
+        if "cql" in config.baselines:
+            jobs.append(Job(f"{name} CQL", _cql_job, (spec, cfg, folder, force), after=(f"{name} data",),
+                            cost=config.cql_steps * 0.09))
+            after += (f"{name} CQL",)
+        jobs.append(Job(f"{name} summary", summary, (name,), after=after, local=True))
+
+    def on_message(status: dict[str, str]) -> None:
+        say(" | ".join(job if msg in ("starting", "running") else msg for job, msg in status.items()) or "study")
+
+    results = run_jobs(jobs, workers, on_message=on_message, results=done)
+    return {name: results[f"{name} summary"] for name in systems}
+
+
+def _worker_context(spec: str, config_json: dict, folder: str):
+    from ._jobs import report
+
+    return make_system(spec), StudyConfig.from_json(config_json), Path(folder), report
+
+
+def _data_job(spec, config_json, folder, force):
+    system, config, folder, say = _worker_context(spec, config_json, folder)
+    return _data_stage(system, config, folder, force, say, None, spec)[2]
+
+
+def _core_job(spec, config_json, folder, force):
+    system, config, folder, say = _worker_context(spec, config_json, folder)
+    ds, data_key = _load_data(folder, system)
+    return _core_stages(system, config, folder, force, say, ds, data_key)
+
+
+def _cql_job(spec, config_json, folder, force):
+    system, config, folder, say = _worker_context(spec, config_json, folder)
+    ds, data_key = _load_data(folder, system)
+    return _cql_stage(system, ds, data_key, config, folder / "cql", force, say)
+
+
+def _load_data(folder: Path, system) -> tuple[Dataset, str]:
+    """The data stage's dataset and key, as a finished data stage left them."""
+    key = json.loads((folder / "data" / "stage.json").read_text())["key"]
+    return Dataset.load(folder / "data" / "dataset.npz", system=system), key
+
+
+def _data_stage(system, config: StudyConfig, out: Path, force: bool, say, given: Dataset | None,
+                spec: str | None) -> tuple[Dataset, str, float]:
+    name = system.name
     t = time.perf_counter()
     if given is not None:
         data_key = _key(name, "given", _dataset_digest(given), system.describe())
@@ -138,7 +239,7 @@ def _run_system(system, config: StudyConfig, out: Path, force: bool, say, given:
             ds.save(out / "data")
             stage.done()
     else:
-        data_cfg = ILQRDataConfig(episodes=config.episodes, seed=config.seed)
+        data_cfg = ILQRDataConfig(episodes=config.episodes, seed=config.seed, max_iter=config.data_max_iter)
         data_key = _key(name, data_cfg.to_json()) if spec in (None, name) else _key(spec, data_cfg.to_json())
         stage = _Stage(out / "data", data_key, force)
         if stage.cached:
@@ -149,7 +250,25 @@ def _run_system(system, config: StudyConfig, out: Path, force: bool, say, given:
             ds = dataclasses.replace(ds, system_name=spec or name)
             ds.save(out / "data")
             stage.done()
-    timings["data"] = time.perf_counter() - t
+    return ds, data_key, time.perf_counter() - t
+
+
+def _eval_setup(system, config: StudyConfig, ds: Dataset, model0) -> tuple[dict[str, Any], str]:
+    """Where evaluation runs: the true dynamics from X0, or (dataset-only) the learned model."""
+    if system.has_true_dynamics:
+        return {"n_starts": config.n_starts, "seed": config.seed + 1000}, "true dynamics, starts drawn from X0"
+    # the first states of episodes the model was not trained on
+    _, val, test = ds.split(seed=DynamicsConfig().split_seed)
+    firsts = np.stack([x[0] for d in (val, test) for x, _ in d.episodes()])
+    return ({"x0s": jax.numpy.asarray(firsts, DTYPE), "step": model0},
+            f"learned model 0, from the first states of the {len(firsts)} held-out episodes")
+
+
+def _core_stages(system, config: StudyConfig, out: Path, force: bool, say, ds: Dataset, data_key: str) -> dict:
+    """Dynamics (and family), the three policies and MPC, each evaluated: everything but CQL."""
+    name = system.name
+    timings: dict[str, float] = {}
+    criterion = Criterion()
 
     # --- dynamics (and family) ---------------------------------------------------------------
     base = DynamicsConfig(steps=config.dynamics_steps, seed=config.seed)
@@ -175,15 +294,7 @@ def _run_system(system, config: StudyConfig, out: Path, force: bool, say, given:
         dyn_keys.append(key)
     timings["dynamics"] = time.perf_counter() - t
 
-    # --- where evaluation runs ----------------------------------------------------------------------
-    if system.has_true_dynamics:
-        eval_kw: dict[str, Any] = {"n_starts": config.n_starts, "seed": config.seed + 1000}
-        evaluated_on = "true dynamics, starts drawn from X0"
-    else:  # dataset-only: the learned model, from the first states of episodes it was not trained on
-        _, val, test = ds.split(seed=base.split_seed)
-        firsts = np.stack([x[0] for d in (val, test) for x, _ in d.episodes()])
-        eval_kw = {"x0s": jax.numpy.asarray(firsts, DTYPE), "step": models[0]}
-        evaluated_on = f"learned model 0, from the first states of the {len(firsts)} held-out episodes"
+    eval_kw, evaluated_on = _eval_setup(system, config, ds, models[0])
 
     def run_eval(ctrl):
         return evaluate(system, ctrl, criterion=criterion, **eval_kw)
@@ -206,7 +317,7 @@ def _run_system(system, config: StudyConfig, out: Path, force: bool, say, given:
     methods_out: dict[str, Any] = {}
     curves: dict[str, Any] = {}
     t = time.perf_counter()
-    for method in METHODS:
+    for method in config.methods:
         pol, met, train_time = policy_for(method, 0)
         say(f"{name}: evaluating {method}")
         ev, traj = run_eval(PolicyController(pol))
@@ -225,30 +336,20 @@ def _run_system(system, config: StudyConfig, out: Path, force: bool, say, given:
         summary = {**ev.summary(), "config": config.mpc.to_json()}  # its wall time is in timings_s
         return summary, ev, traj
 
-    notes: list[str] = []
     if "mpc" in config.baselines:
         t = time.perf_counter()
         summary, ev, traj = evaluate_mpc(0)
         methods_out["mpc"] = summary
         curves["mpc"] = _curves(ev, traj)
         timings["mpc"] = time.perf_counter() - t
-    if "cql" in config.baselines:
-        t = time.perf_counter()
-        got = _cql(system, ds, data_key, config, out / "cql", force, say, run_eval)
-        if isinstance(got, str):
-            notes.append(got)
-        else:
-            summary, ev, traj = got
-            methods_out["cql"] = summary
-            curves["cql"] = _curves(ev, traj)
-        timings["cql"] = time.perf_counter() - t
 
     family_rows = []
     if len(models) > 1:
         t = time.perf_counter()
         for i in range(len(models)):
             row = {"test_mse": dyn_reports[i]["test_mse"], "methods": {}}
-            for method in ("contraction", "no_contraction") + (("mpc",) if "mpc" in config.baselines else ()):
+            for method in [m for m in ("contraction", "no_contraction") if m in config.methods] + (
+                    ["mpc"] if "mpc" in config.baselines else []):
                 if i == 0:
                     row["methods"][method] = methods_out[method]
                     continue
@@ -264,20 +365,45 @@ def _run_system(system, config: StudyConfig, out: Path, force: bool, say, given:
     pendulum_traces = None
     if isinstance(system, DoublePendulum):
         pendulum_traces = _pendulum_traces(system, models[0], policy_for("contraction", 0)[0], config.seed)
+    return {"timings_s": timings, "criterion": criterion.to_json(), "evaluated_on": evaluated_on,
+            "dynamics": dyn_reports[0], "methods": methods_out, "curves": curves, "model_family": family_rows,
+            "pendulum_traces": pendulum_traces}
 
+
+def _finish(system, config: StudyConfig, out: Path, ds: Dataset, core: dict, cql: dict | str | None, say) -> dict:
+    """Evaluate CQL (trained by :func:`_cql_stage`), draw the figures and assemble the system's summary."""
+    timings = {"data": core["data"], **core["timings_s"]}
+    methods_out, curves, notes = dict(core["methods"]), dict(core["curves"]), []
+    if isinstance(cql, str):
+        notes.append(cql)
+    elif cql is not None:
+        t = time.perf_counter()
+        model0 = None if system.has_true_dynamics else LearnedDynamics.load(out / "dynamics_0" / "model",
+                                                                            n=system.n, m=system.m)
+        eval_kw, _ = _eval_setup(system, config, ds, model0)
+        from .cql import CQLController, load_cql
+
+        say(f"{system.name}: evaluating CQL")
+        algo = load_cql(out / "cql" / "cql", n=system.n, m=system.m)
+        ev, traj = evaluate(system, CQLController(algo, system), criterion=Criterion.from_json(core["criterion"]),
+                            **eval_kw)
+        methods_out["cql"] = {**ev.summary(), "train_time_s": cql["train_time_s"], "config": cql["config"]}
+        curves["cql"] = _curves(ev, traj)
+        timings["cql"] = cql["stage_time_s"] + time.perf_counter() - t
     from .report import system_figures
-    figures = system_figures(out.parent / "figures", system, curves, family_rows, pendulum_traces)
+    figures = system_figures(out.parent / "figures", system, curves, core["model_family"], core["pendulum_traces"],
+                             ratio=core["criterion"]["ratio"])
     return {
-        "system": name,
+        "system": system.name,
         "settings": system.describe(),
         "data": {"episodes": ds.num_episodes, "transitions": len(ds),
                  **{k: v for k, v in ds.info.items() if k not in ("generator_settings", "system_card")}},
-        "dynamics": dyn_reports[0],
-        "criterion": criterion.to_json(),
-        "evaluated_on": evaluated_on,
+        "dynamics": core["dynamics"],
+        "criterion": core["criterion"],
+        "evaluated_on": core["evaluated_on"],
         "has_true_dynamics": bool(system.has_true_dynamics),
         "methods": methods_out,
-        "model_family": family_rows,
+        "model_family": core["model_family"],
         "figures": figures,
         "notes": notes,
         "timings_s": timings,
@@ -286,16 +412,20 @@ def _run_system(system, config: StudyConfig, out: Path, force: bool, say, given:
 
 def _curves(ev, traj) -> dict[str, Any]:
     """What the figures need of one method's evaluation."""
-    return {"error": ev.error, "initial": ev.initial_error, "converged": ev.converged_error,
-            "position_error": ev.position_error, "states": traj.states}
+    # plain arrays: they travel between processes
+    return {"error": np.asarray(ev.error), "initial": np.asarray(ev.initial_error),
+            "converged": np.asarray(ev.converged_error),
+            "position_error": None if ev.position_error is None else np.asarray(ev.position_error),
+            "states": np.asarray(traj.states)}
 
 
-def _cql(system, ds, data_key, config: StudyConfig, folder: Path, force: bool, say, run_eval):
-    """Train (or load the cached) CQL and evaluate it; a string explains why it was skipped."""
+def _cql_stage(system, ds, data_key, config: StudyConfig, folder: Path, force: bool, say) -> dict | str:
+    """Train CQL (or find it cached); a string explains why it was skipped."""
     from .errors import MissingExtra
 
+    t = time.perf_counter()
     try:
-        from .cql import CQLConfig, CQLController, load_cql, require_extra, save_cql, train_cql
+        from .cql import CQLConfig, require_extra, save_cql, train_cql
 
         require_extra()
     except MissingExtra as exc:
@@ -303,17 +433,14 @@ def _cql(system, ds, data_key, config: StudyConfig, folder: Path, force: bool, s
     cfg = CQLConfig(steps=config.cql_steps, seed=config.seed)
     stage = _Stage(folder, _key(data_key, cfg.to_json()), force)
     if stage.cached:
-        algo = load_cql(folder / "cql", n=system.n, m=system.m)
         train_time = json.loads((folder / "stage.json").read_text())["train_time_s"]
     else:
         say(f"{system.name}: CQL ({cfg.steps} steps)")
         res = train_cql(ds, system, cfg, checkpoint_dir=folder)
         save_cql(folder / "cql", res.algo, system, cfg)
         stage.done(train_time_s=res.train_time_s)
-        algo, train_time = res.algo, res.train_time_s
-    say(f"{system.name}: evaluating CQL")
-    ev, traj = run_eval(CQLController(algo, system))
-    return {**ev.summary(), "train_time_s": train_time, "config": cfg.to_json()}, ev, traj
+        train_time = res.train_time_s
+    return {"train_time_s": train_time, "config": cfg.to_json(), "stage_time_s": time.perf_counter() - t}
 
 
 def _rate_on_data(system, model, policy, metric, states, seed, n_points: int = 1024) -> dict[str, float]:
@@ -339,4 +466,4 @@ def _pendulum_traces(system, model, policy, seed):
     ctrl = PolicyController(policy)
     true = rollout(system.step, ctrl, x0s, system.horizon).states
     learned = rollout(lambda x, u: model(x, u), ctrl, x0s.astype(DTYPE), system.horizon).states
-    return {"true": true, "learned": learned}
+    return {"true": np.asarray(true), "learned": np.asarray(learned)}
