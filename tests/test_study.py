@@ -20,12 +20,16 @@ def test_smoke_study_writes_valid_metrics_and_caches(tmp_path):
     assert (tmp_path / "report.md").exists()
     figures = sorted(p.name for p in (tmp_path / "figures").iterdir())
     assert "car_error_vs_time.png" in figures and "car_rmse_vs_model_error.png" in figures
-    # nothing changed: every stage comes from the cache
+    evaluations = {p: p.stat().st_mtime_ns for p in tmp_path.glob("car/*/evaluation.json")}
+    # every policy, both MPC models and CQL (when installed) were evaluated once
+    assert len(evaluations) == 3 + 2 + 2 + ("cql" in doc["methods"])
+    # nothing changed: every stage and every evaluation comes from the cache
     t0 = time.perf_counter()
     run_study(["car"], config, tmp_path)
     assert time.perf_counter() - t0 < first
     again = json.loads((tmp_path / "metrics.json").read_text())
-    assert again["methods"] == doc["methods"]
+    assert again["methods"] == doc["methods"] and again["model_family"] == doc["model_family"]
+    assert {p: p.stat().st_mtime_ns for p in tmp_path.glob("car/*/evaluation.json")} == evaluations
 
 
 def test_schema_rejects_missing_keys():
@@ -67,3 +71,22 @@ def test_quick_study_is_deterministic(tmp_path):
     a = json.loads((tmp_path / "a" / "metrics.json").read_text())
     b = json.loads((tmp_path / "b" / "metrics.json").read_text())
     assert _strip_times(a) == _strip_times(b)
+
+
+def test_study_config_refuses_unknown_methods_and_needs_the_contraction_policy():
+    from contractlearn.errors import InputError
+
+    with pytest.raises(InputError, match="methods"):
+        StudyConfig(methods=("contraction", "lqr"))
+    with pytest.raises(InputError, match="including 'contraction'"):
+        StudyConfig(methods=("no_contraction",))
+
+
+def test_a_reduced_study_says_so_in_its_report():
+    from contractlearn.report import _budget_note
+
+    assert _budget_note(StudyConfig()) == []
+    assert _budget_note(StudyConfig(seed=3)) == []  # another seed is not a smaller budget
+    note = " ".join(_budget_note(StudyConfig.quick()))
+    assert "policy_steps 200 (full study: 2000)" in note and "cql_steps 150 (full study: 5000)" in note
+    assert "methods ('contraction', 'no_contraction')" in note

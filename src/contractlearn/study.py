@@ -20,7 +20,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from ._io import write_json
+from ._io import write_json, write_npz
 from .config import FrozenConfig
 from .contraction import PolicyConfig, closed_loop, contraction_rates, train_policy
 from .controllers import PolicyController
@@ -153,7 +153,7 @@ def _run_system(system, config: StudyConfig, out: Path, force: bool, say, given:
     ds, data_key, t_data = _data_stage(system, config, out, force, say, given, spec)
     core = _core_stages(system, config, out, force, say, ds, data_key)
     cql = _cql_stage(system, ds, data_key, config, out / "cql", force, say) if "cql" in config.baselines else None
-    return _finish(system, config, out, ds, {"data": t_data, **core}, cql, say)
+    return _finish(system, config, out, ds, {"data": t_data, **core}, cql, say, force)
 
 
 def _run_in_workers(specs: list[str], config: StudyConfig, out: Path, force: bool, say, workers: int) -> dict:
@@ -174,7 +174,7 @@ def _run_in_workers(specs: list[str], config: StudyConfig, out: Path, force: boo
         spec, system = systems[name]
         ds, _ = _load_data(out / name, system)
         core = {"data": done[f"{name} data"], **done[f"{name} models"]}
-        return _finish(system, config, out / name, ds, core, done.get(f"{name} CQL"), say)
+        return _finish(system, config, out / name, ds, core, done.get(f"{name} CQL"), say, force)
 
     jobs = []
     for name, (spec, system) in systems.items():
@@ -307,40 +307,49 @@ def _core_stages(system, config: StudyConfig, out: Path, force: bool, say, ds: D
         stage = _Stage(folder, key, force)
         if stage.cached:
             pol, met, _ = load_policy(folder / "policy", system)
-            return pol, met, json.loads((folder / "stage.json").read_text())["train_time_s"]
+            return pol, met, json.loads((folder / "stage.json").read_text())["train_time_s"], key
         say(f"{name}: {method} policy on model {model_index + 1}")
         res = train_policy(system, models[model_index], ds.states, cfg, checkpoint_dir=folder)
         save_policy(folder / "policy", res.policy, res.metric, system, {"config": cfg.to_json()})
         stage.done(train_time_s=res.train_time_s)
-        return res.policy, res.metric, res.train_time_s
+        return res.policy, res.metric, res.train_time_s, key
+
+    eval_id = _key(config.n_starts, config.seed, criterion.to_json(), evaluated_on, data_key)
+
+    def evaluate_policy(method: str, model_index: int, with_rate: bool) -> tuple[dict, dict]:
+        pol, met, train_time, key = policy_for(method, model_index)
+
+        def run():
+            say(f"{name}: evaluating {method} on model {model_index + 1}")
+            ev, traj = run_eval(PolicyController(pol))
+            summary = ev.summary()
+            if with_rate and met is not None:
+                summary.update(_rate_on_data(system, models[model_index], pol, met, ds.states, config.seed))
+            return summary, _curves(ev, traj)
+
+        summary, curve = _evaluation(out / f"policy_{method}_{model_index}", _key(key, eval_id), force, run)
+        return {**summary, "train_time_s": train_time}, curve
 
     methods_out: dict[str, Any] = {}
     curves: dict[str, Any] = {}
     t = time.perf_counter()
     for method in config.methods:
-        pol, met, train_time = policy_for(method, 0)
-        say(f"{name}: evaluating {method}")
-        ev, traj = run_eval(PolicyController(pol))
-        summary = ev.summary()
-        summary["train_time_s"] = train_time
-        if met is not None:
-            summary.update(_rate_on_data(system, models[0], pol, met, ds.states, config.seed))
-        methods_out[method] = summary
-        curves[method] = _curves(ev, traj)
+        methods_out[method], curves[method] = evaluate_policy(method, 0, with_rate=True)
     timings["policies_and_evaluation"] = time.perf_counter() - t
 
-    def evaluate_mpc(model_index: int):
-        say(f"{name}: MPC on model {model_index + 1}")
-        ctrl = MPCController.for_system(system, models[model_index], config.mpc)
-        ev, traj = run_eval(ctrl)
-        summary = {**ev.summary(), "config": config.mpc.to_json()}  # its wall time is in timings_s
-        return summary, ev, traj
+    def evaluate_mpc(model_index: int) -> tuple[dict, dict]:
+        def run():
+            say(f"{name}: MPC on model {model_index + 1}")
+            ctrl = MPCController.for_system(system, models[model_index], config.mpc)
+            ev, traj = run_eval(ctrl)
+            return {**ev.summary(), "config": config.mpc.to_json()}, _curves(ev, traj)  # wall time: timings_s
+
+        return _evaluation(out / f"mpc_{model_index}", _key(dyn_keys[model_index], config.mpc.to_json(), eval_id),
+                           force, run)
 
     if "mpc" in config.baselines:
         t = time.perf_counter()
-        summary, ev, traj = evaluate_mpc(0)
-        methods_out["mpc"] = summary
-        curves["mpc"] = _curves(ev, traj)
+        methods_out["mpc"], curves["mpc"] = evaluate_mpc(0)
         timings["mpc"] = time.perf_counter() - t
 
     family_rows = []
@@ -356,21 +365,21 @@ def _core_stages(system, config: StudyConfig, out: Path, force: bool, say, ds: D
                 if method == "mpc":
                     row["methods"][method] = evaluate_mpc(i)[0]
                     continue
-                pol, met, _ = policy_for(method, i)
-                ev, _ = run_eval(PolicyController(pol))
-                row["methods"][method] = ev.summary()
+                summary, _ = evaluate_policy(method, i, with_rate=False)
+                row["methods"][method] = {k: v for k, v in summary.items() if k != "train_time_s"}
             family_rows.append(row)
         timings["family"] = time.perf_counter() - t
 
     pendulum_traces = None
     if isinstance(system, DoublePendulum):
         pendulum_traces = _pendulum_traces(system, models[0], policy_for("contraction", 0)[0], config.seed)
-    return {"timings_s": timings, "criterion": criterion.to_json(), "evaluated_on": evaluated_on,
+    return {"timings_s": timings, "criterion": criterion.to_json(), "evaluated_on": evaluated_on, "eval_id": eval_id,
             "dynamics": dyn_reports[0], "methods": methods_out, "curves": curves, "model_family": family_rows,
             "pendulum_traces": pendulum_traces}
 
 
-def _finish(system, config: StudyConfig, out: Path, ds: Dataset, core: dict, cql: dict | str | None, say) -> dict:
+def _finish(system, config: StudyConfig, out: Path, ds: Dataset, core: dict, cql: dict | str | None, say,
+            force: bool) -> dict:
     """Evaluate CQL (trained by :func:`_cql_stage`), draw the figures and assemble the system's summary."""
     timings = {"data": core["data"], **core["timings_s"]}
     methods_out, curves, notes = dict(core["methods"]), dict(core["curves"]), []
@@ -378,17 +387,21 @@ def _finish(system, config: StudyConfig, out: Path, ds: Dataset, core: dict, cql
         notes.append(cql)
     elif cql is not None:
         t = time.perf_counter()
-        model0 = None if system.has_true_dynamics else LearnedDynamics.load(out / "dynamics_0" / "model",
-                                                                            n=system.n, m=system.m)
-        eval_kw, _ = _eval_setup(system, config, ds, model0)
-        from .cql import CQLController, load_cql
 
-        say(f"{system.name}: evaluating CQL")
-        algo = load_cql(out / "cql" / "cql", n=system.n, m=system.m)
-        ev, traj = evaluate(system, CQLController(algo, system), criterion=Criterion.from_json(core["criterion"]),
-                            **eval_kw)
-        methods_out["cql"] = {**ev.summary(), "train_time_s": cql["train_time_s"], "config": cql["config"]}
-        curves["cql"] = _curves(ev, traj)
+        def run():
+            from .cql import CQLController, load_cql
+
+            model0 = None if system.has_true_dynamics else LearnedDynamics.load(out / "dynamics_0" / "model",
+                                                                                n=system.n, m=system.m)
+            eval_kw, _ = _eval_setup(system, config, ds, model0)
+            say(f"{system.name}: evaluating CQL")
+            algo = load_cql(out / "cql" / "cql", n=system.n, m=system.m)
+            ev, traj = evaluate(system, CQLController(algo, system), criterion=Criterion.from_json(core["criterion"]),
+                                **eval_kw)
+            return ev.summary(), _curves(ev, traj)
+
+        summary, curves["cql"] = _evaluation(out / "cql", _key(cql["key"], core["eval_id"]), force, run)
+        methods_out["cql"] = {**summary, "train_time_s": cql["train_time_s"], "config": cql["config"]}
         timings["cql"] = cql["stage_time_s"] + time.perf_counter() - t
     from .report import system_figures
     figures = system_figures(out.parent / "figures", system, curves, core["model_family"], core["pendulum_traces"],
@@ -408,6 +421,25 @@ def _finish(system, config: StudyConfig, out: Path, ds: Dataset, core: dict, cql
         "notes": notes,
         "timings_s": timings,
     }
+
+
+def _evaluation(folder: Path, key: str, force: bool, run) -> tuple[dict, dict]:
+    """``run()``'s (summary, curves), cached beside the stage it evaluates.
+
+    ``evaluation.npz`` (the curves, and the key) is written before ``evaluation.json`` (the summary, and
+    the key); a pair is used only when both keys match, so a kill between the two writes is harmless.
+    """
+    marker, arrays = folder / "evaluation.json", folder / "evaluation.npz"
+    if not force and marker.exists() and arrays.exists():
+        doc = json.loads(marker.read_text())
+        with np.load(arrays) as f:
+            if doc.get("key") == key and str(f["key"]) == key:
+                curves = {k: f[k] for k in f.files if k != "key"}
+                return doc["summary"], {"position_error": None, **curves}
+    summary, curves = run()
+    write_npz(arrays, key=np.asarray(key), **{k: v for k, v in curves.items() if v is not None})
+    write_json(marker, {"key": key, "summary": summary})
+    return summary, curves
 
 
 def _curves(ev, traj) -> dict[str, Any]:
@@ -431,7 +463,8 @@ def _cql_stage(system, ds, data_key, config: StudyConfig, folder: Path, force: b
     except MissingExtra as exc:
         return f"CQL skipped: {exc}"
     cfg = CQLConfig(steps=config.cql_steps, seed=config.seed)
-    stage = _Stage(folder, _key(data_key, cfg.to_json()), force)
+    key = _key(data_key, cfg.to_json())
+    stage = _Stage(folder, key, force)
     if stage.cached:
         train_time = json.loads((folder / "stage.json").read_text())["train_time_s"]
     else:
@@ -440,7 +473,7 @@ def _cql_stage(system, ds, data_key, config: StudyConfig, folder: Path, force: b
         save_cql(folder / "cql", res.algo, system, cfg)
         stage.done(train_time_s=res.train_time_s)
         train_time = res.train_time_s
-    return {"train_time_s": train_time, "config": cfg.to_json(), "stage_time_s": time.perf_counter() - t}
+    return {"train_time_s": train_time, "config": cfg.to_json(), "stage_time_s": time.perf_counter() - t, "key": key}
 
 
 def _rate_on_data(system, model, policy, metric, states, seed, n_points: int = 1024) -> dict[str, float]:
