@@ -36,7 +36,7 @@ def system_figures(folder: Path, system, curves: dict[str, Any], family_rows, pe
     names = []
     t = np.arange(system.horizon + 1) * system.dt
     fig, axes = plt.subplots(1, 2 if system.position_indices else 1, figsize=(11 if system.position_indices else 6, 4), squeeze=False)
-    for ax, key, title in zip(axes[0], ("error", "position_error"), ("full-state error ||x - x_r||", "position error ||p - p_r|| (m)")):
+    for ax, key, title in zip(axes[0], ("error", "position_error"), ("full-state error ||x - x_r|| (SI units, mixed)", "position error ||p - p_r|| (m)")):
         for method, c in curves.items():
             e = c[key]
             if e is None:
@@ -63,7 +63,7 @@ def system_figures(folder: Path, system, curves: dict[str, Any], family_rows, pe
     span = np.array([np.nanmin(first), np.nanmax(first)])
     ax.plot(span, ratio * span, "k--", lw=0.8, label=f"stabilised below this line ({ratio:.0%} of initial)")
     ax.set_yscale("log")
-    ax.set_xlabel("initial error ||x_0 - x_r||")
+    ax.set_xlabel("initial error ||x_0 - x_r|| (SI units, mixed)")
     ax.set_ylabel("converged error (mean of last 10 steps)")
     ax.set_title(f"{system.name}: converged against initial error"
                  + ("" if system.has_true_dynamics else " (on the learned model)"))
