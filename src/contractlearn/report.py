@@ -31,7 +31,8 @@ def _save(fig, path: Path) -> str:
     return path.name
 
 
-def system_figures(folder: Path, system, curves: dict[str, Any], family_rows, pendulum, ratio: float = 0.1) -> list[str]:
+def system_figures(folder: Path, system, curves: dict[str, Any], family_rows, pendulum, ratio: float = 0.1,
+                   min_fraction: float = 0.9) -> list[str]:
     folder = Path(folder)
     names = []
     t = np.arange(system.horizon + 1) * system.dt
@@ -82,14 +83,18 @@ def system_figures(folder: Path, system, curves: dict[str, Any], family_rows, pe
             # tens of times a stabilising one's, which a linear axis flattens to a line at zero)
             low = np.minimum(sd, 0.9 * np.asarray(rm))
             line = ax.errorbar(mse, rm, yerr=[low, sd], marker="o", capsize=3, label=LABELS.get(method, method))
-            for x, y, good in zip(mse, rm, ok):
-                if not good:
-                    ax.annotate("N/A", (x, y), textcoords="offset points", xytext=(4, 4), fontsize=8, color=line[0].get_color())
+            # N/A models get an open marker: text labels of several methods piled up at one model
+            bad = [i for i, good in enumerate(ok) if not good]
+            ax.scatter([mse[i] for i in bad], [rm[i] for i in bad], s=36, zorder=3, facecolors="white",
+                       edgecolors=line[0].get_color(), linewidths=1.5)
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("model one-step test MSE")
         ax.set_ylabel("tracking-error RMSE (mean ± std over starts)")
-        ax.set_title(f"{system.name}: RMSE against model quality (N/A: < 90% stabilised)")
+        ax.scatter([], [], s=36, facecolors="white", edgecolors="grey", linewidths=1.5,
+                   label=f"open marker: N/A (< {min_fraction:.0%} stabilised)")
+        ax.margins(x=0.08)
+        ax.set_title(f"{system.name}: RMSE against model quality")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
         names.append(_save(fig, folder / f"{system.name}_rmse_vs_model_error.png"))

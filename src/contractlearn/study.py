@@ -405,7 +405,7 @@ def _finish(system, config: StudyConfig, out: Path, ds: Dataset, core: dict, cql
         timings["cql"] = cql["stage_time_s"] + time.perf_counter() - t
     from .report import system_figures
     figures = system_figures(out.parent / "figures", system, curves, core["model_family"], core["pendulum_traces"],
-                             ratio=core["criterion"]["ratio"])
+                             ratio=core["criterion"]["ratio"], min_fraction=core["criterion"]["min_fraction"])
     return {
         "system": system.name,
         "settings": system.describe(),
