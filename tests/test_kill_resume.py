@@ -107,7 +107,7 @@ def test_policy_training(tmp_path, car_data):
 
 def test_reproduce(tmp_path):
     ref, run = tmp_path / "ref", tmp_path / "run"
-    args = ["reproduce", "--system", "car", "--smoke", "--no-family", "--baselines", "", "--out"]
+    args = ["reproduce", "--system", "car", "--smoke", "--no-family", "--baselines", "", "--workers", "2", "--out"]
     _run(args + [str(ref)])
     _kill_when(args + [str(run)], (run / "car" / "dynamics_0" / "stage.json").exists, (0.0, 4.0))
     assert not (run / "metrics.json").exists()

@@ -47,12 +47,13 @@ def _strip_times(doc):
     return doc
 
 
-def test_smoke_study_is_deterministic_and_independent_of_workers(tmp_path):
-    """Two runs from scratch, every stage (iLQR data, the family, three policies, MPC, CQL), one in this
-    process and one on two worker processes: identical metrics.json apart from wall times."""
+def test_smoke_study_is_deterministic(tmp_path):
+    """Two runs from scratch, every stage (iLQR data, the family, three policies, MPC, CQL): identical
+    metrics.json apart from wall times. (Two runs on worker processes are compared the same way by
+    test_kill_resume.py::test_reproduce, through the CLI.)"""
     config = StudyConfig.smoke().replace(family_systems=("car",))
-    run_study(["car"], config, tmp_path / "a", workers=1)
-    run_study(["car"], config, tmp_path / "b", workers=2)
+    run_study(["car"], config, tmp_path / "a")
+    run_study(["car"], config, tmp_path / "b")
     a = json.loads((tmp_path / "a" / "metrics.json").read_text())
     b = json.loads((tmp_path / "b" / "metrics.json").read_text())
     assert "cql" in a["methods"] or any("CQL skipped" in n for n in a["notes"])

@@ -9,7 +9,10 @@ than one process can.
 Workers are spawned, not forked: a forked JAX runtime deadlocks. Each worker runs XLA on one thread,
 so that two workers do not fight over two cores, and quits when the process that started it dies, so
 that a killed study leaves no stray training behind. A job whose worker raised re-raises in the
-caller, as the same exception where it can be pickled.
+caller, as the same exception where it can be rebuilt from its arguments.
+
+Jobs and results cross the process boundary through multiprocessing's pipe, which pickles: only
+between this process and the workers it spawned, never from a file.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ from __future__ import annotations
 import dataclasses
 import multiprocessing
 import os
-import pickle
+import copy
 import queue as queue_mod
 import threading
 import time
@@ -90,8 +93,8 @@ def _call(name: str, fn: Callable, args: tuple):
         return "ok", fn(*args), ""
     except BaseException as exc:  # noqa: BLE001  (sent back and re-raised by the caller)
         tb = traceback.format_exc()
-        try:
-            pickle.loads(pickle.dumps(exc))
+        try:  # the pipe rebuilds the exception from its reduction, as a deep copy does
+            copy.deepcopy(exc)
         except Exception:  # noqa: BLE001
             exc = JobFailed(f"{type(exc).__name__}: {exc}")
         return "error", exc, tb

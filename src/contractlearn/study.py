@@ -102,8 +102,9 @@ def run_study(systems: list, config: StudyConfig, out: Path, *, force: bool = Fa
     evaluated closed-loop on the learned model from held-out episodes' first states, and the report says
     what that cannot check.
 
-    ``workers`` processes run independent stages side by side; a stage's result does not depend on
-    it. ``None`` picks two on a CPU with two or more cores and one on an accelerator
+    ``workers`` processes run independent stages side by side. A worker runs XLA on one thread, which
+    rounds some reductions differently from two, so results agree with a one-process run only to
+    rounding (which training can grow to about 1e-3 in an RMSE); each setting is deterministic. ``None`` picks two on a CPU with two or more cores and one on an accelerator
     (:func:`contractlearn._jobs.default_workers`; ``reproduce`` does this). Workers are spawned, so a
     script that asks for more than one must call this under ``if __name__ == "__main__":``. Systems
     given as objects, and a given dataset, run in this process.
@@ -432,7 +433,7 @@ def _evaluation(folder: Path, key: str, force: bool, run) -> tuple[dict, dict]:
     marker, arrays = folder / "evaluation.json", folder / "evaluation.npz"
     if not force and marker.exists() and arrays.exists():
         doc = json.loads(marker.read_text())
-        with np.load(arrays) as f:
+        with np.load(arrays, allow_pickle=False) as f:
             if doc.get("key") == key and str(f["key"]) == key:
                 curves = {k: f[k] for k in f.files if k != "key"}
                 return doc["summary"], {"position_error": None, **curves}
