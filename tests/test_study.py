@@ -91,3 +91,33 @@ def test_a_reduced_study_says_so_in_its_report():
     note = " ".join(_budget_note(StudyConfig.quick()))
     assert "policy_steps 200 (full study: 2000)" in note and "cql_steps 150 (full study: 5000)" in note
     assert "methods ('contraction', 'no_contraction')" in note
+
+
+def _method(rmse, std, ok, n=256):
+    return {"rmse_mean": rmse, "rmse_std": std, "stabilizing": ok, "n_starts": n, "converged_error_median": 0.01,
+            "stabilized_fraction": 1.0 if ok else 0.0}
+
+
+def test_claims_are_verdicts_of_tests_not_of_orderings():
+    from contractlearn.report import _claims
+
+    def verdicts(c, nc, fam=()):
+        return {k: v.split(" (")[0] for k, v in _claims({"methods": {"contraction": c, "no_contraction": nc},
+                                                          "model_family": list(fam)})}
+
+    # equal spreads within sampling error: F(255, 255) for 0.414^2 / 0.413^2 has p of about 0.97
+    assert verdicts(_method(1.0, 0.413, True), _method(1.0, 0.414, True))["lower variance"] == "not distinguishable"
+    assert verdicts(_method(1.0, 0.2, True), _method(1.0, 0.4, True))["lower variance"] == "holds"
+    assert verdicts(_method(1.0, 0.4, True), _method(1.0, 0.2, True))["lower variance"] == "does not hold"
+    # a family where contraction fails on model 4 and the ablation still stabilises there
+    oks = [(True, True), (True, True), (True, True), (False, True), (False, False)]
+    fam = [{"test_mse": 10.0 ** -k, "methods": {"contraction": _method(1.3, 0.4, a), "no_contraction": _method(1.3, 0.4, b)}}
+           for k, (a, b) in enumerate(oks)]
+    v = verdicts(_method(1.0, 0.4, True), _method(1.0, 0.4, True), fam)
+    assert v["N/A pattern: contraction stabilises where the ablation does not"] == "does not hold"
+    assert v["degrades gracefully with model error"] == "does not hold"
+    fam[3]["methods"]["contraction"]["stabilizing"] = True
+    fam[3]["methods"]["no_contraction"]["stabilizing"] = False
+    v = verdicts(_method(1.0, 0.4, True), _method(1.0, 0.4, True), fam)
+    assert v["N/A pattern: contraction stabilises where the ablation does not"] == "holds"
+    assert v["degrades gracefully with model error"] == "holds"

@@ -232,18 +232,34 @@ def _claims(r: dict) -> list[tuple[str, str]]:
                 f"{verdict} ({c['rmse_mean']:.3f} vs {nc['rmse_mean']:.3f}; 2 s.e. = {2 * se:.3f})"))
     out.append(("lower converged error", f"{'holds' if c['converged_error_median'] < nc['converged_error_median'] else 'does not hold'} "
                 f"({c['converged_error_median']:.3g} vs {nc['converged_error_median']:.3g} median)"))
-    out.append(("lower variance", f"{'holds' if c['rmse_std'] < nc['rmse_std'] else 'does not hold'} (RMSE std {c['rmse_std']:.3f} vs {nc['rmse_std']:.3f})"))
+    # an F-test of the two variances over the starts (two-sided, 5%): 0.413 against 0.414 is no finding
+    from scipy.stats import f as f_dist
+
+    ratio = (nc["rmse_std"] / max(c["rmse_std"], 1e-300)) ** 2
+    p = float(2 * min(f_dist.sf(ratio, n - 1, n - 1), f_dist.cdf(ratio, n - 1, n - 1)))
+    verdict = ("not distinguishable" if p >= 0.05 else "holds" if ratio > 1 else "does not hold")
+    out.append(("lower variance", f"{verdict} (RMSE std {c['rmse_std']:.3f} vs {nc['rmse_std']:.3f}; F-test p = {p:.2g})"))
     fam = r["model_family"]
     if fam:
         cr = [row["methods"]["contraction"]["rmse_mean"] for row in fam]
         ncr = [row["methods"]["no_contraction"]["rmse_mean"] for row in fam]
-        growth_c, growth_nc = cr[-1] / cr[0], ncr[-1] / ncr[0]
-        out.append(("degrades gracefully with model error", f"{'holds' if growth_c < growth_nc else 'does not hold'} "
-                    f"(RMSE grows x{growth_c:.2f} vs x{growth_nc:.2f} from best to worst model)"))
-        na_c = [not row["methods"]["contraction"]["stabilizing"] for row in fam]
-        na_nc = [not row["methods"]["no_contraction"]["stabilizing"] for row in fam]
+        ok_c = [row["methods"]["contraction"]["stabilizing"] for row in fam]
+        ok_nc = [row["methods"]["no_contraction"]["stabilizing"] for row in fam]
+        # how far down the family each still stabilises; the RMSE growth alone says nothing once both fail
+        last_c = max((i + 1 for i, good in enumerate(ok_c) if good), default=0)
+        last_nc = max((i + 1 for i, good in enumerate(ok_nc) if good), default=0)
+        verdict = "holds" if last_c > last_nc else "does not hold" if last_c < last_nc else "not distinguishable"
+        out.append(("degrades gracefully with model error",
+                    f"{verdict} (still stabilising up to model {last_c} of {len(fam)} against {last_nc}; RMSE "
+                    f"grows x{cr[-1] / cr[0]:.2f} vs x{ncr[-1] / ncr[0]:.2f} from best to worst model)"))
+        only_c = [i + 1 for i, (a, b) in enumerate(zip(ok_c, ok_nc)) if a and not b]
+        only_nc = [i + 1 for i, (a, b) in enumerate(zip(ok_c, ok_nc)) if b and not a]
+        verdict = ("holds" if only_c and not only_nc else "does not hold" if only_nc and not only_c else
+                   "mixed" if only_c else "not shown (the two are N/A on the same models)")
         out.append(("N/A pattern: contraction stabilises where the ablation does not",
-                    f"contraction N/A on {sum(na_c)} of {len(fam)} models, no contraction on {sum(na_nc)}"))
+                    f"{verdict} (contraction N/A on {len(fam) - sum(ok_c)} of {len(fam)} models, no contraction "
+                    f"on {len(fam) - sum(ok_nc)}; only contraction stabilises on models {only_c or 'none'}, "
+                    f"only the ablation on {only_nc or 'none'})"))
     rate = (f"rate variant: {m['contraction_rate']['rho_lt_1_fraction']:.0%}" if "contraction_rate" in m
             else "the rate variant was not run")
     out.append(("the paper's averaged criterion certifies contraction",
