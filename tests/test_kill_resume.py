@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from metrics_util import strip_times
 
 CLI = [sys.executable, "-c", "from contractlearn.cli import main; main()"]
 ENV = {**os.environ, "PYTHONHASHSEED": "0"}
@@ -114,17 +115,8 @@ def test_reproduce(tmp_path):
     _run(args + [str(run)])
     a = json.loads((ref / "metrics.json").read_text())
     b = json.loads((run / "metrics.json").read_text())
-    assert _strip_times(a) == _strip_times(b)
+    assert strip_times(a) == strip_times(b)
     assert _no_temporaries(run) == []
-
-
-def _strip_times(doc):
-    if isinstance(doc, dict):
-        return {k: _strip_times(v) for k, v in doc.items()
-                if not (k.endswith("time_s") or k.endswith("_per_s") or k == "timings_s" or k == "elapsed_s")}
-    if isinstance(doc, list):
-        return [_strip_times(v) for v in doc]
-    return doc
 
 
 CQL_SCRIPT = """

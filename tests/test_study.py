@@ -6,6 +6,7 @@ import pytest
 import contractlearn  # noqa: F401
 from contractlearn.schema import validate_metrics
 from contractlearn.study import StudyConfig, run_study
+from metrics_util import strip_times
 
 
 def test_smoke_study_writes_valid_metrics_and_caches(tmp_path):
@@ -38,15 +39,6 @@ def test_schema_rejects_missing_keys():
                           "model_family": [], "methods": {"contraction": {"rmse_mean": 1.0}}})
 
 
-def _strip_times(doc):
-    if isinstance(doc, dict):
-        return {k: _strip_times(v) for k, v in doc.items()
-                if not (k.endswith("time_s") or k.endswith("_per_s") or k in ("timings_s", "elapsed_s"))}
-    if isinstance(doc, list):
-        return [_strip_times(v) for v in doc]
-    return doc
-
-
 def test_smoke_study_is_deterministic(tmp_path):
     """Two runs from scratch, every stage (iLQR data, the family, three policies, MPC, CQL): identical
     metrics.json apart from wall times. (Two runs on worker processes are compared the same way by
@@ -57,7 +49,7 @@ def test_smoke_study_is_deterministic(tmp_path):
     a = json.loads((tmp_path / "a" / "metrics.json").read_text())
     b = json.loads((tmp_path / "b" / "metrics.json").read_text())
     assert "cql" in a["methods"] or any("CQL skipped" in n for n in a["notes"])
-    assert _strip_times(a) == _strip_times(b)
+    assert strip_times(a) == strip_times(b)
 
 
 @pytest.mark.slow
@@ -71,7 +63,7 @@ def test_quick_study_is_deterministic(tmp_path):
                         "car", "--quick", "--out", str(tmp_path / name)], check=True, capture_output=True)
     a = json.loads((tmp_path / "a" / "metrics.json").read_text())
     b = json.loads((tmp_path / "b" / "metrics.json").read_text())
-    assert _strip_times(a) == _strip_times(b)
+    assert strip_times(a) == strip_times(b)
 
 
 def test_study_config_refuses_unknown_methods_and_needs_the_contraction_policy():
