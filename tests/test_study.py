@@ -21,7 +21,11 @@ def test_smoke_study_writes_valid_metrics_and_caches(tmp_path):
     assert (tmp_path / "report.md").exists()
     figures = sorted(p.name for p in (tmp_path / "figures").iterdir())
     assert "car_error_vs_time.png" in figures and "car_rmse_vs_model_error.png" in figures
-    evaluations = {p: p.stat().st_mtime_ns for p in tmp_path.glob("car/*/evaluation.json")}
+    def evaluation_markers():
+        paths = [*tmp_path.glob("car/*/evaluation/stage.json"), *tmp_path.glob("car/mpc_*/stage.json")]
+        return {p: p.stat().st_mtime_ns for p in paths}
+
+    evaluations = evaluation_markers()
     # every policy, both MPC models and CQL (when installed) were evaluated once
     assert len(evaluations) == 3 + 2 + 2 + ("cql" in doc["methods"])
     # nothing changed: every stage and every evaluation comes from the cache
@@ -30,7 +34,7 @@ def test_smoke_study_writes_valid_metrics_and_caches(tmp_path):
     assert time.perf_counter() - t0 < first
     again = json.loads((tmp_path / "metrics.json").read_text())
     assert again["methods"] == doc["methods"] and again["model_family"] == doc["model_family"]
-    assert {p: p.stat().st_mtime_ns for p in tmp_path.glob("car/*/evaluation.json")} == evaluations
+    assert evaluation_markers() == evaluations
 
 
 def test_schema_rejects_missing_keys():
@@ -113,3 +117,17 @@ def test_claims_are_verdicts_of_tests_not_of_orderings():
     v = verdicts(_method(1.0, 0.4, True), _method(1.0, 0.4, True), fam)
     assert v["N/A pattern: contraction stabilises where the ablation does not"] == "holds"
     assert v["degrades gracefully with model error"] == "holds"
+
+
+def test_a_stage_being_redone_has_no_marker_until_it_is_done(tmp_path):
+    from contractlearn.study import _Stage
+
+    _Stage(tmp_path, "key-1", force=False).done(train_time_s=1.5)
+    again = _Stage(tmp_path, "key-1", force=False)
+    assert again.cached and again.info["train_time_s"] == 1.5
+    # another key: until done, no marker vouches for the half-rewritten folder (a kill here is harmless)
+    redo = _Stage(tmp_path, "key-2", force=False)
+    assert not redo.cached and not (tmp_path / "stage.json").exists()
+    assert not _Stage(tmp_path, "key-1", force=False).cached
+    redo.done()
+    assert _Stage(tmp_path, "key-2", force=False).cached and not _Stage(tmp_path, "key-2", force=True).cached

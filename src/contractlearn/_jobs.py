@@ -104,7 +104,8 @@ def run_jobs(jobs: list[Job], workers: int, *, on_message: Callable[[dict[str, s
              results: dict[str, Any] | None = None) -> dict[str, Any]:
     """Run ``jobs`` (a graph, through ``after``) on ``workers`` processes; return each job's result by name.
 
-    ``on_message(status)`` gets, after every change, the latest message of each running job. Results
+    ``on_message(status)`` gets, after every change, the latest message of each running job (its name
+    until it reports one). Results
     go into ``results`` (a new dict by default) as jobs finish, so that a local job can read them.
     """
     names = {j.name for j in jobs}
@@ -130,7 +131,7 @@ def run_jobs(jobs: list[Job], workers: int, *, on_message: Callable[[dict[str, s
             for job in ready:
                 if job.local:
                     pending.remove(job)
-                    status[job.name] = "running"
+                    status[job.name] = job.name
                     show()
                     results[job.name] = job.fn(*job.args)
                     status.pop(job.name, None)
@@ -138,7 +139,7 @@ def run_jobs(jobs: list[Job], workers: int, *, on_message: Callable[[dict[str, s
                 elif len(running) < workers:
                     pending.remove(job)
                     running[job.name] = pool.apply_async(_call, (job.name, job.fn, job.args))
-                    status[job.name] = "starting"
+                    status[job.name] = job.name  # until the job reports
                     show()
             if pending and not running and not ready:
                 raise ValueError(f"jobs {[j.name for j in pending]} wait on each other")

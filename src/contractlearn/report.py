@@ -12,6 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ._io import atomic_path, write_text  # noqa: E402
+from .evaluation import Criterion  # noqa: E402
 
 LABELS = {"contraction": "contraction (paper loss)", "contraction_rate": "contraction (rate variant)",
           "no_contraction": "no contraction", "mpc": "MPC (iLQR)", "cql": "CQL"}
@@ -31,8 +32,8 @@ def _save(fig, path: Path) -> str:
     return path.name
 
 
-def system_figures(folder: Path, system, curves: dict[str, Any], family_rows, pendulum, ratio: float = 0.1,
-                   min_fraction: float = 0.9) -> list[str]:
+def system_figures(folder: Path, system, curves: dict[str, Any], family_rows, pendulum,
+                   criterion: Criterion = Criterion()) -> list[str]:
     folder = Path(folder)
     names = []
     t = np.arange(system.horizon + 1) * system.dt
@@ -62,7 +63,8 @@ def system_figures(folder: Path, system, curves: dict[str, Any], family_rows, pe
         ax.scatter(c["initial"], np.where(np.isfinite(c["converged"]), c["converged"], np.nan), s=8, alpha=0.6, label=LABELS.get(method, method))
     first = next(iter(curves.values()))["initial"]
     span = np.array([np.nanmin(first), np.nanmax(first)])
-    ax.plot(span, ratio * span, "k--", lw=0.8, label=f"stabilised below this line ({ratio:.0%} of initial)")
+    ax.plot(span, criterion.ratio * span, "k--", lw=0.8,
+            label=f"stabilised below this line ({criterion.ratio:.0%} of initial)")
     ax.set_yscale("log")
     ax.set_xlabel("initial error ||x_0 - x_r|| (SI units, mixed)")
     ax.set_ylabel("converged error (mean of last 10 steps)")
@@ -92,7 +94,7 @@ def system_figures(folder: Path, system, curves: dict[str, Any], family_rows, pe
         ax.set_xlabel("model one-step test MSE")
         ax.set_ylabel("tracking-error RMSE (mean ± std over starts)")
         ax.scatter([], [], s=36, facecolors="white", edgecolors="grey", linewidths=1.5,
-                   label=f"open marker: N/A (< {min_fraction:.0%} stabilised)")
+                   label=f"open marker: N/A (< {criterion.min_fraction:.0%} stabilised)")
         ax.margins(x=0.08)
         ax.set_title(f"{system.name}: RMSE against model quality")
         ax.grid(True, which="both", alpha=0.3)
@@ -210,7 +212,7 @@ def _budget_note(config) -> list[str]:
     mine = config.to_json()
     cut = [f"{k} {mine[k]} (full study: {full[k]})" for k in
            ("episodes", "data_max_iter", "dynamics_steps", "policy_steps", "family_size", "n_starts", "cql_steps",
-            "methods") if k in full and mine[k] != full[k]]
+            "methods") if mine[k] != full[k]]
     if not cut:
         return []
     return [f"**A reduced study.** It ran with smaller budgets than the full study: {'; '.join(cut)}. Its numbers "

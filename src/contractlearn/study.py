@@ -84,13 +84,22 @@ def _key(*parts: Any) -> str:
 
 
 class _Stage:
+    """A stage's folder and its marker ``stage.json`` (the key, and what :meth:`done` recorded).
+
+    The marker is written last when the stage is done and removed first when it is redone, so a
+    kill in between never leaves a marker vouching for files of another key.
+    """
+
     def __init__(self, folder: Path, key: str, force: bool):
-        self.folder, self.key = folder, key
-        marker = folder / "stage.json"
-        self.cached = (not force) and marker.exists() and json.loads(marker.read_text()).get("key") == key
+        self.folder, self.key, self.marker = folder, key, folder / "stage.json"
+        doc = json.loads(self.marker.read_text()) if self.marker.exists() else {}
+        self.cached = not force and doc.get("key") == key
+        self.info = doc if self.cached else {}
+        if not self.cached:
+            self.marker.unlink(missing_ok=True)
 
     def done(self, **info: Any) -> None:
-        write_json(self.folder / "stage.json", {"key": self.key, **info})
+        write_json(self.marker, {"key": self.key, **info})
 
 
 def run_study(systems: list, config: StudyConfig, out: Path, *, force: bool = False, progress=None,
@@ -149,12 +158,18 @@ def _dataset_digest(ds: Dataset) -> str:
 def _run_system(system, config: StudyConfig, out: Path, force: bool, say, given: Dataset | None = None,
                 spec: str | None = None) -> dict:
     """One system's whole study, every stage in this process."""
-    spec = portable_spec(spec)
-    write_json(out / "system.json", {"spec": spec, "card": system.describe()})
+    spec = _write_system(out, spec, system)
     ds, data_key, t_data = _data_stage(system, config, out, force, say, given, spec)
     core = _core_stages(system, config, out, force, say, ds, data_key)
     cql = _cql_stage(system, ds, data_key, config, out / "cql", force, say) if "cql" in config.baselines else None
     return _finish(system, config, out, ds, {"data": t_data, **core}, cql, say, force)
+
+
+def _write_system(folder: Path, spec: str | None, system) -> str | None:
+    """Record in ``system.json`` how to rebuild the system (``certify`` and ``export`` read it); return the spec."""
+    spec = portable_spec(spec)
+    write_json(folder / "system.json", {"spec": spec, "card": system.describe()})
+    return spec
 
 
 def _run_in_workers(specs: list[str], config: StudyConfig, out: Path, force: bool, say, workers: int) -> dict:
@@ -164,10 +179,8 @@ def _run_in_workers(specs: list[str], config: StudyConfig, out: Path, force: boo
 
     systems = {}
     for item in specs:
-        spec = portable_spec(item)
-        system = make_system(spec)
-        write_json(out / system.name / "system.json", {"spec": spec, "card": system.describe()})
-        systems[system.name] = (spec, system)
+        system = make_system(item)
+        systems[system.name] = (_write_system(out / system.name, item, system), system)
     cfg = config.to_json()
     done: dict[str, Any] = {}  # run_jobs fills it as jobs finish; the summaries read it
 
@@ -193,7 +206,7 @@ def _run_in_workers(specs: list[str], config: StudyConfig, out: Path, force: boo
         jobs.append(Job(f"{name} summary", summary, (name,), after=after, local=True))
 
     def on_message(status: dict[str, str]) -> None:
-        say(" | ".join(job if msg in ("starting", "running") else msg for job, msg in status.items()) or "study")
+        say(" | ".join(status.values()) or "study")
 
     results = run_jobs(jobs, workers, on_message=on_message, results=done)
     return {name: results[f"{name} summary"] for name in systems}
@@ -308,7 +321,7 @@ def _core_stages(system, config: StudyConfig, out: Path, force: bool, say, ds: D
         stage = _Stage(folder, key, force)
         if stage.cached:
             pol, met, _ = load_policy(folder / "policy", system)
-            return pol, met, json.loads((folder / "stage.json").read_text())["train_time_s"], key
+            return pol, met, stage.info["train_time_s"], key
         say(f"{name}: {method} policy on model {model_index + 1}")
         res = train_policy(system, models[model_index], ds.states, cfg, checkpoint_dir=folder)
         save_policy(folder / "policy", res.policy, res.metric, system, {"config": cfg.to_json()})
@@ -328,7 +341,8 @@ def _core_stages(system, config: StudyConfig, out: Path, force: bool, say, ds: D
                 summary.update(_rate_on_data(system, models[model_index], pol, met, ds.states, config.seed))
             return summary, _curves(ev, traj)
 
-        summary, curve = _evaluation(out / f"policy_{method}_{model_index}", _key(key, eval_id), force, run)
+        summary, curve = _evaluation(out / f"policy_{method}_{model_index}" / "evaluation", _key(key, eval_id), force,
+                                     run)
         return {**summary, "train_time_s": train_time}, curve
 
     methods_out: dict[str, Any] = {}
@@ -401,12 +415,12 @@ def _finish(system, config: StudyConfig, out: Path, ds: Dataset, core: dict, cql
                                 **eval_kw)
             return ev.summary(), _curves(ev, traj)
 
-        summary, curves["cql"] = _evaluation(out / "cql", _key(cql["key"], core["eval_id"]), force, run)
+        summary, curves["cql"] = _evaluation(out / "cql" / "evaluation", _key(cql["key"], core["eval_id"]), force, run)
         methods_out["cql"] = {**summary, "train_time_s": cql["train_time_s"], "config": cql["config"]}
         timings["cql"] = cql["stage_time_s"] + time.perf_counter() - t
     from .report import system_figures
     figures = system_figures(out.parent / "figures", system, curves, core["model_family"], core["pendulum_traces"],
-                             ratio=core["criterion"]["ratio"], min_fraction=core["criterion"]["min_fraction"])
+                             Criterion.from_json(core["criterion"]))
     return {
         "system": system.name,
         "settings": system.describe(),
@@ -425,21 +439,15 @@ def _finish(system, config: StudyConfig, out: Path, ds: Dataset, core: dict, cql
 
 
 def _evaluation(folder: Path, key: str, force: bool, run) -> tuple[dict, dict]:
-    """``run()``'s (summary, curves), cached beside the stage it evaluates.
-
-    ``evaluation.npz`` (the curves, and the key) is written before ``evaluation.json`` (the summary, and
-    the key); a pair is used only when both keys match, so a kill between the two writes is harmless.
-    """
-    marker, arrays = folder / "evaluation.json", folder / "evaluation.npz"
-    if not force and marker.exists() and arrays.exists():
-        doc = json.loads(marker.read_text())
-        with np.load(arrays, allow_pickle=False) as f:
-            if doc.get("key") == key and str(f["key"]) == key:
-                curves = {k: f[k] for k in f.files if k != "key"}
-                return doc["summary"], {"position_error": None, **curves}
+    """``run()``'s (summary, curves), cached as a stage of its own: ``folder/stage.json`` holds the
+    summary and ``folder/curves.npz`` the curves."""
+    stage = _Stage(folder, key, force)
+    if stage.cached:
+        with np.load(folder / "curves.npz", allow_pickle=False) as f:
+            return stage.info["summary"], {"position_error": None, **{k: f[k] for k in f.files}}
     summary, curves = run()
-    write_npz(arrays, key=np.asarray(key), **{k: v for k, v in curves.items() if v is not None})
-    write_json(marker, {"key": key, "summary": summary})
+    write_npz(folder / "curves.npz", **{k: v for k, v in curves.items() if v is not None})
+    stage.done(summary=summary)
     return summary, curves
 
 
@@ -467,7 +475,7 @@ def _cql_stage(system, ds, data_key, config: StudyConfig, folder: Path, force: b
     key = _key(data_key, cfg.to_json())
     stage = _Stage(folder, key, force)
     if stage.cached:
-        train_time = json.loads((folder / "stage.json").read_text())["train_time_s"]
+        train_time = stage.info["train_time_s"]
     else:
         say(f"{system.name}: CQL ({cfg.steps} steps)")
         res = train_cql(ds, system, cfg, checkpoint_dir=folder)
