@@ -101,15 +101,17 @@ def dynamics(work: Path, quick: bool) -> dict:
 
 def policy(work: Path, quick: bool, loss: str = "paper") -> dict:
     from contractlearn.contraction import PolicyConfig, train_policy
+    from contractlearn.methods import LOSSES
     from contractlearn.systems import Drone
 
     ds = _drone_data(work, quick)
     model = _drone_model(work, quick)
-    cfg = PolicyConfig(loss=loss, steps=300 if quick else 800, log_every=100, checkpoint_every=10**9)  # type: ignore[arg-type]
+    cfg = PolicyConfig(objective=LOSSES[loss].objective, steps=300 if quick else 800, log_every=100,
+                       checkpoint_every=10**9)
     clock = _Clock()
     train_policy(Drone(), model, ds.states, cfg, progress=clock)
     r = clock.rates()
-    return {"system": "drone", "loss": cfg.loss, "batch": cfg.batch_size, "k": cfg.k, "steps_per_s": r["median_rate"],
+    return {"system": "drone", "loss": loss, "batch": cfg.batch_size, "k": cfg.k, "steps_per_s": r["median_rate"],
             "ms_per_step": 1e3 / r["median_rate"], "compile_s": r["compile_s"], "peak_mib": _peak_mib()}
 
 

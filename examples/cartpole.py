@@ -52,7 +52,7 @@ def cartpole():
 
 
 def main(smoke: bool = False) -> dict:
-    from contractlearn import DynamicsConfig, PolicyConfig, PolicyController, evaluate, fit_dynamics, train_policy
+    from contractlearn import DynamicsConfig, PolicyConfig, PolicyController, RateLoss, evaluate, fit_dynamics, train_policy
     from contractlearn.certify import CertifyConfig, certify
     from contractlearn.data.generate import ILQRDataConfig, generate_dataset
 
@@ -65,7 +65,7 @@ def main(smoke: bool = False) -> dict:
     model, fit = fit_dynamics(data, angle_indices=system.angle_indices, config=DynamicsConfig(steps=size["dyn"]))
     print(f"dynamics: one-step test MSE {fit.test_mse:.3g}")
 
-    trained = train_policy(system, model, data.states, PolicyConfig(loss="rate", steps=size["pol"]))
+    trained = train_policy(system, model, data.states, PolicyConfig(objective=RateLoss(), steps=size["pol"]))
     evaluation, _ = evaluate(system, PolicyController(trained.policy), n_starts=size["starts"], seed=1)
     summary = evaluation.summary()
     print(f"policy on the true cart-pole: RMSE {summary['rmse_mean']:.3f}, "

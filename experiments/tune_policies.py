@@ -20,6 +20,7 @@ from pathlib import Path
 import contractlearn  # noqa: F401
 from contractlearn._io import write_json
 from contractlearn.contraction import PolicyConfig, train_policy
+from contractlearn.methods import CONTRACTION, NO_CONTRACTION
 from contractlearn.controllers import PolicyController
 from contractlearn.data import Dataset
 from contractlearn.dynamics import LearnedDynamics
@@ -27,10 +28,18 @@ from contractlearn.evaluation import evaluate
 from contractlearn.policy import load_policy, save_policy
 from contractlearn.systems import make_system
 
+# (method, settings of PolicyConfig, settings of the objective)
 GRIDS = {
-    "contraction": {"k": (40, 60), "lambda_": (0.05, 0.1)},
-    "no-contraction": {"ablation_horizon": (40, 60), "ablation_discount": (0.95, 1.0)},
+    CONTRACTION.name: ({"k": (40, 60), "lambda_": (0.05, 0.1)}, {}),
+    NO_CONTRACTION.name: ({}, {"horizon": (40, 60), "discount": (0.95, 1.0)}),
 }
+OBJECTIVES = {CONTRACTION.name: CONTRACTION.objective, NO_CONTRACTION.name: NO_CONTRACTION.objective}
+
+
+def _config(method: str, steps: int, settings: dict) -> PolicyConfig:
+    outer, inner = GRIDS[method]
+    objective = OBJECTIVES[method].replace(**{k: v for k, v in settings.items() if k in inner})
+    return PolicyConfig(objective=objective, steps=steps, **{k: v for k, v in settings.items() if k in outer})
 
 
 def main(argv=None) -> int:
@@ -46,9 +55,10 @@ def main(argv=None) -> int:
     model = LearnedDynamics.load(a.dynamics / "model", n=system.n, m=system.m)
     out = json.loads((a.out / "tuning.json").read_text()) if (a.out / "tuning.json").exists() else {"trials": []}
     done = {json.dumps(t["config"], sort_keys=True) for t in out["trials"]}
-    for method, grid in GRIDS.items():
+    for method, (outer, inner) in GRIDS.items():
+        grid = {**outer, **inner}
         for values in itertools.product(*grid.values()):
-            cfg = PolicyConfig(method=method, steps=a.steps, **dict(zip(grid, values)))  # type: ignore[arg-type]
+            cfg = _config(method, a.steps, dict(zip(grid, values)))
             if json.dumps(cfg.to_json(), sort_keys=True) in done:
                 continue
             t0 = time.perf_counter()

@@ -17,11 +17,15 @@ SECTIONS = {
     "contractlearn.data": ["Dataset"],
     "contractlearn.data.generate": ["ILQRDataConfig", "generate_dataset"],
     "contractlearn.data.csv_io": ["load_csv", "save_csv"],
-    "contractlearn.mpc": ["MPCConfig", "MPCController"],
+    "contractlearn.mpc": ["MPCConfig", "MPCController", "LQRTerminal", "WeightTerminal"],
+    "contractlearn.methods": ["Method", "PolicyMethod", "MPCMethod", "CQLMethod", "get", "from_cli"],
+    "contractlearn.lipschitz": ["SampledMax", "ReverseWeibullUpper", "NaiveBound"],
     "contractlearn.certify": ["CertifyConfig", "Certificate", "certify"],
     "contractlearn.envs": ["ContractLearnEnv", "policy_actor"],
     "contractlearn.export": ["export_numpy", "verify_numpy", "as_float64"],
-    "contractlearn.study": ["StudyConfig", "run_study"],
+    "contractlearn.study": ["StudyConfig", "run_study", "StudyProgress", "RunFolder", "LocalExecutor",
+                            "ProcessExecutor", "RayExecutor", "make_executor"],
+    "contractlearn.results": ["StudyResult", "SystemResult", "MethodResult", "FamilyRow", "Skipped"],
 }
 OUT = Path(__file__).resolve().parents[1] / "docs" / "api.md"
 

@@ -117,13 +117,13 @@ B_DI = np.array([[0.005], [0.1]])
 
 
 def test_rate_variant_learns_a_certificate_on_a_linear_system():
-    from contractlearn.contraction import PolicyConfig, closed_loop, contraction_rate, train_policy
+    from contractlearn.contraction import PolicyConfig, RateLoss, closed_loop, contraction_rate, train_policy
 
     system = _DoubleIntegrator()
     model = _LinearModel(jnp.asarray(A_DI, DTYPE), jnp.asarray(B_DI, DTYPE))
     scaling = StateScaling.from_box(system.state_box)
     xs = jax.random.uniform(jax.random.PRNGKey(0), (512, 2), DTYPE, -1.5, 1.5)
-    cfg = PolicyConfig(loss="rate", steps=400, batch_size=256, k=10, n_starts=16, policy_width=32, metric_width=32,
+    cfg = PolicyConfig(objective=RateLoss(), steps=400, batch_size=256, k=10, n_starts=16, policy_width=32, metric_width=32,
                        log_every=100, checkpoint_every=10**9)
     res = train_policy(system, model, np.asarray(xs), cfg)
     g = closed_loop(model, res.policy)
@@ -142,12 +142,12 @@ def test_rate_variant_learns_a_certificate_on_a_linear_system():
 
 
 def test_policy_training_resumes_from_its_checkpoint(tmp_path):
-    from contractlearn.contraction import PolicyConfig, train_policy
+    from contractlearn.contraction import PolicyConfig, RateLoss, train_policy
 
     system = _DoubleIntegrator()
     model = _LinearModel(jnp.asarray(A_DI, DTYPE), jnp.asarray(B_DI, DTYPE))
     xs = np.asarray(jax.random.uniform(jax.random.PRNGKey(0), (256, 2), DTYPE, -1.5, 1.5))
-    cfg = PolicyConfig(loss="rate", steps=120, batch_size=64, k=5, n_starts=8, policy_width=16, metric_width=16,
+    cfg = PolicyConfig(objective=RateLoss(), steps=120, batch_size=64, k=5, n_starts=8, policy_width=16, metric_width=16,
                        log_every=20, checkpoint_every=40)
     whole = train_policy(system, model, xs, cfg)
 

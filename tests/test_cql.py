@@ -80,24 +80,61 @@ def test_short_fit_acts_inside_u_and_reloads_identically(tmp_path):
     raw = res.algo.predict(xs.astype(np.float32))
     assert ((raw >= lo - 1e-5) & (raw <= hi + 1e-5)).all()  # in U by construction, before any clip
     save_cql(tmp_path / "cql", res.algo, car, cfg)
-    again = load_cql(tmp_path / "cql", n=car.n, m=car.m)
+    again = load_cql(tmp_path / "cql", car)
     np.testing.assert_array_equal(again.predict(xs.astype(np.float32)), raw)
 
 
-def test_tampered_model_file_is_not_unpickled(tmp_path):
+def test_tampered_model_file_is_refused(tmp_path):
     from contractlearn.cql import CQLConfig, load_cql, save_cql, train_cql
+    from contractlearn.systems import Drone
 
     ds, car = _tiny()
     cfg = CQLConfig(steps=2, batch_size=8, hidden=(8,))
     save_cql(tmp_path / "cql", train_cql(ds, car, cfg).algo, car, cfg)
-    with open(tmp_path / "cql.d3", "ab") as f:
+    with open(tmp_path / "cql.pt", "ab") as f:
         f.write(b"tampered")
     with pytest.raises(CheckpointError, match="sha256|does not match"):
-        load_cql(tmp_path / "cql")
+        load_cql(tmp_path / "cql", car)
     with pytest.raises(CheckpointError, match="m = 2"):
-        (tmp_path / "cql.d3").unlink()
+        (tmp_path / "cql.pt").unlink()
         save_cql(tmp_path / "cql", train_cql(ds, car, cfg).algo, car, cfg)
-        load_cql(tmp_path / "cql", m=4)
+        load_cql(tmp_path / "cql", Drone())
+
+
+class _RunsCode:
+    """Unpickling this calls ``exec``: what a planted model file would do."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return exec, (f"open({self.marker!r}, 'w').write('ran')",)
+
+
+def test_a_planted_pickle_is_refused_without_running(tmp_path):
+    """A pickle that runs code when loaded, planted under the model's name with a header that vouches
+    for it (hash and all), as anyone who edits a run folder could: loading refuses it, and its code
+    never runs. The same for the training checkpoint."""
+    import json
+    import pickle
+
+    from contractlearn._io import file_sha256
+    from contractlearn.cql import CQLConfig, load_cql, save_cql, train_cql
+
+    ds, car = _tiny()
+    cfg = CQLConfig(steps=2, batch_size=8, hidden=(8,), checkpoint_every=1)
+    save_cql(tmp_path / "cql", train_cql(ds, car, cfg, checkpoint_dir=tmp_path).algo, car, cfg)
+    marker = tmp_path / "marker"
+    for weights, header in ((tmp_path / "cql.pt", tmp_path / "cql.json"),
+                            (tmp_path / "cql_train.pt", tmp_path / "cql_train.json")):
+        weights.write_bytes(pickle.dumps(_RunsCode(marker)))
+        doc = json.loads(header.read_text())
+        header.write_text(json.dumps({**doc, "sha256": file_sha256(weights)}))
+    with pytest.raises(CheckpointError, match="weights-only"):
+        load_cql(tmp_path / "cql", car)
+    with pytest.raises(CheckpointError, match="weights-only"):
+        train_cql(ds, car, cfg, checkpoint_dir=tmp_path)
+    assert not marker.exists()
 
 
 def test_same_seed_gives_the_same_cql_policy():

@@ -166,8 +166,8 @@ def test_ilqr_that_does_not_converge_is_counted(small_data):
 
 
 def test_no_reader_unpickles():
-    """Every np.load refuses pickles; pickle, torch.load and d3rlpy's loader appear only in cql.py, behind
-    the hash check of a file contractlearn wrote."""
+    """Every np.load refuses pickles; torch.load appears only in cql.py, and only weights-only; nothing
+    uses d3rlpy's pickle loader or its own load_model (whose torch.load trusts the default)."""
     unpicklers = re.compile(r"import pickle|pickle\.loads?\(|torch\.load\(|load_learnable\(|allow_pickle=True|"
                             r"import dill|joblib\.load|load_model\(")
     for path in SRC.rglob("*.py"):
@@ -176,10 +176,7 @@ def test_no_reader_unpickles():
             assert "allow_pickle=False" in call, f"{path}: {call}"
         found = unpicklers.findall(text)
         if path.name == "cql.py":
-            assert sorted(found) == ["load_learnable(", "load_model("], found
-            body = text[text.index("def load_cql"):]
-            assert body.index("file_sha256(file_path) != header.get(\"sha256\")") < body.index("load_learnable(")
-            body = text[text.index("def train_cql"):]
-            assert body.index("file_sha256(ckpt.with_suffix(\".pt\")) != header.get(\"sha256\")") < body.index("load_model(")
+            assert sorted(found) == ["import pickle", "torch.load("], found
+            assert re.findall(r"torch\.load\([^)]*\)", text) == ['torch.load(path, map_location="cpu", weights_only=True)']
         else:
             assert not found, f"{path}: {found}"

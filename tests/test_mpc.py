@@ -7,7 +7,7 @@ import pytest
 
 import contractlearn  # noqa: F401
 from contractlearn.evaluation import rollout
-from contractlearn.mpc import MPCConfig, MPCController
+from contractlearn.mpc import LQRTerminal, MPCConfig, MPCController, WeightTerminal
 from contractlearn.systems import Car
 from contractlearn.systems.base import Box
 
@@ -17,11 +17,10 @@ A = np.array([[1.0, 0.1, 0.0], [0.0, 1.0, 0.1], [0.0, 0.0, 0.9]])
 B = np.array([[0.0, 0.0], [0.005, 0.0], [0.1, 0.05]])
 
 
-def _linear_mpc(horizon, constraint="none", terminal="weight", terminal_steps=100, half_x=(2.0, 1.0, 4.0), half_u=(1e3, 1e3)):
+def _linear_mpc(horizon, constraint="none", terminal=WeightTerminal(300.0), half_x=(2.0, 1.0, 4.0), half_u=(1e3, 1e3)):
     hx, hu = np.asarray(half_x), np.asarray(half_u)
     model = lambda x, u: jnp.asarray(A) @ x + jnp.asarray(B) @ u  # noqa: E731
-    cfg = MPCConfig(horizon=horizon, constraint=constraint, max_iter=20, kkt_tol=1e-10, terminal=terminal,
-                    terminal_weight=300.0, terminal_steps=terminal_steps)
+    cfg = MPCConfig(horizon=horizon, constraint=constraint, max_iter=20, kkt_tol=1e-10, terminal=terminal)
     mpc = MPCController(model, Box(-hx, hx), Box(-hu, hu), jnp.zeros(3), jnp.zeros(2), cfg)
     return mpc, hx, hu, cfg
 
@@ -32,11 +31,11 @@ def test_first_mpc_control_equals_finite_horizon_lqr(strategy):
     mpc, hx, hu, cfg = _linear_mpc(horizon)
     mpc = MPCController(mpc.model, mpc.state_box, mpc.control_box, mpc.x_ref, mpc.u_ref,
                         cfg.replace(strategy=strategy, chunk=2))
-    assert mpc.config.terminal == "weight"
+    assert mpc.config.terminal == WeightTerminal(300.0)
     # The MPC cost q ||x / h_x||^2 + r ||u / h_u||^2 is the LQ cost with diagonal Q, R.
     q = cfg.state_weight * np.diag(1 / hx**2)
     r = cfg.control_weight * np.diag(1 / hu**2)
-    qf = cfg.terminal_weight * np.diag(1 / hx**2)
+    qf = cfg.terminal.weight * np.diag(1 / hx**2)
     k0 = riccati_gains(A, B, q, r, qf, horizon)[0]
     x0s = jax.random.uniform(jax.random.PRNGKey(1), (5, 3), minval=-1.0, maxval=1.0, dtype=jnp.float64)
     u, _ = mpc.act(mpc.reset(x0s), x0s)
@@ -46,7 +45,7 @@ def test_first_mpc_control_equals_finite_horizon_lqr(strategy):
 def test_lqr_terminal_cost_gives_the_infinite_horizon_lqr_law():
     import scipy.linalg
 
-    mpc, hx, hu, cfg = _linear_mpc(3, terminal="lqr", terminal_steps=2000)
+    mpc, hx, hu, cfg = _linear_mpc(3, terminal=LQRTerminal(steps=2000))
     q = cfg.state_weight * np.diag(1 / hx**2)
     r = cfg.control_weight * np.diag(1 / hu**2)
     p = scipy.linalg.solve_discrete_are(A, B, q, r)

@@ -4,7 +4,8 @@ import time
 import pytest
 
 import contractlearn  # noqa: F401
-from contractlearn.schema import validate_metrics
+from contractlearn.errors import InputError
+from contractlearn.results import FamilyRow, MethodResult, StudyResult, SystemResult
 from contractlearn.study import StudyConfig, run_study
 from metrics_util import strip_times
 
@@ -16,7 +17,8 @@ def test_smoke_study_writes_valid_metrics_and_caches(tmp_path):
     run_study(["car"], config, tmp_path)
     first = time.perf_counter() - t0
     doc = json.loads((tmp_path / "metrics.json").read_text())
-    validate_metrics(doc)
+    result = StudyResult.from_json(doc)  # the schema
+    assert result.to_json() == doc  # and metrics.json is exactly its document
     assert len(doc["model_family"]) == 2
     assert (tmp_path / "report.md").exists()
     figures = sorted(p.name for p in (tmp_path / "figures").iterdir())
@@ -37,10 +39,17 @@ def test_smoke_study_writes_valid_metrics_and_caches(tmp_path):
     assert evaluation_markers() == evaluations
 
 
-def test_schema_rejects_missing_keys():
-    with pytest.raises(ValueError, match="methods.contraction.rmse_std"):
-        validate_metrics({"system": "car", "criterion": {}, "timings_s": {},
-                          "model_family": [], "methods": {"contraction": {"rmse_mean": 1.0}}})
+def test_schema_rejects_missing_keys_and_unknown_methods():
+    method = {"rmse_mean": 1.0, "rmse_std": 0.1, "stabilized_fraction": 1.0, "converged_error_median": 0.01,
+              "initial_error_median": 1.0, "stabilizing": True, "diverged_fraction": 0.0, "n_starts": 8}
+    doc = {"system": "car", "criterion": {}, "timings_s": {}, "model_family": [], "methods": {"contraction": method}}
+    assert StudyResult.from_json(doc).systems["car"].methods["contraction"].n_starts == 8
+    with pytest.raises(InputError, match="methods.contraction: field 'rmse_std': missing"):
+        StudyResult.from_json({**doc, "methods": {"contraction": {k: v for k, v in method.items() if k != "rmse_std"}}})
+    with pytest.raises(InputError, match="field 'mcp': unknown method"):
+        StudyResult.from_json({**doc, "methods": {"mcp": method}})
+    with pytest.raises(InputError, match="stabilized_fraction"):
+        StudyResult.from_json({**doc, "methods": {"contraction": {**method, "stabilized_fraction": 1.5}}})
 
 
 def test_smoke_study_is_deterministic(tmp_path):
@@ -71,12 +80,13 @@ def test_quick_study_is_deterministic(tmp_path):
 
 
 def test_study_config_refuses_unknown_methods_and_needs_the_contraction_policy():
-    from contractlearn.errors import InputError
-
     with pytest.raises(InputError, match="methods"):
         StudyConfig(methods=("contraction", "lqr"))
     with pytest.raises(InputError, match="including 'contraction'"):
         StudyConfig(methods=("no_contraction",))
+    # a misspelt baseline is an error, not a study without it
+    with pytest.raises(InputError, match="baselines"):
+        StudyConfig(baselines=("mcp",))
 
 
 def test_a_reduced_study_says_so_in_its_report():
@@ -86,48 +96,71 @@ def test_a_reduced_study_says_so_in_its_report():
     assert _budget_note(StudyConfig(seed=3)) == []  # another seed is not a smaller budget
     note = " ".join(_budget_note(StudyConfig.quick()))
     assert "policy_steps 200 (full study: 2000)" in note and "cql_steps 150 (full study: 5000)" in note
-    assert "methods ('contraction', 'no_contraction')" in note
+    assert "methods ['contraction', 'no_contraction']" in note
 
 
 def _method(rmse, std, ok, n=256):
-    return {"rmse_mean": rmse, "rmse_std": std, "stabilizing": ok, "n_starts": n, "converged_error_median": 0.01,
-            "stabilized_fraction": 1.0 if ok else 0.0}
+    return MethodResult(rmse_mean=rmse, rmse_std=std, stabilized_fraction=1.0 if ok else 0.0,
+                        converged_error_median=0.01, initial_error_median=1.0, stabilizing=ok, diverged_fraction=0.0,
+                        n_starts=n)
+
+
+def _system_result(methods, family=()):
+    return SystemResult("car", {}, {}, {}, {}, "true dynamics", True, methods, list(family), [], [], {})
 
 
 def test_claims_are_verdicts_of_tests_not_of_orderings():
-    from contractlearn.report import _claims
+    from contractlearn.report import claims
 
     def verdicts(c, nc, fam=()):
-        return {k: v.split(" (")[0] for k, v in _claims({"methods": {"contraction": c, "no_contraction": nc},
-                                                          "model_family": list(fam)})}
+        return {k: v.split(" (")[0] for k, v in claims(_system_result({"contraction": c, "no_contraction": nc}, fam))}
 
     # equal spreads within sampling error: F(255, 255) for 0.414^2 / 0.413^2 has p of about 0.97
     assert verdicts(_method(1.0, 0.413, True), _method(1.0, 0.414, True))["lower variance"] == "not distinguishable"
     assert verdicts(_method(1.0, 0.2, True), _method(1.0, 0.4, True))["lower variance"] == "holds"
     assert verdicts(_method(1.0, 0.4, True), _method(1.0, 0.2, True))["lower variance"] == "does not hold"
+
     # a family where contraction fails on model 4 and the ablation still stabilises there
-    oks = [(True, True), (True, True), (True, True), (False, True), (False, False)]
-    fam = [{"test_mse": 10.0 ** -k, "methods": {"contraction": _method(1.3, 0.4, a), "no_contraction": _method(1.3, 0.4, b)}}
-           for k, (a, b) in enumerate(oks)]
+    def family(oks):
+        return [FamilyRow(10.0 ** -k, {"contraction": _method(1.3, 0.4, a), "no_contraction": _method(1.3, 0.4, b)})
+                for k, (a, b) in enumerate(oks)]
+
+    fam = family([(True, True), (True, True), (True, True), (False, True), (False, False)])
     v = verdicts(_method(1.0, 0.4, True), _method(1.0, 0.4, True), fam)
     assert v["N/A pattern: contraction stabilises where the ablation does not"] == "does not hold"
     assert v["degrades gracefully with model error"] == "does not hold"
-    fam[3]["methods"]["contraction"]["stabilizing"] = True
-    fam[3]["methods"]["no_contraction"]["stabilizing"] = False
+    fam = family([(True, True), (True, True), (True, True), (True, False), (False, False)])
     v = verdicts(_method(1.0, 0.4, True), _method(1.0, 0.4, True), fam)
     assert v["N/A pattern: contraction stabilises where the ablation does not"] == "holds"
     assert v["degrades gracefully with model error"] == "holds"
 
 
 def test_a_stage_being_redone_has_no_marker_until_it_is_done(tmp_path):
-    from contractlearn.study import _Stage
+    from contractlearn.study.stages import Context, Stage
 
-    _Stage(tmp_path, "key-1", force=False).done(train_time_s=1.5)
-    again = _Stage(tmp_path, "key-1", force=False)
-    assert again.cached and again.info["train_time_s"] == 1.5
-    # another key: until done, no marker vouches for the half-rewritten folder (a kill here is harmless)
-    redo = _Stage(tmp_path, "key-2", force=False)
-    assert not redo.cached and not (tmp_path / "stage.json").exists()
-    assert not _Stage(tmp_path, "key-1", force=False).cached
-    redo.done()
-    assert _Stage(tmp_path, "key-2", force=False).cached and not _Stage(tmp_path, "key-2", force=True).cached
+    class Probe(Stage):
+        def __init__(self, key, info):
+            self.folder, self.label, self._key, self.info, self.runs = tmp_path, "probe", key, info, 0
+
+        @property
+        def key(self):
+            return self._key
+
+        def run(self):
+            self.runs += 1
+            # mid-run, no marker vouches for the half-rewritten folder (a kill here is harmless)
+            assert not (tmp_path / "stage.json").exists()
+            return "ran", self.info
+
+        def load(self, info):
+            return ("loaded", info["train_time_s"])
+
+    first = Probe("key-1", {"train_time_s": 1.5})
+    assert first.get(Context(None)) == "ran" and first.runs == 1
+    again = Probe("key-1", {"train_time_s": 9.9})
+    assert again.get(Context(None)) == ("loaded", 1.5) and again.runs == 0
+    redo = Probe("key-2", {"train_time_s": 2.5})
+    assert redo.get(Context(None)) == "ran" and redo.runs == 1
+    assert Probe("key-2", {}).get(Context(None)) == ("loaded", 2.5)
+    forced = Probe("key-2", {"train_time_s": 3.5})
+    assert forced.get(Context(None, force=True)) == "ran"

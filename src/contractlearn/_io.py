@@ -47,6 +47,20 @@ def write_json(path: str | os.PathLike, data: Any) -> None:
         tmp.write_text(json.dumps(data, indent=2, sort_keys=False, default=_default) + "\n")
 
 
+def read_json_object(path: str | os.PathLike, error: type = None, what: str = "a JSON object") -> dict[str, Any]:
+    """The JSON object in ``path``; an ``error`` (default :class:`InputError`) naming the file otherwise."""
+    from .errors import InputError
+
+    error = error or InputError
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise error(path, None, f"not valid JSON ({exc})") from None
+    if not isinstance(doc, dict):
+        raise error(path, None, f"expected {what}")
+    return doc
+
+
 def write_text(path: str | os.PathLike, text: str) -> None:
     with atomic_path(path) as tmp:
         tmp.write_text(text)

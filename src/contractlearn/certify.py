@@ -35,11 +35,10 @@ import numpy as np
 from .config import FrozenConfig
 from .contraction import LAPACK_CHUNK, closed_loop, contraction_rates, contraction_terms, sample_ball
 from .dynamics import DTYPE, LearnedDynamics
-from .lipschitz import LipschitzEstimate, mlp_bound, pair_slopes, reverse_weibull, spectral_norms
+from .lipschitz import CHOICES, LipschitzEstimate, mlp_bound, pair_slopes, reverse_weibull, spectral_norms
 from .policy import ContractionMetric, Policy
 from .scaling import StateScaling
 
-CHOICES = ("sampled", "evt", "naive")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -290,17 +289,16 @@ def certify(system, model: LearnedDynamics, policy: Policy, metric: ContractionM
     zs_data = (c_data[0] - cx) / hx
     zs_check = np.concatenate([rng.uniform(-1, 1, (config.state_samples, n)), zs_data])
     zeta, epsilon, prop2, verdict = {}, {}, {}, {}
-    for which in CHOICES:
-        l_c = lips["C"].choice(which)
-        l_ffp = lips["f_minus_fprime"].choice(which)
-        if which == "naive" and l_ffp is None:
-            l_ffp = lips["f_minus_fprime"].evt_upper  # f is unknown: no naive bound exists; use the EVT value
+    for choice in CHOICES:
+        which = choice.kind
+        l_c = choice.of(lips["C"])
+        l_ffp = choice.of_model_error(lips["f_minus_fprime"])
         if l_c is None:
             zeta[which], epsilon[which], prop2[which] = None, None, {"holds": None}
             continue
         zeta[which] = _zeta(zs_check, zs_data, c_data[1], l_c)
         epsilon[which] = e_max + l_ffp * d_cov
-        l_g, l_u = lips["g"].choice(which), lips["u"].choice(which)
+        l_g, l_u = choice.of(lips["g"]), choice.of(lips["u"])
         if l_g is None:
             prop2[which] = {"holds": None}
             continue
@@ -310,7 +308,7 @@ def certify(system, model: LearnedDynamics, policy: Policy, metric: ContractionM
             "largest_passing_L_f_minus_fprime": largest_passing_l_ffp(zeta[which], lam, e_max, d_cov, tau[which],
                                                                        l_g, l_u, n, gamma),
         }
-    for which in CHOICES:
+    for which in (c.kind for c in CHOICES):
         holds = prop2[which].get("holds")
         verdict[f"proposition2_{which}"] = ("holds: E[C] < 0 on the true system, if the estimates are upper bounds"
                                             if holds else "does not hold" if holds is not None else "not computed")

@@ -15,7 +15,7 @@ from typing import Any, Callable, TypeVar
 
 import equinox as eqx
 
-from ._io import atomic_path, file_sha256, write_json
+from ._io import atomic_path, file_sha256, read_json_object, write_json
 from .errors import CheckpointError
 
 FORMAT_VERSION = 1
@@ -82,13 +82,7 @@ def read_header(path: str | os.PathLike, *, kind: str | None = None) -> dict[str
 
 
 def _read_json(meta_path: Path) -> dict[str, Any]:
-    try:
-        header = json.loads(meta_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise CheckpointError(meta_path, None, f"corrupt checkpoint header, not valid JSON ({exc})") from None
-    if not isinstance(header, dict):
-        raise CheckpointError(meta_path, None, "corrupt checkpoint header, expected a JSON object")
-    return header
+    return read_json_object(meta_path, CheckpointError, "a JSON object (a checkpoint header)")
 
 
 def load_checkpoint(path: str | os.PathLike, skeleton: T) -> T:

@@ -2,24 +2,33 @@
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import hashlib
 import math
 import json
 import types
 import typing
-from typing import Any, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 from .errors import InputError
 
 C = TypeVar("C", bound="FrozenConfig")
 
 
+def _plain(value: Any) -> Any:
+    if isinstance(value, FrozenConfig):
+        return value.to_json()
+    if isinstance(value, (tuple, list)):
+        return [_plain(v) for v in value]  # as JSON reads it back, so a loaded header compares equal
+    return value
+
+
 class FrozenConfig:
     """Mixin for frozen dataclasses of plain values: round-trips through JSON exactly."""
 
     def to_json(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)  # type: ignore[call-overload]
+        return {f.name: _plain(getattr(self, f.name)) for f in dataclasses.fields(self)}  # type: ignore[arg-type]
 
     @classmethod
     def from_json(cls: type[C], data: dict[str, Any], *, source: str = "config") -> C:
@@ -91,3 +100,38 @@ def _coerce(hint: Any, value: Any, source: str, name: str) -> Any:
             raise InputError(source, name, f"expected a string, got {value!r}")
         return value
     return value
+
+
+class Strategy(FrozenConfig, metaclass=abc.ABCMeta):
+    """A frozen config with behaviour, one member of a family (a loss, a terminal cost, an estimator).
+
+    A family's root is a subclass without ``kind``; each member sets ``kind``, the tag that tells
+    members apart in JSON: ``{"kind": "rate", "margin": 0.02, ...}``. A field typed with the root
+    accepts any member, and ``Root.from_json`` builds the member its ``kind`` names.
+    """
+
+    kind: ClassVar[str]
+    _members: ClassVar[dict[str, type]]
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if "kind" not in cls.__dict__:
+            cls._members = {}
+            return
+        for base in cls.__mro__[1:]:
+            if "_members" in base.__dict__ and base is not Strategy:
+                base._members[cls.kind] = cls
+
+    def to_json(self) -> dict[str, Any]:
+        return {"kind": self.kind, **super().to_json()}
+
+    @classmethod
+    def from_json(cls: type[C], data: dict[str, Any], *, source: str = "config") -> C:
+        if not isinstance(data, dict):
+            raise InputError(source, None, f"expected a JSON object for {cls.__name__}, got {type(data).__name__}")
+        members = cls._members if "kind" not in cls.__dict__ else {cls.kind: cls}  # type: ignore[attr-defined]
+        kind = data.get("kind")
+        if kind not in members:
+            raise InputError(source, "kind", f"expected one of {sorted(members)}, got {kind!r}")
+        rest = {k: v for k, v in data.items() if k != "kind"}
+        return FrozenConfig.from_json.__func__(members[kind], rest, source=source)  # type: ignore[attr-defined]

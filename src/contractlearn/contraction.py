@@ -6,21 +6,23 @@ Everything is in box-scaled coordinates z (see :mod:`contractlearn.scaling`).
   E_{D'} [ ||Theta(x'_{t+1}) (x~'_{t+1} - x'_{t+1})|| - ||Theta(x_t) Delta x_t|| ].
 * ``tracking_loss`` (L_tr): mean over x_0 in Y of ||z'_k(x_0) - z_r|| after k model steps (the paper sums;
   the mean makes alpha independent of |Y|).
-* ``loss="rate"``: the variant that certifies what it claims. It penalises the exact discrete-time rate
-  rho(x) = sigma_max(Theta(g(x)) J(x) Theta(x)^+) above ``1 - margin`` at every sample, a hinge on
+The objective is a strategy (:class:`PolicyObjective`), holding only its own parameters:
+
+* :class:`PaperLoss`: the paper's L_u + alpha L_tr.
+* :class:`RateLoss`: the variant that certifies what it claims. It penalises the exact discrete-time
+  rate rho(x) = sigma_max(Theta(g(x)) J(x) Theta(x)^+) above ``1 - margin`` at every sample, a hinge on
   rho^2, instead of the averaged difference of norms (which can be met while rho > 1 everywhere).
-* ``loss="ratio"``: hinge on ||Theta' delta'|| / ||Theta delta|| above ``1 - margin`` at every sample.
-* :func:`train_no_contraction`: the same policy with no metric, trained on a discounted cumulative
-  tracking loss of k-step rollouts from the data points (paper Section 6.2).
+* :class:`RatioLoss`: hinge on ||Theta' delta'|| / ||Theta delta|| above ``1 - margin`` at every sample.
+* :class:`TrackingOnly`: the ablation, the same policy with no metric, trained on a discounted
+  cumulative tracking loss of rollouts from the data points (paper Section 6.2).
 """
 
 from __future__ import annotations
 
+import abc
 import dataclasses
-import json
-import time
 from pathlib import Path
-from typing import Any, Callable, Literal
+from typing import Any, Callable, ClassVar
 
 import equinox as eqx
 import jax
@@ -28,13 +30,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ._io import write_text
-from .checkpoint import load_checkpoint, read_header, save_checkpoint
-from .config import FrozenConfig
+from .config import FrozenConfig, Strategy
 from .dynamics import DTYPE, LearnedDynamics
-from .errors import TrainingDiverged
 from .policy import ContractionMetric, Policy
 from .scaling import StateScaling
+from .training import run_training
 
 
 def _norm(v, axis=-1):
@@ -106,28 +106,111 @@ def tracking_rollout(dynamics, policy, x0, k: int):
     return jax.lax.scan(body, x0, None, length=k)[1]
 
 
+class PolicyObjective(Strategy):
+    """What a policy is trained to minimise, given one batch (see the module docstring).
+
+    ``uses_metric`` says whether the objective learns a contraction metric Theta beside the policy.
+    """
+
+    uses_metric: ClassVar[bool] = True
+
+    @abc.abstractmethod
+    def loss(self, policy, metric, dynamics, scaling: StateScaling, z_ref, x_data, x0s, dz,
+             config: "PolicyConfig") -> tuple[jax.Array, dict[str, jax.Array]]:
+        """``(loss, info)`` for one batch."""
+
+
+class ContractionObjective(PolicyObjective):
+    """A contraction penalty on D' plus alpha L_tr; members differ in the penalty only."""
+
+    def loss(self, policy, metric, dynamics, scaling, z_ref, x_data, x0s, dz, config):
+        g = closed_loop(dynamics, policy)
+        final = jax.vmap(lambda x: tracking_rollout(dynamics, policy, x, config.k)[-1])(x0s)
+        l_tr = jnp.mean(_norm(scaling.to_scaled(final) - z_ref))
+        after, before = jax.vmap(lambda x, d: contraction_terms(metric, g, scaling, x, d))(x_data, dz)
+        l_u = jnp.mean(after - before)
+        info = {"L_u": l_u, "L_tr": l_tr, "frac_C_neg": jnp.mean(after < before)}
+        rates = lambda xs, chunk: contraction_rates(metric, g, scaling, xs, chunk)  # noqa: E731
+        return self.penalty(l_u, after, before, rates, x_data, info) + config.alpha * l_tr, info
+
+    @abc.abstractmethod
+    def penalty(self, l_u, after, before, rates, x_data, info: dict) -> jax.Array:
+        """The contraction term, from the paper's two norms per sample (``after``, ``before``) or from
+        ``rates(points, chunk)``, the exact rho; it may add diagnostics to ``info``."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PaperLoss(ContractionObjective):
+    """The paper's L_u, E_{D'}[||Theta' delta'|| - ||Theta delta||], plus alpha L_tr."""
+
+    kind: ClassVar[str] = "paper"
+
+    def penalty(self, l_u, after, before, rates, x_data, info):
+        return l_u
+
+
+@dataclasses.dataclass(frozen=True)
+class RatioLoss(ContractionObjective):
+    """A hinge on the per-sample ratio ||Theta' delta'|| / ||Theta delta|| above ``1 - margin``."""
+
+    kind: ClassVar[str] = "ratio"
+    margin: float = 0.02
+
+    def penalty(self, l_u, after, before, rates, x_data, info):
+        return jnp.mean(jax.nn.relu(after / (before + 1e-12) - (1.0 - self.margin)))
+
+
+@dataclasses.dataclass(frozen=True)
+class RateLoss(ContractionObjective):
+    """A hinge on rho^2 above ``(1 - margin)^2`` at the first ``points`` points of the batch, their
+    rates computed in chunks of ``chunk`` (:data:`LAPACK_CHUNK`)."""
+
+    kind: ClassVar[str] = "rate"
+    margin: float = 0.02
+    points: int = 256
+    chunk: int = LAPACK_CHUNK
+
+    def penalty(self, l_u, after, before, rates, x_data, info):
+        rho = rates(x_data[: self.points], self.chunk)
+        info["frac_rho_lt_1"] = jnp.mean(rho < 1.0)
+        return jnp.mean(jax.nn.relu(rho**2 - (1.0 - self.margin) ** 2))
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackingOnly(PolicyObjective):
+    """The ablation: no metric; the discounted mean tracking error of ``horizon``-step rollouts from
+    as many data points as the contraction policy rolls out starts of Y (the same rollout budget)."""
+
+    kind: ClassVar[str] = "tracking"
+    uses_metric: ClassVar[bool] = False
+    horizon: int = 60
+    discount: float = 1.0
+
+    def loss(self, policy, metric, dynamics, scaling, z_ref, x_data, x0s, dz, config):
+        h = self.horizon
+        traj = jax.vmap(lambda x: tracking_rollout(dynamics, policy, x, h))(x_data[: config.n_starts])
+        err = _norm(scaling.to_scaled(traj) - z_ref)
+        w = self.discount ** jnp.arange(h, dtype=DTYPE)
+        loss = jnp.mean(err @ w) / jnp.sum(w)
+        return loss, {"L_tr": loss}
+
+
 @dataclasses.dataclass(frozen=True)
 class PolicyConfig(FrozenConfig):
     """Settings of :func:`train_policy` (both the contraction policy and the ablation).
 
-    ``lambda_`` is the radius of the displacement ball in scaled units, ``alpha`` the tracking weight,
-    ``k`` the tracking horizon, ``n_starts`` the size of the fresh set Y drawn from X0 at every step.
+    ``objective`` is the loss (:class:`PaperLoss`, :class:`RateLoss`, :class:`RatioLoss` or
+    :class:`TrackingOnly`). ``lambda_`` is the radius of the displacement ball in scaled units,
+    ``alpha`` the tracking weight, ``k`` the tracking horizon, ``n_starts`` the size of the fresh set Y
+    drawn from X0 at every step.
     """
 
-    method: Literal["contraction", "no-contraction"] = "contraction"
-    loss: Literal["paper", "rate", "ratio"] = "paper"
+    objective: PolicyObjective = PaperLoss()
     lambda_: float = 0.1
     alpha: float = 1.0
     k: int = 40
     n_starts: int = 64
     batch_size: int = 1024
-    margin: float = 0.02
-    #: ``loss="rate"``: how many of the batch's points carry the rate penalty, in chunks of ``rate_chunk``.
-    rate_points: int = 256
-    rate_chunk: int = 128
-    #: Ablation: rollout horizon and discount of its cumulative tracking loss.
-    ablation_horizon: int = 60
-    ablation_discount: float = 1.0
     steps: int = 2000
     learning_rate: float = 1e-3
     policy_width: int = 128
@@ -173,32 +256,7 @@ def _with_trainable(policy, metric, trainable):
 def policy_losses(params, dynamics, system_scaling, z_ref, x_data, x0s, dz, config: PolicyConfig):
     """The training loss and its parts for one batch. Returns ``(loss, info)``."""
     policy, metric = params
-    g = closed_loop(dynamics, policy)
-    info = {}
-    if config.method == "no-contraction":
-        h = config.ablation_horizon
-        # the ablation rolls out as many data points as the contraction policy rolls out starts of Y,
-        # so both spend the same rollout budget per step
-        traj = jax.vmap(lambda x: tracking_rollout(dynamics, policy, x, h))(x_data[: config.n_starts])
-        err = _norm(system_scaling.to_scaled(traj) - z_ref)
-        w = config.ablation_discount ** jnp.arange(h, dtype=DTYPE)
-        loss = jnp.mean(err @ w) / jnp.sum(w)
-        info["L_tr"] = loss
-        return loss, info
-    final = jax.vmap(lambda x: tracking_rollout(dynamics, policy, x, config.k)[-1])(x0s)
-    l_tr = jnp.mean(_norm(system_scaling.to_scaled(final) - z_ref))
-    after, before = jax.vmap(lambda x, d: contraction_terms(metric, g, system_scaling, x, d))(x_data, dz)
-    l_u = jnp.mean(after - before)
-    info.update(L_u=l_u, L_tr=l_tr, frac_C_neg=jnp.mean(after < before))
-    if config.loss == "paper":
-        l_c = l_u
-    elif config.loss == "ratio":
-        l_c = jnp.mean(jax.nn.relu(after / (before + 1e-12) - (1.0 - config.margin)))
-    else:
-        rho = contraction_rates(metric, g, system_scaling, x_data[: config.rate_points], config.rate_chunk)
-        l_c = jnp.mean(jax.nn.relu(rho**2 - (1.0 - config.margin) ** 2))
-        info["frac_rho_lt_1"] = jnp.mean(rho < 1.0)
-    return l_c + config.alpha * l_tr, info
+    return config.objective.loss(policy, metric, dynamics, system_scaling, z_ref, x_data, x0s, dz, config)
 
 
 def train_policy(
@@ -210,7 +268,7 @@ def train_policy(
     checkpoint_dir: str | Path | None = None,
     progress: Callable[[int, int, dict[str, float]], None] | None = None,
 ) -> PolicyTrainingResult:
-    """Learn u (and Theta, for ``method="contraction"``) on the frozen model ``dynamics``.
+    """Learn u (and Theta, when the objective uses a metric) on the frozen model ``dynamics``.
 
     ``states`` are the data points x_t of D. Every step draws a batch of them with fresh Delta x_t in
     the lambda-ball (Algorithm 1 redraws D' every epoch) and a fresh Y from X0. With
@@ -222,7 +280,7 @@ def train_policy(
     policy = Policy(system, width=config.policy_width, depth=config.policy_depth,
                     exact_equilibrium=config.exact_equilibrium, key=kp)
     metric = None
-    if config.method == "contraction":
+    if config.objective.uses_metric:
         metric = ContractionMetric(system, width=config.metric_width, depth=config.metric_depth,
                                    gamma=config.gamma, w_lb=config.w_lb, key=km)
     scaling = StateScaling.from_box(system.state_box)
@@ -268,36 +326,11 @@ def train_policy(
         return jnp.mean(contraction_rates(met, g, scaling, xs) < 1.0)
 
     rate_points = data[jax.random.choice(jax.random.PRNGKey(config.seed + 1), n_data, (min(256, n_data),), replace=False)]
-    log: list[dict[str, float]] = []
-    ckpt = Path(checkpoint_dir) / "policy_train" if checkpoint_dir is not None else None
-    if ckpt is not None:
-        ckpt.parent.mkdir(parents=True, exist_ok=True)
-    elapsed_before = 0.0
-    if ckpt is not None and ckpt.with_suffix(".json").exists():
-        header = read_header(ckpt, kind="policy_train")
-        if header.get("config") == config.to_json():
-            state = load_checkpoint(ckpt, state)
-            elapsed_before = float(header.get("elapsed_s", 0.0))
-            log = list(header.get("log", []))
-    t0 = time.perf_counter()
-    while int(state.step) < config.steps:
-        n = min(config.log_every, config.steps - int(state.step))
-        new_state, info = run_chunk(state, n)
-        info = {k: float(v) for k, v in info.items()}
-        if not all(np.isfinite(v) for v in info.values()):
-            raise TrainingDiverged(f"policy training diverged between steps {int(state.step)} and "
-                                   f"{int(new_state.step)} (losses {info}); the last good checkpoint is kept")
-        state = new_state
-        step = int(state.step)
-        if state.metric is not None:
-            info["frac_rho_lt_1_sampled"] = float(sampled_rate(state.policy, state.metric, rate_points))
-        entry = {"step": step, **info}
-        log.append(entry)
-        if ckpt is not None:
-            write_text(ckpt.parent / "train.jsonl", "".join(json.dumps(e) + "\n" for e in log))
-            if step % config.checkpoint_every < config.log_every or step >= config.steps:
-                save_checkpoint(ckpt, state, {"kind": "policy_train", "config": config.to_json(), "step": step,
-                                              "elapsed_s": elapsed_before + time.perf_counter() - t0, "log": log})
-        if progress is not None:
-            progress(step, config.steps, info)
-    return PolicyTrainingResult(state.policy, state.metric, log, elapsed_before + time.perf_counter() - t0, config)
+    run = run_training(state, run_chunk, name="policy", config_json=config.to_json(), total=config.steps,
+                       chunk=config.log_every, checkpoint_every=config.checkpoint_every,
+                       checkpoint=Path(checkpoint_dir) / "policy_train" if checkpoint_dir is not None else None,
+                       progress=progress,
+                       diagnostics=None if metric is None else lambda st: {
+                           "frac_rho_lt_1_sampled": float(sampled_rate(st.policy, st.metric, rate_points))})
+    state = run.state
+    return PolicyTrainingResult(state.policy, state.metric, run.log, run.elapsed_s, config)

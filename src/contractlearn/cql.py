@@ -9,9 +9,11 @@
 
 Needs the ``cql`` extra (d3rlpy and torch). Nothing else in contractlearn imports torch.
 
-d3rlpy saves a model as a pickle. Pickles can run code when loaded, so :func:`load_cql` only opens a
-file whose SHA-256 matches the JSON header written beside it by :func:`save_cql`; load only files
-from a trusted source.
+No file here runs code when loaded. A model is its networks' weights (d3rlpy's ``save_model``, torch's
+zip of tensors) beside a JSON header with the settings, the dimensions and the weights' SHA-256; the
+algorithm is rebuilt from the header and the system's boxes, and the weights are read by torch's
+weights-only loader, which refuses any other object (a pickle that would run code, say). The hash
+guards against corruption, not against an edited folder: the loader is what keeps code out.
 """
 
 from __future__ import annotations
@@ -19,7 +21,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import io
-import json
 import os
 import time
 import warnings
@@ -28,13 +29,13 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ._io import atomic_path, file_sha256, write_json
+from ._io import file_sha256, read_json_object
 from .checkpoint import read_hashed, write_hashed
 from .config import FrozenConfig
 from .data import Dataset
 from .errors import CheckpointError, MissingExtra
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: weights (.pt) instead of d3rlpy's pickled .d3
 
 
 def require_extra() -> None:
@@ -140,11 +141,9 @@ def train_cql(data: Dataset, system, config: CQLConfig = CQLConfig(), *,
         if header.get("config") == config.to_json():
             algo.build_with_dataset(dataset)
             if file_sha256(ckpt.with_suffix(".pt")) != header.get("sha256"):
-                raise CheckpointError(ckpt.with_suffix(".pt"), "sha256", "does not match its header; refusing to "
-                                                                        "unpickle it (delete it to start over)")
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                algo.load_model(str(ckpt.with_suffix(".pt")))
+                raise CheckpointError(ckpt.with_suffix(".pt"), "sha256", "does not match its header "
+                                                                        "(delete it to start over)")
+            _load_weights(algo, ckpt.with_suffix(".pt"), torch)
             np.random.set_state(("MT19937", np.asarray(header["numpy_state"][0], np.uint32), *header["numpy_state"][1:]))
             torch.set_rng_state(torch.tensor(header["torch_state"], dtype=torch.uint8))
             algo.set_grad_step(int(header["grad_step"]))  # d3rlpy keeps it outside the saved model
@@ -184,47 +183,61 @@ def _read_train_header(ckpt: Path) -> dict:
     """The header that matches ``cql_train.pt`` (``.next.json`` after a kill between the two renames)."""
     header = read_hashed(ckpt.with_suffix(".pt"), ckpt.with_suffix(".json"), "sha256")
     if header is None:
-        raise CheckpointError(ckpt.with_suffix(".pt"), "sha256", "no header matches this CQL checkpoint; refusing to "
-                                                               "unpickle it (delete it to start over)")
+        raise CheckpointError(ckpt.with_suffix(".pt"), "sha256", "no header matches this CQL checkpoint "
+                                                               "(delete it to start over)")
     return header
 
 
-def save_cql(path: str | os.PathLike, algo, system, config: CQLConfig, extra: dict | None = None) -> Path:
-    """Write ``path.d3`` (d3rlpy's format, a pickle) and ``path.json`` with its SHA-256."""
-    path = Path(path)
-    with atomic_path(path.with_suffix(".d3")) as tmp:
-        algo.save(str(tmp))
-    header = {"format_version": FORMAT_VERSION, "kind": "cql", "system": system.name, "n": system.n, "m": system.m,
-              "sha256": file_sha256(path.with_suffix(".d3")), "config": config.to_json(), **(extra or {})}
-    write_json(path.with_suffix(".json"), header)
-    return path.with_suffix(".d3")
+def _load_weights(algo, path: Path, torch) -> None:
+    """Fill ``algo``'s networks (and optimisers) from ``path`` through torch's weights-only loader."""
+    import pickle
 
-
-def load_cql(path: str | os.PathLike, *, n: int | None = None, m: int | None = None):
-    """Load a CQL model saved by :func:`save_cql`, after checking its hash and dimensions.
-
-    The ``.d3`` file is a pickle: only files from a trusted source should be loaded.
-    """
-    d3rlpy, _ = _import()
-    path = Path(path)
-    head_path, file_path = path.with_suffix(".json"), path.with_suffix(".d3")
-    if not head_path.exists() or not file_path.exists():
-        raise CheckpointError(file_path, None, "missing the .d3 model or its .json header")
     try:
-        header = json.loads(head_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise CheckpointError(head_path, None, f"not valid JSON ({exc})") from None
-    if header.get("kind") != "cql" or header.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(head_path, "kind", f"expected a CQL header of format version {FORMAT_VERSION}")
-    for name, want in (("n", n), ("m", m)):
-        if want is not None and header.get(name) != want:
-            raise CheckpointError(head_path, name, f"the model has {name} = {header.get(name)}, the system {want}")
-    if file_sha256(file_path) != header.get("sha256"):
-        raise CheckpointError(file_path, "sha256", "does not match its header; refusing to unpickle a file "
-                                                   "that contractlearn did not write")
+        states = torch.load(path, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, OSError) as exc:
+        raise CheckpointError(path, None, "not a file of weights (torch's weights-only loader refused it: "
+                                          f"{str(exc).splitlines()[0]})") from None
+    modules = algo.impl.modules.create_checkpointer("cpu:0").modules
+    if not isinstance(states, dict) or set(states) != set(modules):
+        raise CheckpointError(path, None, f"expected the weights of {sorted(modules)}")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return d3rlpy.load_learnable(str(file_path), device="cpu:0")
+        for name, module in modules.items():
+            module.load_state_dict(states[name])
+
+
+def save_cql(path: str | os.PathLike, algo, system, config: CQLConfig, extra: dict | None = None) -> Path:
+    """Write ``path.pt`` (the weights) and ``path.json`` (settings, dimensions and the weights' SHA-256)."""
+    path = Path(path)
+    header = {"format_version": FORMAT_VERSION, "kind": "cql", "system": system.name, "n": system.n, "m": system.m,
+              "config": config.to_json(), **(extra or {})}
+    write_hashed(path.with_suffix(".pt"), path.with_suffix(".json"), lambda tmp: algo.save_model(str(tmp)), header,
+                 "sha256")
+    return path.with_suffix(".pt")
+
+
+def load_cql(path: str | os.PathLike, system):
+    """Rebuild a CQL model saved by :func:`save_cql` for ``system``; nothing in its files is executed."""
+    d3rlpy, torch = _import()
+    path = Path(path)
+    head_path, file_path = path.with_suffix(".json"), path.with_suffix(".pt")
+    if not head_path.exists() or not file_path.exists():
+        raise CheckpointError(file_path, None, "missing the .pt weights or their .json header")
+    header = read_json_object(head_path, CheckpointError, "a JSON object (a CQL header)")
+    if header.get("kind") != "cql" or header.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(head_path, "kind", f"expected a CQL header of format version {FORMAT_VERSION}")
+    for name, want in (("n", system.n), ("m", system.m)):
+        if header.get(name) != want:
+            raise CheckpointError(head_path, name, f"the model has {name} = {header.get(name)}, the system {want}")
+    if read_hashed(file_path, head_path, "sha256") is None:
+        raise CheckpointError(file_path, "sha256", "does not match its header: the file is corrupt (changed or cut short)")
+    config = CQLConfig.from_json(header.get("config"), source=f"{head_path}: config")
+    algo = _algo_config(system, config).create(device="cpu:0")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        algo.create_impl((system.n,), system.m)
+    _load_weights(algo, file_path, torch)
+    return algo
 
 
 class CQLController:

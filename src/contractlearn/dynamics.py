@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
 from pathlib import Path
 from typing import Any, Callable
 
@@ -24,10 +23,11 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float
 
-from .checkpoint import read_header, rebuild, save_checkpoint
+from .checkpoint import rebuild, save_checkpoint
 from .config import FrozenConfig
 from .data import Dataset
-from .errors import InputError, TrainingDiverged
+from .errors import InputError
+from .training import run_training
 
 ACTIVATIONS = {"silu": jax.nn.silu, "tanh": jnp.tanh, "relu": jax.nn.relu}
 DTYPE = jnp.float32  # networks run in float32: about twice as fast as float64 here
@@ -284,29 +284,16 @@ def fit_dynamics(
         return state, jnp.mean(losses), val_loss
 
     state = _TrainState(model, opt.init(eqx.filter(model.mlp, eqx.is_array)), model, jnp.array(0), jnp.array(jnp.inf, DTYPE), jnp.array(0), jnp.array(0))
-    ckpt = Path(checkpoint_dir) / "dynamics_train" if checkpoint_dir is not None else None
-    elapsed_before = 0.0
-    if ckpt is not None and ckpt.with_suffix(".json").exists():
-        header = read_header(ckpt, kind="dynamics_train")
-        if header.get("config") == config.to_json():
-            from .checkpoint import load_checkpoint
-            state = load_checkpoint(ckpt, state)
-            elapsed_before = float(header.get("elapsed_s", 0.0))
-    t0 = time.perf_counter()
-    total = config.steps
-    while int(state.step) < total and int(state.stale) < config.patience:
-        n = min(config.eval_every, total - int(state.step))
+
+    def chunk(state, n):
         state, train_loss, val_loss = run_chunk(state, n)
-        if not (np.isfinite(float(train_loss)) and np.isfinite(float(val_loss))):
-            raise TrainingDiverged(f"dynamics training diverged at step {int(state.step)} (loss {float(train_loss)}); "
-                                   "the last good checkpoint is kept")
-        step = int(state.step)
-        if ckpt is not None and (step % config.checkpoint_every < config.eval_every or step >= total):
-            save_checkpoint(ckpt, state, {"kind": "dynamics_train", "config": config.to_json(), "step": step,
-                                          "elapsed_s": elapsed_before + time.perf_counter() - t0})
-        if progress is not None:
-            progress(step, total, {"train": float(train_loss), "val": float(val_loss)})
-    train_time = elapsed_before + time.perf_counter() - t0
+        return state, {"train": train_loss, "val": val_loss}
+
+    run = run_training(state, chunk, name="dynamics", config_json=config.to_json(), total=config.steps,
+                       chunk=config.eval_every, checkpoint_every=config.checkpoint_every,
+                       checkpoint=Path(checkpoint_dir) / "dynamics_train" if checkpoint_dir is not None else None,
+                       progress=progress, stop=lambda st: int(st.stale) >= config.patience)
+    state, train_time = run.state, run.elapsed_s
     best = state.best_model
     report = DynamicsReport(
         test_mse=one_step_mse(best, test),

@@ -13,12 +13,15 @@
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import warnings
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import scipy.stats
+
+from .config import Strategy
 
 #: Lipschitz constants of the activations used by the networks (silu: max of its derivative).
 ACTIVATION_LIPSCHITZ = {"tanh": 1.0, "relu": 1.0, "silu": 1.0998}
@@ -35,12 +38,58 @@ class LipschitzEstimate:
     n_samples: int
     note: str = ""
 
-    def choice(self, which: str) -> float | None:
-        """The value used for a verdict: "sampled", "evt" or "naive"."""
-        return {"sampled": self.sampled_max, "evt": self.evt_upper, "naive": self.naive_bound}[which]
-
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+
+class LipschitzChoice(Strategy):
+    """Which of an estimate's values a verdict uses; ``kind`` names it in the certificate."""
+
+    @abc.abstractmethod
+    def of(self, estimate: LipschitzEstimate) -> float | None:
+        """The value chosen from ``estimate`` (``None`` where this kind has none)."""
+
+    def of_model_error(self, estimate: LipschitzEstimate) -> float | None:
+        """The value for L_{f-f'}, which is known only through data pairs."""
+        return self.of(estimate)
+
+
+@dataclasses.dataclass(frozen=True)
+class SampledMax(LipschitzChoice):
+    """The sampled maximum: a hard lower bound."""
+
+    kind: ClassVar[str] = "sampled"
+
+    def of(self, estimate):
+        return estimate.sampled_max
+
+
+@dataclasses.dataclass(frozen=True)
+class ReverseWeibullUpper(LipschitzChoice):
+    """The reverse-Weibull location plus 1.96 bootstrap standard errors: an estimate, not a bound."""
+
+    kind: ClassVar[str] = "evt"
+
+    def of(self, estimate):
+        return estimate.evt_upper
+
+
+@dataclasses.dataclass(frozen=True)
+class NaiveBound(LipschitzChoice):
+    """The product of layer norms: a valid upper bound for a network."""
+
+    kind: ClassVar[str] = "naive"
+
+    def of(self, estimate):
+        return estimate.naive_bound
+
+    def of_model_error(self, estimate):
+        # f is unknown, so f - f' has no naive bound: the EVT value stands in
+        return estimate.naive_bound if estimate.naive_bound is not None else estimate.evt_upper
+
+
+#: The three choices a certificate reports side by side, in this order.
+CHOICES: tuple[LipschitzChoice, ...] = (SampledMax(), ReverseWeibullUpper(), NaiveBound())
 
 
 def spectral_norms(jacobians: np.ndarray) -> np.ndarray:

@@ -16,8 +16,9 @@ The next solve is warm-started from the previous solution shifted by one step, w
 
 from __future__ import annotations
 
+import abc
 import dataclasses
-from typing import Any, Callable, Literal
+from typing import Any, Callable, ClassVar, Literal
 
 import diffilqrax  # noqa: F401  (switches on float64 for the solver)
 import equinox as eqx
@@ -26,9 +27,57 @@ import jax.numpy as jnp
 from diffilqrax.batch import batched_ilqr_solver
 from diffilqrax.typs import iLQRParams, ModelDims, System
 
-from .config import FrozenConfig
+from .config import FrozenConfig, Strategy
 from .controllers import AbstractController
 from .systems.base import Box
+
+
+class TerminalCost(Strategy):
+    """The cost on the final state of each plan, as a matrix P: (x - x_r)' P (x - x_r) in SI units."""
+
+    @abc.abstractmethod
+    def matrix(self, mpc: "MPCController") -> jax.Array:
+        """P for the controller's model, weights and boxes."""
+
+
+@dataclasses.dataclass(frozen=True)
+class LQRTerminal(TerminalCost):
+    """The LQR cost-to-go of ``steps`` more steps of the model linearised at (x_r, u_r): the Riccati
+    recursion from Q. It tends to the infinite-horizon solution where one exists, and stays finite where
+    the linearisation is not stabilisable, as for the car at rest. It lets a short plan act like a long
+    one near x_r."""
+
+    kind: ClassVar[str] = "lqr"
+    steps: int = 100
+
+    def matrix(self, mpc):
+        import numpy as np
+
+        q_diag, r_diag = mpc._weights()
+        f = lambda x, v: mpc.model(x, mpc._to_input(v)).astype(jnp.float64)  # noqa: E731
+        a, b = (np.asarray(j, np.float64) for j in jax.jacfwd(f, argnums=(0, 1))(mpc.x_ref, mpc.v_ref))
+        q, r = np.diag(np.asarray(q_diag)), np.diag(np.asarray(r_diag))
+        p = q
+        for _ in range(self.steps):
+            k = np.linalg.solve(r + b.T @ p @ b, b.T @ p @ a)
+            p = q + a.T @ p @ (a - b @ k)
+            p = 0.5 * (p + p.T)
+        if not np.isfinite(p).all():
+            raise ValueError("MPC LQRTerminal: the Riccati recursion of the linearised model overflowed; "
+                             "use WeightTerminal")
+        return jnp.asarray(p)
+
+
+@dataclasses.dataclass(frozen=True)
+class WeightTerminal(TerminalCost):
+    """``weight`` ||z||^2 on the box-scaled final error; ``None`` means the state weight."""
+
+    kind: ClassVar[str] = "weight"
+    weight: float | None = None
+
+    def matrix(self, mpc):
+        scale = mpc.config.state_weight if self.weight is None else self.weight
+        return jnp.diag(scale / mpc.state_box.half_width**2)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,15 +87,8 @@ class MPCConfig(FrozenConfig):
     horizon: int = 10
     state_weight: float = 100.0
     control_weight: float = 1000.0
-    #: Cost on the final state of each plan. "lqr": the LQR cost-to-go of ``terminal_steps`` more steps
-    #: of the model linearised at (x_r, u_r) (the Riccati recursion from Q; it tends to the
-    #: infinite-horizon solution where one exists, and stays finite where the linearisation is not
-    #: stabilisable, as for the car at rest). It lets a short plan act like a long one near x_r.
-    #: "weight": ``terminal_weight`` ||z||^2.
-    terminal: Literal["lqr", "weight"] = "lqr"
-    terminal_steps: int = 100
-    #: Used when ``terminal="weight"``; ``None`` means ``state_weight``.
-    terminal_weight: float | None = None
+    #: Cost on the final state of each plan (:class:`LQRTerminal` or :class:`WeightTerminal`).
+    terminal: TerminalCost = LQRTerminal()
     #: iLQR iterations per MPC step. Warm-started from the shifted plan, few are needed; the choice is
     #: measured in docs/baselines.md.
     max_iter: int = 1
@@ -95,25 +137,7 @@ class MPCController(AbstractController):
 
     def _terminal_matrix(self) -> jax.Array:
         """P with terminal cost (x - x_r)' P (x - x_r), in SI units."""
-        cfg = self.config
-        q_diag, r_diag = self._weights()
-        if cfg.terminal == "weight":
-            scale = cfg.state_weight if cfg.terminal_weight is None else cfg.terminal_weight
-            return jnp.diag(scale / self.state_box.half_width**2)
-        import numpy as np
-
-        f = lambda x, v: self.model(x, self._to_input(v)).astype(jnp.float64)  # noqa: E731
-        a, b = (np.asarray(j, np.float64) for j in jax.jacfwd(f, argnums=(0, 1))(self.x_ref, self.v_ref))
-        q, r = np.diag(np.asarray(q_diag)), np.diag(np.asarray(r_diag))
-        p = q
-        for _ in range(cfg.terminal_steps):
-            k = np.linalg.solve(r + b.T @ p @ b, b.T @ p @ a)
-            p = q + a.T @ p @ (a - b @ k)
-            p = 0.5 * (p + p.T)
-        if not np.isfinite(p).all():
-            raise ValueError("MPC terminal='lqr': the Riccati recursion of the linearised model overflowed; "
-                             "use terminal='weight'")
-        return jnp.asarray(p)
+        return self.config.terminal.matrix(self)
 
     # --- the optimal-control problem ----------------------------------------------------------
     def _to_input(self, v):

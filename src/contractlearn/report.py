@@ -13,9 +13,8 @@ import numpy as np  # noqa: E402
 
 from ._io import atomic_path, write_text  # noqa: E402
 from .evaluation import Criterion  # noqa: E402
-
-LABELS = {"contraction": "contraction (paper loss)", "contraction_rate": "contraction (rate variant)",
-          "no_contraction": "no contraction", "mpc": "MPC (iLQR)", "cql": "CQL"}
+from .methods import CONTRACTION, CONTRACTION_RATE, NO_CONTRACTION, label  # noqa: E402
+from .results import FamilyRow, MethodResult, StudyResult, SystemResult  # noqa: E402
 PAPER_TABLE = [
     ("5.67e-5", "1.905 ± 0.651", "2.391 ± 0.968", "2.161 ± 0.913"),
     ("8.19e-5", "2.026 ± 0.676", "2.528 ± 0.880", "2.966 ± 1.593"),
@@ -32,8 +31,10 @@ def _save(fig, path: Path) -> str:
     return path.name
 
 
-def system_figures(folder: Path, system, curves: dict[str, Any], family_rows, pendulum,
-                   criterion: Criterion = Criterion()) -> list[str]:
+def system_figures(folder: Path, system, curves: dict[str, Any], family_rows: list[FamilyRow],
+                   traces: dict[str, np.ndarray] | None, criterion: Criterion = Criterion()) -> list[str]:
+    """Draw the system's figures into ``folder``; return their file names. ``traces`` (``"true"`` and
+    ``"learned"`` states of two starts) feed the figure of ``system.trace_groups``."""
     folder = Path(folder)
     names = []
     t = np.arange(system.horizon + 1) * system.dt
@@ -47,7 +48,7 @@ def system_figures(folder: Path, system, curves: dict[str, Any], family_rows, pe
             # and the band would fall off the plot
             log_e = np.log10(np.maximum(np.where(np.isfinite(e), e, np.nan), 1e-12))
             mean, std = np.nanmean(log_e, 0), np.nanstd(log_e, 0)
-            ax.plot(t, 10**mean, label=LABELS.get(method, method))
+            ax.plot(t, 10**mean, label=label(method))
             ax.fill_between(t, 10 ** (mean - std), 10 ** (mean + std), alpha=0.2)
         ax.set_yscale("log")
         ax.set_xlabel("time (s)")
@@ -60,7 +61,7 @@ def system_figures(folder: Path, system, curves: dict[str, Any], family_rows, pe
 
     fig, ax = plt.subplots(figsize=(6, 4))
     for method, c in curves.items():
-        ax.scatter(c["initial"], np.where(np.isfinite(c["converged"]), c["converged"], np.nan), s=8, alpha=0.6, label=LABELS.get(method, method))
+        ax.scatter(c["initial"], np.where(np.isfinite(c["converged"]), c["converged"], np.nan), s=8, alpha=0.6, label=label(method))
     first = next(iter(curves.values()))["initial"]
     span = np.array([np.nanmin(first), np.nanmax(first)])
     ax.plot(span, criterion.ratio * span, "k--", lw=0.8,
@@ -76,15 +77,15 @@ def system_figures(folder: Path, system, curves: dict[str, Any], family_rows, pe
 
     if family_rows:
         fig, ax = plt.subplots(figsize=(6, 4))
-        mse = [r["test_mse"] for r in family_rows]
-        for method in family_rows[0]["methods"]:
-            rm = [r["methods"][method]["rmse_mean"] for r in family_rows]
-            sd = [r["methods"][method]["rmse_std"] for r in family_rows]
-            ok = [r["methods"][method]["stabilizing"] for r in family_rows]
+        mse = [r.test_mse for r in family_rows]
+        for method in family_rows[0].methods:
+            rm = [r.methods[method].rmse_mean for r in family_rows]
+            sd = [r.methods[method].rmse_std for r in family_rows]
+            ok = [r.methods[method].stabilizing for r in family_rows]
             # the lower bar is capped so that it stays on the log axis (a failed controller's RMSE is
             # tens of times a stabilising one's, which a linear axis flattens to a line at zero)
             low = np.minimum(sd, 0.9 * np.asarray(rm))
-            line = ax.errorbar(mse, rm, yerr=[low, sd], marker="o", capsize=3, label=LABELS.get(method, method))
+            line = ax.errorbar(mse, rm, yerr=[low, sd], marker="o", capsize=3, label=label(method))
             # N/A models get an open marker: text labels of several methods piled up at one model
             bad = [i for i, good in enumerate(ok) if not good]
             ax.scatter([mse[i] for i in bad], [rm[i] for i in bad], s=36, zorder=3, facecolors="white",
@@ -101,30 +102,31 @@ def system_figures(folder: Path, system, curves: dict[str, Any], family_rows, pe
         ax.legend(fontsize=8)
         names.append(_save(fig, folder / f"{system.name}_rmse_vs_model_error.png"))
 
-    if pendulum is not None:
-        fig, axes = plt.subplots(2, 2, figsize=(11, 6), sharex=True)
-        labels = [("theta1", "theta2"), ("omega1", "omega2")]
+    if traces is not None and system.trace_groups:
+        groups = system.trace_groups
+        fig, axes = plt.subplots(len(groups), 2, figsize=(11, 3 * len(groups)), sharex=True, squeeze=False)
         for j in range(2):
-            for row in range(2):
+            for row, (axis_label, indices) in enumerate(groups):
                 ax = axes[row][j]
-                for i, (kind, style) in enumerate((("learned", "--"), ("true", "-"))):
-                    xs = pendulum[kind][j]
-                    for d in range(2):
+                for kind, style in (("learned", "--"), ("true", "-")):
+                    xs = traces[kind][j]
+                    for d, i in enumerate(indices):
                         # one colour per state, the line style for the model: learned and true side by side
-                        ax.plot(t, xs[:, 2 * row + d], style, color=f"C{d}",
-                                label=f"{labels[row][d]}, {'learned model' if kind == 'learned' else 'true dynamics'}")
+                        ax.plot(t, xs[:, i], style, color=f"C{d}",
+                                label=f"{system.state_names[i] if i < len(system.state_names) else f'x{i}'}, "
+                                      f"{'learned model' if kind == 'learned' else 'true dynamics'}")
                 if row == 0:
-                    for d in range(2):
-                        ax.axhline(float(system.x_ref[d]), color="grey", lw=0.8, ls=":",
+                    for d, i in enumerate(indices):
+                        ax.axhline(float(system.x_ref[i]), color="grey", lw=0.8, ls=":",
                                    label="reference x_r" if d == 0 else None)
-                ax.set_ylabel("angle (rad)" if row == 0 else "angular velocity (rad/s)")
+                ax.set_ylabel(axis_label)
                 ax.grid(True, alpha=0.3)
-                if row == 1:
+                if row == len(groups) - 1:
                     ax.set_xlabel("time (s)")
                 ax.set_title(f"start {j + 1}")
                 ax.legend(fontsize=7)
-        fig.suptitle("double pendulum under the contraction policy: learned model (dashed) vs true dynamics (solid)")
-        names.append(_save(fig, folder / "pendulum_trajectories.png"))
+        fig.suptitle(f"{system.name} under the contraction policy: learned model (dashed) vs true dynamics (solid)")
+        names.append(_save(fig, folder / f"{system.name}_trajectories.png"))
     return names
 
 
@@ -145,65 +147,73 @@ def _pct(v) -> str:
     return "—" if v is None or not np.isfinite(v) else f"{v:.1%}"
 
 
-def _cell(s: dict) -> str:
-    return f"{s['rmse_mean']:.3f} ± {s['rmse_std']:.3f}" if s["stabilizing"] else "N/A"
+def _cell(s: MethodResult) -> str:
+    return f"{s.rmse_mean:.3f} ± {s.rmse_std:.3f}" if s.stabilizing else "N/A"
 
 
-def write_report(out: Path, results: dict, config) -> None:
+def write_report(out: Path, results: StudyResult, config, system_notes: dict[str, str] | None = None) -> None:
+    """``report.md``: each system's tables, claims and figures. ``system_notes`` adds, per system, what
+    the system says of itself (:attr:`AbstractSystem.report_note`)."""
+    system_notes = system_notes or {}
     lines = ["# contractlearn study", "", *_budget_note(config), f"Settings: `{config.to_json()}`", "",
              "Each system's section says where its controllers were evaluated (the true dynamics from seeded "
              "starts in X0, unless the system is known only from data). A start is stabilised when its converged "
              "error (mean of the last 10 steps) is below 10% of its initial error; a method is N/A when fewer "
              "than 90% of its starts are.", ""]
-    for name, r in results["systems"].items():
-        lines += [f"## {name}", "", f"Boxes and reference: `{r['settings']['state_box']}` (X), "
-                  f"`{r['settings']['control_box']}` (U), `{r['settings']['initial_box']}` (X0), x_r = `{r['settings']['x_ref']}`.", "",
-                  (f"Data: {r['data'].get('episodes')} iLQR episodes, reached fraction {r['data'].get('reached_fraction', float('nan')):.3f}. "
-                   if "reached_fraction" in r["data"] else f"Data: {r['data'].get('episodes')} given episodes. ") +
-                  f"Dynamics: one-step test MSE {r['dynamics']['test_mse']:.3g}, {rollout_error_text(r['dynamics'])} "
-                  "(open-loop, held-out test episodes).", "",
-                  f"Evaluated on: {r.get('evaluated_on', 'true dynamics, starts drawn from X0')}.", "",
-                  "| method | RMSE | stabilised | median converged error | median converged position error | rho<1 on data | C<0 on data |",
-                  "|---|---|---|---|---|---|---|"]
-        for m, s in r["methods"].items():
-            lines.append(f"| {LABELS.get(m, m)} | {_cell(s)} | {s['stabilized_fraction']:.1%} | {s['converged_error_median']:.3g} | "
-                         f"{_num(s.get('converged_position_error_median'))} | "
-                         f"{_pct(s.get('rho_lt_1_fraction'))} | {_pct(s.get('C_neg_fraction'))} |")
-        lines.append("")
-        if name == "car":
-            lines += ["The car is nonholonomic: no smooth static feedback drives it to a point (Brockett), so the "
-                      "full-state error plateaus; the position error is shown beside it.", ""]
-        if r["model_family"]:
-            fam_methods = [k for k in ("contraction", "no_contraction", "mpc") if k in r["model_family"][0]["methods"]]
-            lines += ["### Model mismatch (paper Table 1)", "",
-                      "| model | test MSE | " + " | ".join(LABELS[k] for k in fam_methods) + " |",
-                      "|---|---|" + "---|" * len(fam_methods)]
-            for i, row in enumerate(r["model_family"]):
-                cells = " | ".join(_cell(row["methods"][k]) for k in fam_methods)
-                lines.append(f"| {i + 1} | {row['test_mse']:.3g} | {cells} |")
-            lines += ["", "The paper's numbers (its boxes and starts are unknown; compare orderings, not values):", "",
-                      "| test loss | contraction | no contraction | MPC |", "|---|---|---|---|"]
-            lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in PAPER_TABLE]
-            lines.append("")
-        if not r.get("has_true_dynamics", True):
-            lines += ["### What this study cannot check", "",
-                      "This system is known only from its data, so:", "",
-                      "- every closed-loop figure above is on the learned model, not on the robot: a policy that "
-                      "stabilises the model may not stabilise the robot, by as much as the model is wrong off the data;",
-                      "- the model's error is measured only on held-out episodes (open-loop prediction), not on the "
-                      "states a new controller visits;",
-                      "- the certificate's L_{f-f'} and e_max come from held-out transitions; they are estimates, "
-                      "not bounds, and Proposition 2 is no guarantee for the robot (see docs/certificate.md);",
-                      "- the boxes X, U and X0 are the data's ranges unless a system card gave them.", ""]
-        for note in r.get("notes", []):
-            lines += [f"Note: {note}", ""]
-        lines += ["### The paper's claims, as measured here", "", "| claim | verdict |", "|---|---|"]
-        lines += [f"| {c} | {v} |" for c, v in _claims(r)]
-        lines.append("")
-        for fig in r["figures"]:
-            lines += [f"![{fig}](figures/{fig})", ""]
-    lines.append(f"Total wall time: {results['timings_s']['total']:.0f} s.")
+    for name, r in results.systems.items():
+        lines += _system_section(name, r, system_notes.get(name, ""))
+    lines.append(f"Total wall time: {results.timings_s['total']:.0f} s.")
     write_text(Path(out) / "report.md", "\n".join(lines) + "\n")
+
+
+def _system_section(name: str, r: SystemResult, note: str) -> list[str]:
+    st = r.settings
+    lines = [f"## {name}", "", f"Boxes and reference: `{st['state_box']}` (X), "
+             f"`{st['control_box']}` (U), `{st['initial_box']}` (X0), x_r = `{st['x_ref']}`.", "",
+             (f"Data: {r.data.get('episodes')} iLQR episodes, reached fraction {r.data.get('reached_fraction', float('nan')):.3f}. "
+              if "reached_fraction" in r.data else f"Data: {r.data.get('episodes')} given episodes. ") +
+             f"Dynamics: one-step test MSE {r.dynamics['test_mse']:.3g}, {rollout_error_text(r.dynamics)} "
+             "(open-loop, held-out test episodes).", "",
+             f"Evaluated on: {r.evaluated_on}.", "",
+             "| method | RMSE | stabilised | median converged error | median converged position error | rho<1 on data | C<0 on data |",
+             "|---|---|---|---|---|---|---|"]
+    for m, s in r.methods.items():
+        lines.append(f"| {label(m)} | {_cell(s)} | {s.stabilized_fraction:.1%} | {s.converged_error_median:.3g} | "
+                     f"{_num(s.converged_position_error_median)} | "
+                     f"{_pct(s.rho_lt_1_fraction)} | {_pct(s.C_neg_fraction)} |")
+    lines.append("")
+    if note:
+        lines += [note, ""]
+    if r.model_family:
+        fam_methods = list(r.model_family[0].methods)
+        lines += ["### Model mismatch (paper Table 1)", "",
+                  "| model | test MSE | " + " | ".join(label(k) for k in fam_methods) + " |",
+                  "|---|---|" + "---|" * len(fam_methods)]
+        for i, row in enumerate(r.model_family):
+            cells = " | ".join(_cell(row.methods[k]) for k in fam_methods)
+            lines.append(f"| {i + 1} | {row.test_mse:.3g} | {cells} |")
+        lines += ["", "The paper's numbers (its boxes and starts are unknown; compare orderings, not values):", "",
+                  "| test loss | contraction | no contraction | MPC |", "|---|---|---|---|"]
+        lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in PAPER_TABLE]
+        lines.append("")
+    if not r.has_true_dynamics:
+        lines += ["### What this study cannot check", "",
+                  "This system is known only from its data, so:", "",
+                  "- every closed-loop figure above is on the learned model, not on the robot: a policy that "
+                  "stabilises the model may not stabilise the robot, by as much as the model is wrong off the data;",
+                  "- the model's error is measured only on held-out episodes (open-loop prediction), not on the "
+                  "states a new controller visits;",
+                  "- the certificate's L_{f-f'} and e_max come from held-out transitions; they are estimates, "
+                  "not bounds, and Proposition 2 is no guarantee for the robot (see docs/certificate.md);",
+                  "- the boxes X, U and X0 are the data's ranges unless a system card gave them.", ""]
+    for text in [s.note for s in r.skipped] + list(r.notes):
+        lines += [f"Note: {text}", ""]
+    lines += ["### The paper's claims, as measured here", "", "| claim | verdict |", "|---|---|"]
+    lines += [f"| {c} | {v} |" for c, v in claims(r)]
+    lines.append("")
+    for fig in r.figures:
+        lines += [f"![{fig}](figures/{fig})", ""]
+    return lines
 
 
 def _budget_note(config) -> list[str]:
@@ -219,34 +229,35 @@ def _budget_note(config) -> list[str]:
             "are a first look, not the study's results; run `contractlearn reproduce` without `--quick` for those.", ""]
 
 
-def _claims(r: dict) -> list[tuple[str, str]]:
-    m = r["methods"]
-    if "no_contraction" not in m:
+def claims(r: SystemResult) -> list[tuple[str, str]]:
+    """The paper's claims, each a verdict of a test on the measured results."""
+    m = r.methods
+    if NO_CONTRACTION.name not in m:
         return [("every claim", "not measured: the no-contraction ablation was not run")]
-    c, nc = m["contraction"], m["no_contraction"]
+    c, nc = m[CONTRACTION.name], m[NO_CONTRACTION.name]
     out = []
-    n = int(c.get("n_starts", 256))
-    se = float(np.hypot(c["rmse_std"], nc["rmse_std"]) / np.sqrt(n))
-    diff = nc["rmse_mean"] - c["rmse_mean"]
+    n = int(c.n_starts)
+    se = float(np.hypot(c.rmse_std, nc.rmse_std) / np.sqrt(n))
+    diff = nc.rmse_mean - c.rmse_mean
     verdict = ("holds" if diff > 2 * se else "does not hold" if diff < -2 * se else
                "not distinguishable (difference within 2 standard errors)")
     out.append(("lower tracking RMSE than no contraction",
-                f"{verdict} ({c['rmse_mean']:.3f} vs {nc['rmse_mean']:.3f}; 2 s.e. = {2 * se:.3f})"))
-    out.append(("lower converged error", f"{'holds' if c['converged_error_median'] < nc['converged_error_median'] else 'does not hold'} "
-                f"({c['converged_error_median']:.3g} vs {nc['converged_error_median']:.3g} median)"))
+                f"{verdict} ({c.rmse_mean:.3f} vs {nc.rmse_mean:.3f}; 2 s.e. = {2 * se:.3f})"))
+    out.append(("lower converged error", f"{'holds' if c.converged_error_median < nc.converged_error_median else 'does not hold'} "
+                f"({c.converged_error_median:.3g} vs {nc.converged_error_median:.3g} median)"))
     # an F-test of the two variances over the starts (two-sided, 5%): 0.413 against 0.414 is no finding
     from scipy.stats import f as f_dist
 
-    ratio = (nc["rmse_std"] / max(c["rmse_std"], 1e-300)) ** 2
+    ratio = (nc.rmse_std / max(c.rmse_std, 1e-300)) ** 2
     p = float(2 * min(f_dist.sf(ratio, n - 1, n - 1), f_dist.cdf(ratio, n - 1, n - 1)))
     verdict = ("not distinguishable" if p >= 0.05 else "holds" if ratio > 1 else "does not hold")
-    out.append(("lower variance", f"{verdict} (RMSE std {c['rmse_std']:.3f} vs {nc['rmse_std']:.3f}; F-test p = {p:.2g})"))
-    fam = r["model_family"]
+    out.append(("lower variance", f"{verdict} (RMSE std {c.rmse_std:.3f} vs {nc.rmse_std:.3f}; F-test p = {p:.2g})"))
+    fam = r.model_family
     if fam:
-        cr = [row["methods"]["contraction"]["rmse_mean"] for row in fam]
-        ncr = [row["methods"]["no_contraction"]["rmse_mean"] for row in fam]
-        ok_c = [row["methods"]["contraction"]["stabilizing"] for row in fam]
-        ok_nc = [row["methods"]["no_contraction"]["stabilizing"] for row in fam]
+        cr = [row.methods[CONTRACTION.name].rmse_mean for row in fam]
+        ncr = [row.methods[NO_CONTRACTION.name].rmse_mean for row in fam]
+        ok_c = [row.methods[CONTRACTION.name].stabilizing for row in fam]
+        ok_nc = [row.methods[NO_CONTRACTION.name].stabilizing for row in fam]
         # how far down the family each still stabilises; the RMSE growth alone says nothing once both fail
         last_c = max((i + 1 for i, good in enumerate(ok_c) if good), default=0)
         last_nc = max((i + 1 for i, good in enumerate(ok_nc) if good), default=0)
@@ -262,9 +273,11 @@ def _claims(r: dict) -> list[tuple[str, str]]:
                     f"{verdict} (contraction N/A on {len(fam) - sum(ok_c)} of {len(fam)} models, no contraction "
                     f"on {len(fam) - sum(ok_nc)}; only contraction stabilises on models {only_c or 'none'}, "
                     f"only the ablation on {only_nc or 'none'})"))
-    rate = (f"rate variant: {m['contraction_rate']['rho_lt_1_fraction']:.0%}" if "contraction_rate" in m
-            else "the rate variant was not run")
+    rate_result = m.get(CONTRACTION_RATE.name)
+    rate = (f"rate variant: {rate_result.rho_lt_1_fraction:.0%}" if rate_result is not None
+            and rate_result.rho_lt_1_fraction is not None else "the rate variant was not run")
+    nan = float("nan")
     out.append(("the paper's averaged criterion certifies contraction",
-                f"C<0 on {c.get('C_neg_fraction', float('nan')):.0%} of data points but rho<1 on only "
-                f"{c.get('rho_lt_1_fraction', float('nan')):.0%} ({rate})"))
+                f"C<0 on {c.C_neg_fraction if c.C_neg_fraction is not None else nan:.0%} of data points but rho<1 on only "
+                f"{c.rho_lt_1_fraction if c.rho_lt_1_fraction is not None else nan:.0%} ({rate})"))
     return out

@@ -19,7 +19,6 @@ the fraction of episodes that reached the reference).
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import zipfile
 from pathlib import Path
@@ -27,7 +26,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from .._io import write_json, write_npz
+from .._io import read_json_object, write_json, write_npz
 from ..errors import InputError
 
 FIELDS = ("states", "controls", "next_states", "episode_ids")
@@ -192,12 +191,7 @@ class Dataset:
         card: dict[str, Any] = {}
         card_path = path.with_suffix(".json")
         if card_path.exists():
-            try:
-                card = json.loads(card_path.read_text())
-            except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-                raise InputError(card_path, None, f"not valid JSON ({exc})") from None
-            if not isinstance(card, dict):
-                raise InputError(card_path, None, "expected a JSON object (the data-set card)")
+            card = read_json_object(card_path, what="a JSON object (the data-set card)")
         data = validate_arrays(arrays, source=str(path), system=system)
         system_name = card.pop("system", None) if isinstance(card.get("system", None), str) else None
         card.pop("format_version", None)

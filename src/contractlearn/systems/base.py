@@ -107,6 +107,11 @@ class AbstractSystem(eqx.Module):
     cost_weights: ClassVar[tuple[float, ...]] = ()
     #: False for a system known only from data (dataset-only mode): ``step`` is then unavailable.
     has_true_dynamics: ClassVar[bool] = True
+    #: The report's trace figure (paper Fig. 4): rows of (axis label, state indices), drawn for two
+    #: starts under the contraction policy on the learned model and the true dynamics; empty for none.
+    trace_groups: ClassVar[tuple[tuple[str, tuple[int, ...]], ...]] = ()
+    #: What the report should say about this system's results (a known limit of static feedback, say).
+    report_note: ClassVar[str] = ""
 
     @abc.abstractmethod
     def vector_field(self, x: Float[Array, " n"], u: Float[Array, " m"]) -> Float[Array, " n"]:

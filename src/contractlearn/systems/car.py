@@ -40,6 +40,9 @@ class Car(AbstractSystem):
     control_names: ClassVar[tuple[str, ...]] = ("a", "omega")
     angle_indices: ClassVar[tuple[int, ...]] = (2,)
     position_indices: ClassVar[tuple[int, ...]] = (0, 1)
+    report_note: ClassVar[str] = (
+        "The car is nonholonomic: no smooth static feedback drives it to a point (Brockett), so the "
+        "full-state error plateaus; the position error is shown beside it.")
 
     def vector_field(self, x, u):
         _, _, theta, v = x

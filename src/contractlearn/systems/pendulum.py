@@ -49,6 +49,8 @@ class DoublePendulum(AbstractSystem):
     control_names: ClassVar[tuple[str, ...]] = ("u1", "u2")
     angle_indices: ClassVar[tuple[int, ...]] = (0, 1)
     position_indices: ClassVar[tuple[int, ...]] = ()
+    trace_groups: ClassVar[tuple[tuple[str, tuple[int, ...]], ...]] = (
+        ("angle (rad)", (0, 1)), ("angular velocity (rad/s)", (2, 3)))
     # A single RK4 step of 0.1 s diverges (NaN) on fast swings from X0; four 25 ms steps do not.
     substeps: ClassVar[int] = 4
 

@@ -1,4 +1,4 @@
-"""The job runner behind the study's worker processes: order, results, errors, and no orphans."""
+"""The executors behind the study: order, results, errors, events, no orphans, and Ray."""
 
 import math
 import operator
@@ -10,10 +10,11 @@ import time
 
 import pytest
 
-from contractlearn._jobs import Job, run_jobs
+from contractlearn.study.executors import Job, LocalExecutor, ProcessExecutor, emit
 
 
-def test_graph_order_results_and_local_jobs():
+@pytest.mark.parametrize("executor", [LocalExecutor(), ProcessExecutor(2)], ids=["local", "processes"])
+def test_graph_order_results_and_local_jobs(executor):
     seen = {}
 
     def total():  # runs here, after both workers' jobs, and sees their results
@@ -21,35 +22,50 @@ def test_graph_order_results_and_local_jobs():
         return results["a"] + results["b"]
 
     results = {}
-    got = run_jobs([Job("a", operator.add, (2, 3)), Job("b", math.factorial, (5,), after=("a",)),
-                    Job("sum", total, after=("a", "b"), local=True)], 2, results=results)
+    got = executor.run([Job("a", operator.add, (2, 3)), Job("b", math.factorial, (5,), after=("a",)),
+                        Job("sum", total, after=("a", "b"), local=True)], results=results)
     assert got == {"a": 5, "b": 120, "sum": 125}
     assert seen["at_local"] == {"a": 5, "b": 120}
 
 
+def _tell(n):
+    for i in range(n):
+        emit(("say", f"step {i}"))
+    return n
+
+
+@pytest.mark.parametrize("executor", [LocalExecutor(), ProcessExecutor(1)], ids=["local", "processes"])
+def test_events_reach_the_caller_in_order_and_each_job_finishes(executor):
+    events = []
+    executor.run([Job("tell", _tell, (3,))], lambda name, event: events.append((name, event)))
+    assert events == [("tell", ("say", "step 0")), ("tell", ("say", "step 1")), ("tell", ("say", "step 2")),
+                      ("tell", ("finished", None))]
+
+
 def test_jobs_run_in_other_processes():
-    got = run_jobs([Job("pid", os.getpid)], 1)
+    got = ProcessExecutor(1).run([Job("pid", os.getpid)])
     assert got["pid"] != os.getpid()
 
 
 def test_a_worker_error_is_raised_here_as_itself():
     with pytest.raises(ValueError, match="math domain error"):
-        run_jobs([Job("bad", math.sqrt, (-1.0,))], 1)
+        ProcessExecutor(1).run([Job("bad", math.sqrt, (-1.0,))])
 
 
 def test_unknown_dependency_is_refused():
     with pytest.raises(ValueError, match="unknown jobs"):
-        run_jobs([Job("a", os.getpid, after=("nope",))], 1)
+        LocalExecutor().run([Job("a", os.getpid, after=("nope",))])
 
 
 SCRIPT = """
 import os, sys, time
-from contractlearn._jobs import Job, run_jobs
+from contractlearn.study.executors import Job, ProcessExecutor
 results = {}
 def show():
     print(results["pid"], flush=True)
-run_jobs([Job("pid", os.getpid), Job("show", show, after=("pid",), local=True),
-          Job("sleep", time.sleep, (120,), after=("show",))], 1, results=results)
+if __name__ == "__main__":
+    ProcessExecutor(1).run([Job("pid", os.getpid), Job("show", show, after=("pid",), local=True),
+                            Job("sleep", time.sleep, (120,), after=("show",))], results=results)
 """
 
 

@@ -1,0 +1,59 @@
+"""What the command line shows: progress bars and tables (rich)."""
+
+from __future__ import annotations
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+#: Messages, warnings and progress go to stderr; results (tables) to stdout.
+console = Console(stderr=True)
+
+
+def progress_bar() -> Progress:
+    return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                    TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(), console=console,
+                    transient=False)
+
+
+def results_table(result) -> Table:
+    """The study's RMSE table (a :class:`~contractlearn.results.StudyResult`)."""
+    where = "; ".join(sorted({r.evaluated_on for r in result.systems.values()}))
+    table = Table(title=f"tracking-error RMSE ({where})")
+    for col in ("system", "method", "RMSE", "stabilised", "median converged"):
+        table.add_column(col)
+    for name, sysres in result.systems.items():
+        for meth, s in sysres.methods.items():
+            rmse = f"{s.rmse_mean:.3f} ± {s.rmse_std:.3f}" if s.stabilizing else "N/A"
+            table.add_row(name, meth, rmse, f"{s.stabilized_fraction:.0%}", f"{s.converged_error_median:.3g}")
+    return table
+
+
+def print_certificate(name, cert, choices) -> None:
+    t = Table(title=f"certificate: {name} (box-scaled units)")
+    t.add_column("quantity")
+    for c in choices:
+        t.add_column(c)
+    lip = cert.lipschitz
+    for key, label in (("f_minus_fprime", "L_{f-f'}"), ("fprime", "L_f'"), ("u", "L_u"), ("g", "L_f'(x,u(x))"), ("C", "L_C")):
+        t.add_row(label, *[("n/a" if lip[key][f] is None else f"{lip[key][f]:.4g}")
+                           for f in ("sampled_max", "evt_upper", "naive_bound")])
+    t.add_row("tau", *[f"{cert.tau[c]:.4g}" for c in choices])
+    t.add_row("epsilon", *["n/a" if cert.epsilon[c] is None else f"{cert.epsilon[c]:.4g}" for c in choices])
+    t.add_row("zeta", *["n/a" if cert.zeta[c] is None else f"{cert.zeta[c]:.4g}" for c in choices])
+    for c_key in ("lambda_eps_tau_Lg", "lambda_(eps_tau+n_gamma)_Lffp_(1+Lu)", "lhs", "margin",
+                  "largest_passing_L_f_minus_fprime"):
+        t.add_row(c_key, *[("n/a" if cert.proposition2[c].get(c_key) is None else f"{cert.proposition2[c][c_key]:.4g}")
+                           for c in choices])
+    t.add_row("Proposition 2", *[{True: "holds", False: "does not hold", None: "n/a"}[cert.proposition2[c].get("holds")]
+                                 for c in choices])
+    Console().print(t)
+    d, u = cert.contraction["data"], cert.contraction["uniform_X"]
+    Console().print(f"e_max train {cert.data_fit['e_max_train']:.3g}, held-out {cert.data_fit['e_max_held_out']:.3g}; "
+                    f"D >= {cert.coverage['D']:.3g} (sampled lower bound); gamma {cert.gamma:.3g}")
+    Console().print(f"data: E[C]<0 on {d['C_neg_fraction']:.1%} (max {d['C_max']:.3g}, p95 {d['C_p95']:.3g}); "
+                    f"rho<1 on {d['rho_lt_1_fraction']:.1%} (max {d['rho_max']:.3g}, p95 {d['rho_p95']:.3g})")
+    Console().print(f"uniform X: E[C]<0 on {u['C_neg_fraction']:.1%}; rho<1 on {u['rho_lt_1_fraction']:.1%} "
+                    f"(max {u['rho_max']:.3g}); min sigma(Theta) {min(d['sigma_min_theta'], u['sigma_min_theta']):.3g}")
+    for k, v in cert.verdict.items():
+        Console().print(f"{k}: {v}")

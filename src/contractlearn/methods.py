@@ -1,0 +1,85 @@
+"""The registry of methods: every name the study, the CLI, the report and the docs use.
+
+A method is a policy trained on the learned model (an objective, :mod:`contractlearn.contraction`) or a
+baseline (MPC on each learned model; CQL on the data). Its ``name`` is its key in ``metrics.json``
+and in the run folder; ``label`` is how the report and the figures say it.
+
+The CLI's spellings map to methods here, in :func:`from_cli`, and nowhere else.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from .contraction import PaperLoss, PolicyObjective, RateLoss, RatioLoss, TrackingOnly
+from .errors import InputError
+
+
+@dataclasses.dataclass(frozen=True)
+class Method:
+    """A method of the study: its ``name`` (the key in files), its ``label`` (in the report), and
+    whether the model-mismatch study evaluates it on every model of the family (``in_family``)."""
+
+    name: str
+    label: str
+    in_family: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyMethod(Method):
+    """A policy trained on the learned model with ``objective``."""
+
+    objective: PolicyObjective = PaperLoss()
+
+    @property
+    def has_metric(self) -> bool:
+        return self.objective.uses_metric
+
+
+@dataclasses.dataclass(frozen=True)
+class MPCMethod(Method):
+    """Receding-horizon iLQR on each learned model (needs no training)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CQLMethod(Method):
+    """Conservative Q-learning on the same data (the ``cql`` extra)."""
+
+
+CONTRACTION = PolicyMethod("contraction", "contraction (paper loss)", in_family=True, objective=PaperLoss())
+CONTRACTION_RATE = PolicyMethod("contraction_rate", "contraction (rate variant)", objective=RateLoss())
+CONTRACTION_RATIO = PolicyMethod("contraction_ratio", "contraction (ratio variant)", objective=RatioLoss())
+NO_CONTRACTION = PolicyMethod("no_contraction", "no contraction", in_family=True, objective=TrackingOnly())
+MPC = MPCMethod("mpc", "MPC (iLQR)", in_family=True)
+CQL = CQLMethod("cql", "CQL")
+
+REGISTRY: dict[str, Method] = {m.name: m for m in (CONTRACTION, CONTRACTION_RATE, CONTRACTION_RATIO, NO_CONTRACTION,
+                                                    MPC, CQL)}
+#: The policies a full study trains, in this order.
+STUDY_POLICIES: tuple[str, ...] = (CONTRACTION.name, CONTRACTION_RATE.name, NO_CONTRACTION.name)
+POLICIES: tuple[str, ...] = tuple(n for n, m in REGISTRY.items() if isinstance(m, PolicyMethod))
+BASELINES: tuple[str, ...] = tuple(n for n, m in REGISTRY.items() if not isinstance(m, PolicyMethod))
+#: The contraction objectives by their ``--loss`` spelling.
+LOSSES: dict[str, PolicyMethod] = {"paper": CONTRACTION, "rate": CONTRACTION_RATE, "ratio": CONTRACTION_RATIO}
+
+
+def get(name: str, source: str = "method", field: str | None = None) -> Method:
+    """The method named ``name``; an :class:`InputError` naming the known ones otherwise."""
+    if name not in REGISTRY:
+        raise InputError(source, field, f"unknown method {name!r}; expected one of {sorted(REGISTRY)}")
+    return REGISTRY[name]
+
+
+def label(name: str) -> str:
+    return REGISTRY[name].label if name in REGISTRY else name
+
+
+def from_cli(method: str, loss: str | None = None) -> Method:
+    """The method a command line names: ``--method contraction --loss rate`` is ``contraction_rate``;
+    a hyphen and an underscore are the same (``no-contraction``)."""
+    name = method.strip().replace("-", "_")
+    if name == CONTRACTION.name and loss is not None:
+        if loss not in LOSSES:
+            raise InputError("--loss", None, f"expected one of {sorted(LOSSES)}, got {loss!r}")
+        return LOSSES[loss]
+    return get(name, "--method")

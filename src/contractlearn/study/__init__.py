@@ -1,0 +1,106 @@
+"""The whole study behind ``contractlearn reproduce``: every stage cached by a hash of its inputs.
+
+Per system: data (iLQR) -> dynamics (and, for the drone, the graded family) -> the policies (the
+registry's: contraction with the paper's loss, the certifying rate variant, the contraction-free
+ablation) and the baselines (receding-horizon iLQR MPC on the learned model; CQL on the same data, when
+the ``cql`` extra is installed) -> evaluation on the true dynamics -> ``metrics.json``
+(:class:`~contractlearn.results.StudyResult`), ``report.md`` and ``figures/``.
+
+Modules: :mod:`.config` (the settings), :mod:`.folder` (the run-folder layout), :mod:`.stages` (cached
+stages), :mod:`.jobs` (one system's job graph), :mod:`.executors` (where the jobs run).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from .._io import write_json
+from ..data import Dataset
+from ..results import StudyResult
+from .config import StudyConfig
+from .executors import Executor, LocalExecutor, ProcessExecutor, RayExecutor, default_workers, make_executor
+from .folder import RunFolder
+from .jobs import stage_count, system_jobs
+
+__all__ = ["Executor", "LocalExecutor", "ProcessExecutor", "RayExecutor", "RunFolder", "StudyConfig",
+           "StudyProgress", "make_executor", "run_study"]
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyProgress:
+    """What ``progress_fn`` is told: stages done of all stages, and what is running now."""
+
+    done: int
+    total: int
+    running: dict[str, str]
+
+    @property
+    def message(self) -> str:
+        return " | ".join(self.running.values()) or "study"
+
+
+def run_study(systems: list, config: StudyConfig, out: Path, *, force: bool = False,
+              progress_fn: Callable[[StudyProgress], None] | None = None, dataset: Dataset | None = None,
+              spec: str | None = None, executor: Executor | None = None,
+              workers: int | None = 1) -> StudyResult:
+    """Run the study for each system (a spec or an :class:`AbstractSystem`) into ``out``.
+
+    With ``dataset`` (one system only) the study starts from those trajectories instead of generating
+    iLQR data. A system without true dynamics (:class:`~contractlearn.systems.DataSystem`) is then
+    evaluated closed-loop on the learned model from held-out episodes' first states, and the report says
+    what that cannot check.
+
+    ``executor`` runs the job graph (:mod:`.executors`); by default ``workers`` picks one:
+    this process for 1, worker processes for more, ``None`` for :func:`default_workers`. Worker
+    processes and Ray tasks run XLA on one thread, which rounds some reductions differently from two,
+    so their results agree with a one-process run only to rounding (which training can grow to about
+    1e-3 in an RMSE); each setting is deterministic. Workers are spawned, so a script that asks for
+    them must call this under ``if __name__ == "__main__":``. Systems given as objects, and a given
+    dataset, always run in this process.
+    """
+    out = Path(out)
+    if dataset is not None and len(systems) != 1:
+        raise ValueError("a given dataset belongs to one system")
+    t_start = time.perf_counter()
+    in_process = dataset is not None or not all(isinstance(item, str) for item in systems)
+    if executor is None or in_process:
+        executor = LocalExecutor() if in_process else make_executor(default_workers() if workers is None else workers)
+    from ..systems import make_system
+
+    results: dict[str, Any] = {}
+    jobs, names, total, notes = [], [], 0, {}
+    for item in systems:
+        system = make_system(item) if isinstance(item, str) else item
+        folder = RunFolder(out / system.name)
+        ref = item if isinstance(item, str) and dataset is None else system
+        system_spec = spec if spec is not None else (item if isinstance(item, str) else None)
+        written = folder.write_system(system_spec, system)
+        jobs += system_jobs(ref, config, folder.path, force, spec=written, given=dataset, results=results)
+        names.append(system.name)
+        notes[system.name] = system.report_note
+        total += stage_count(system, config)
+
+    state = {"done": 0, "running": {}}
+
+    def on_event(job: str, event) -> None:
+        kind, value = event
+        if kind == "advance":
+            state["done"] += value
+        elif kind == "finished":
+            state["running"].pop(job, None)
+        else:
+            state["running"][job] = value
+        if progress_fn is not None:
+            progress_fn(StudyProgress(min(state["done"], total), total, dict(state["running"])))
+
+    executor.run(jobs, on_event, results)
+    result = StudyResult({n: results[f"{n} summary"] for n in names},
+                         {"total": time.perf_counter() - t_start})
+    write_json(out / "metrics.json", result.to_json())
+    from ..report import write_report
+
+    write_report(out, result, config, notes)
+    return result

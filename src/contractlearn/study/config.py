@@ -1,0 +1,74 @@
+"""The study's settings: :class:`StudyConfig`, with the full, quick and smoke sizes."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from .. import methods as registry
+from ..config import FrozenConfig
+from ..errors import InputError
+from ..methods import CQLMethod, MPCMethod, PolicyMethod
+from ..mpc import MPCConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyConfig(FrozenConfig):
+    episodes: int = 200
+    #: iLQR iterations per data episode (the solver's default; fewer give rougher but still feedback-tracked data)
+    data_max_iter: int = 100
+    dynamics_steps: int = 3000
+    policy_steps: int = 2000
+    family_size: int = 5
+    family_systems: tuple[str, ...] = ("drone",)
+    n_starts: int = 256
+    #: Baselines, among the registry's: "mpc" (on each learned model) and "cql" (needs the cql extra;
+    #: skipped, with a note, without it).
+    baselines: tuple[str, ...] = registry.BASELINES
+    mpc: MPCConfig = MPCConfig()
+    cql_steps: int = 5000
+    seed: int = 0
+    #: The policies trained, among the registry's policies; the paper's contraction policy is required.
+    methods: tuple[str, ...] = registry.STUDY_POLICIES
+
+    def __post_init__(self):
+        policies = registry.POLICIES
+        unknown = sorted(set(self.methods) - set(policies))
+        if unknown or registry.CONTRACTION.name not in self.methods:
+            raise InputError("StudyConfig", "methods", f"expected names among {sorted(policies)}, including "
+                                                       f"{registry.CONTRACTION.name!r}; got {list(self.methods)}")
+        unknown = sorted(set(self.baselines) - set(registry.BASELINES))
+        if unknown:
+            raise InputError("StudyConfig", "baselines", f"expected names among {sorted(registry.BASELINES)}; "
+                                                         f"got {list(self.baselines)}")
+
+    @property
+    def policies(self) -> list[PolicyMethod]:
+        return [registry.REGISTRY[n] for n in self.methods]  # type: ignore[misc]
+
+    @property
+    def mpc_method(self) -> MPCMethod | None:
+        return next((m for m in self.baseline_methods if isinstance(m, MPCMethod)), None)
+
+    @property
+    def cql_method(self) -> CQLMethod | None:
+        return next((m for m in self.baseline_methods if isinstance(m, CQLMethod)), None)
+
+    @property
+    def baseline_methods(self) -> list:
+        return [registry.REGISTRY[n] for n in self.baselines]
+
+    def family_size_of(self, system_name: str) -> int:
+        """How many learned models the system gets: the graded family, or one."""
+        return self.family_size if system_name in self.family_systems else 1
+
+    @classmethod
+    def smoke(cls, seed: int = 0) -> "StudyConfig":
+        """A tiny study for tests: exercises every stage in about a minute, results meaningless."""
+        return cls(episodes=6, dynamics_steps=100, policy_steps=20, family_size=2, n_starts=16, cql_steps=20,
+                   mpc=MPCConfig(horizon=5, max_iter=1), seed=seed)
+
+    @classmethod
+    def quick(cls, seed: int = 0) -> "StudyConfig":
+        """A first look in about three minutes: less data and training, 64 starts, no rate variant."""
+        return cls(episodes=24, data_max_iter=40, dynamics_steps=400, policy_steps=200, family_size=2, n_starts=64,
+                   cql_steps=150, methods=(registry.CONTRACTION.name, registry.NO_CONTRACTION.name), seed=seed)

@@ -1,0 +1,114 @@
+"""The layout of a system's run folder, owned here and shared by the study and the CLI.
+
+```
+STUDY/                      metrics.json, report.md, figures/
+STUDY/SYSTEM/               system.json (how to rebuild the system), certificate.json, export/
+    data/                   dataset.npz, dataset.json, stage.json
+    dynamics_I/             model.eqx/.json, dynamics.json, stage.json   (I: the model of the family)
+    policy_METHOD_I/        policy.eqx/.json, stage.json, evaluation/{stage.json, curves.npz}
+    mpc_I/                  stage.json, curves.npz
+    cql/                    cql.pt/.json (weights only), stage.json, evaluation/
+```
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .._io import read_json_object, write_json
+from ..errors import InputError
+
+
+@dataclasses.dataclass(frozen=True)
+class RunFolder:
+    """One system's folder of a study (``reproduce --out STUDY`` makes ``STUDY/SYSTEM``)."""
+
+    path: Path
+    data: Path = dataclasses.field(init=False)
+    dataset_file: Path = dataclasses.field(init=False)
+    cql: Path = dataclasses.field(init=False)
+    system_file: Path = dataclasses.field(init=False)
+    certificate: Path = dataclasses.field(init=False)
+    figures: Path = dataclasses.field(init=False)
+
+    def __post_init__(self):
+        root = Path(self.path)
+        where = {"path": root, "data": root / "data", "dataset_file": root / "data" / "dataset.npz",
+                 "cql": root / "cql", "system_file": root / "system.json", "certificate": root / "certificate.json",
+                 "figures": root.parent / "figures"}
+        for name, value in where.items():
+            object.__setattr__(self, name, value)
+
+    def dynamics(self, index: int = 0) -> Path:
+        return self.path / f"dynamics_{index}"
+
+    def policy(self, method: str, index: int = 0) -> Path:
+        return self.path / f"policy_{method}_{index}"
+
+    def evaluation(self, method: str, index: int = 0) -> Path:
+        return self.policy(method, index) / "evaluation"
+
+    def mpc(self, index: int = 0) -> Path:
+        return self.path / f"mpc_{index}"
+
+    def export(self, label: str) -> Path:
+        return self.path / "export" / label
+
+    # --- what is in them ------------------------------------------------------------------
+    def write_system(self, spec: str | None, system) -> str | None:
+        """Record in ``system.json`` how to rebuild the system; return the spec, made portable."""
+        from ..systems.custom import portable_spec
+
+        spec = portable_spec(spec)
+        write_json(self.system_file, {"spec": spec, "card": system.describe()})
+        return spec
+
+    def load_system(self):
+        """The system this folder was run with (``system.json``), or ``None`` if it has none."""
+        from ..systems import DataSystem, make_system
+
+        path = self.system_file
+        if not path.exists():
+            return None
+        doc = read_json_object(path, what="a JSON object (the system this run was made with)")
+        card = doc.get("card")
+        if not isinstance(card, dict):
+            raise InputError(path, "card", "expected the system card this run was made with")
+        if doc.get("spec") and card.get("has_true_dynamics", True):
+            return make_system(doc["spec"])
+        return DataSystem.from_card(card, str(path))
+
+    def load_dataset(self, system=None):
+        from ..data import Dataset
+
+        return Dataset.load(self.dataset_file, system=system)
+
+    def stage_key(self, folder: Path) -> str:
+        """The key recorded by a finished stage in ``folder``."""
+        return json.loads((folder / "stage.json").read_text())["key"]
+
+    def load_dynamics(self, system, index: int = 0):
+        from ..dynamics import LearnedDynamics
+
+        return LearnedDynamics.load(self.dynamics(index) / "model", n=system.n, m=system.m)
+
+    def load_policy(self, method: str, system, index: int = 0):
+        from ..policy import load_policy
+
+        return load_policy(self.policy(method, index) / "policy", system)
+
+    def dynamics_split(self, dataset, index: int = 0):
+        """The (train, held-out) episodes of model ``index``: its own split, validation and test together."""
+        path = self.dynamics(index) / "dynamics.json"
+        try:
+            dyn_cfg = json.loads(path.read_text())["config"]
+        except (OSError, KeyError, json.JSONDecodeError) as exc:
+            raise InputError(path, "config", f"needed for the model's data split ({exc})") from None
+        train, val, test = dataset.split(seed=int(dyn_cfg.get("split_seed", 0)))
+        held = dataclasses.replace(val, **{k: np.concatenate([getattr(val, k), getattr(test, k)])
+                                           for k in ("states", "controls", "next_states", "episode_ids")})
+        return train, held

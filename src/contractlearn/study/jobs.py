@@ -1,0 +1,269 @@
+"""The study's jobs for one system, and the graph they form.
+
+``data`` -> ``models`` (dynamics and family, the policies, MPC, each evaluated) and ``CQL`` side by
+side -> ``summary`` (CQL's evaluation, the figures, the :class:`SystemResult`) in the calling process.
+A job takes plain arguments (a system spec, the config as JSON, a folder) so that it runs unchanged
+in this process, on a worker process or as a Ray task; it finds its inputs in the run folder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from ..controllers import PolicyController
+from ..data import Dataset
+from ..dynamics import DTYPE, DynamicsConfig, family_configs
+from ..errors import MissingExtra
+from ..evaluation import Criterion, evaluate, rollout
+from ..methods import CONTRACTION, CQL, PolicyMethod
+from ..mpc import MPCController
+from ..results import FamilyRow, MethodResult, Skipped, SystemResult
+from ..contraction import PolicyConfig
+from .config import StudyConfig
+from .executors import Job, emit
+from .folder import RunFolder
+from .stages import (Context, CQLStage, DataStage, DynamicsStage, EvaluationStage, PolicyStage, curves_of, key_of,
+                     rate_on_data)
+
+
+def _context(ref, config_json: dict, folder, force: bool):
+    from ..systems import make_system
+
+    system = make_system(ref) if isinstance(ref, str) else ref
+    ctx = Context(RunFolder(folder), force, say=lambda msg: emit(("say", msg)), advance=lambda n=1: emit(("advance", n)))
+    return system, StudyConfig.from_json(config_json), ctx
+
+
+def stage_count(system, config: StudyConfig) -> int:
+    """How many stages one system's study has (the progress bar's total)."""
+    n_models = config.family_size_of(system.name)
+    family_policies = [m for m in config.policies if m.in_family]
+    per_extra_model = 2 * len(family_policies) + (config.mpc_method is not None and config.mpc_method.in_family)
+    return (1 + n_models + 2 * len(config.policies) + (config.mpc_method is not None)
+            + (n_models - 1) * per_extra_model + 2 * (config.cql_method is not None))
+
+
+def data_job(ref, config_json, folder, force, spec=None, given: Dataset | None = None) -> float:
+    system, config, ctx = _context(ref, config_json, folder, force)
+    t = time.perf_counter()
+    DataStage(system, config, ctx.folder, spec, given).get(ctx)
+    return time.perf_counter() - t
+
+
+def eval_setup(system, config: StudyConfig, ds: Dataset, model0) -> tuple[dict[str, Any], str]:
+    """Where evaluation runs: the true dynamics from X0, or (dataset-only) the learned model."""
+    if system.has_true_dynamics:
+        return {"n_starts": config.n_starts, "seed": config.seed + 1000}, "true dynamics, starts drawn from X0"
+    # the first states of episodes the model was not trained on
+    _, val, test = ds.split(seed=DynamicsConfig().split_seed)
+    firsts = np.stack([x[0] for d in (val, test) for x, _ in d.episodes()])
+    return ({"x0s": jax.numpy.asarray(firsts, DTYPE), "step": model0},
+            f"learned model 0, from the first states of the {len(firsts)} held-out episodes")
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelsOutput:
+    """What the ``models`` job hands to the summary (plain values: it crosses processes)."""
+
+    timings_s: dict[str, float]
+    criterion: dict[str, Any]
+    evaluated_on: str
+    eval_id: str
+    dynamics: dict[str, Any]
+    methods: dict[str, MethodResult]
+    curves: dict[str, dict[str, Any]]
+    model_family: list[FamilyRow]
+    traces: dict[str, np.ndarray] | None
+
+
+def models_job(ref, config_json, folder, force) -> ModelsOutput:
+    """Dynamics (and family), the policies and MPC, each evaluated: everything but CQL."""
+    system, config, ctx = _context(ref, config_json, folder, force)
+    run = ctx.folder
+    ds, data_key = run.load_dataset(system), run.stage_key(run.data)
+    name, criterion, timings = system.name, Criterion(), {}
+
+    base = DynamicsConfig(steps=config.dynamics_steps, seed=config.seed)
+    n_models = config.family_size_of(name)
+    dyn_cfgs = family_configs(base, n_models) if n_models > 1 else [base]
+    t = time.perf_counter()
+    dyn_stages = [DynamicsStage(system, ds, data_key, cfg, run, i, len(dyn_cfgs)) for i, cfg in enumerate(dyn_cfgs)]
+    fitted = [s.get(ctx) for s in dyn_stages]
+    models, dyn_reports, dyn_keys = [m for m, _ in fitted], [r for _, r in fitted], [s.key for s in dyn_stages]
+    timings["dynamics"] = time.perf_counter() - t
+
+    eval_kw, evaluated_on = eval_setup(system, config, ds, models[0])
+    eval_id = key_of(config.n_starts, config.seed, criterion.to_json(), evaluated_on, data_key)
+
+    def run_eval(ctrl):
+        return evaluate(system, ctrl, criterion=criterion, **eval_kw)
+
+    trained: dict[tuple[str, int], Any] = {}
+
+    def policy(method: PolicyMethod, i: int):
+        if (method.name, i) not in trained:
+            cfg = PolicyConfig(objective=method.objective, steps=config.policy_steps, seed=config.seed)
+            trained[method.name, i] = PolicyStage(system, method, cfg, models[i], dyn_keys[i], ds.states, run,
+                                                  i).get(ctx)
+        return trained[method.name, i]
+
+    def evaluate_policy(method: PolicyMethod, i: int) -> tuple[MethodResult, dict]:
+        tp = policy(method, i)
+        with_rate = i == 0 and tp.metric is not None
+
+        def go():
+            ev, traj = run_eval(PolicyController(tp.policy))
+            summary = ev.summary()
+            if with_rate:
+                summary.update(rate_on_data(system, models[i], tp.policy, tp.metric, ds.states, config.seed))
+            return summary, curves_of(ev, traj)
+
+        summary, curve = EvaluationStage(run.evaluation(method.name, i), key_of(tp.key, eval_id),
+                                         f"{name}: evaluating {method.name} on model {i + 1}", go).get(ctx)
+        return MethodResult(**summary, train_time_s=tp.train_time_s), curve
+
+    def evaluate_mpc(i: int) -> tuple[MethodResult, dict]:
+        def go():
+            ev, traj = run_eval(MPCController.for_system(system, models[i], config.mpc))
+            return {**ev.summary(), "config": config.mpc.to_json()}, curves_of(ev, traj)
+
+        summary, curve = EvaluationStage(run.mpc(i), key_of(dyn_keys[i], config.mpc.to_json(), eval_id),
+                                         f"{name}: MPC on model {i + 1}", go).get(ctx)
+        return MethodResult(**summary), curve
+
+    methods: dict[str, MethodResult] = {}
+    curves: dict[str, dict] = {}
+    t = time.perf_counter()
+    for method in config.policies:
+        methods[method.name], curves[method.name] = evaluate_policy(method, 0)
+    timings["policies_and_evaluation"] = time.perf_counter() - t
+    mpc = config.mpc_method
+    if mpc is not None:
+        t = time.perf_counter()
+        methods[mpc.name], curves[mpc.name] = evaluate_mpc(0)
+        timings["mpc"] = time.perf_counter() - t
+
+    family: list[FamilyRow] = []
+    if len(models) > 1:
+        t = time.perf_counter()
+        in_family = [m for m in config.policies if m.in_family] + ([mpc] if mpc is not None and mpc.in_family else [])
+        for i in range(len(models)):
+            row = {}
+            for method in in_family:
+                if i == 0:
+                    row[method.name] = methods[method.name]
+                elif isinstance(method, PolicyMethod):
+                    row[method.name] = evaluate_policy(method, i)[0].replace(train_time_s=None)
+                else:
+                    row[method.name] = evaluate_mpc(i)[0]
+            family.append(FamilyRow(dyn_reports[i]["test_mse"], row))
+        timings["family"] = time.perf_counter() - t
+
+    traces = None
+    if system.trace_groups:
+        traces = _traces(system, models[0], policy(CONTRACTION, 0).policy, config.seed)
+    return ModelsOutput(timings, criterion.to_json(), evaluated_on, eval_id, dyn_reports[0], methods, curves, family,
+                        traces)
+
+
+def _traces(system, model, policy, seed) -> dict[str, np.ndarray]:
+    """Two starts, the controlled learned model against the controlled true dynamics (paper Fig. 4)."""
+    x0s = system.sample_initial(jax.random.PRNGKey(seed + 7), 2)
+    ctrl = PolicyController(policy)
+    true = rollout(system.step, ctrl, x0s, system.horizon).states
+    learned = rollout(lambda x, u: model(x, u), ctrl, x0s.astype(DTYPE), system.horizon).states
+    return {"true": np.asarray(true), "learned": np.asarray(learned)}
+
+
+@dataclasses.dataclass(frozen=True)
+class CQLOutput:
+    train_time_s: float
+    config: dict[str, Any]
+    stage_time_s: float
+    key: str
+
+
+def cql_job(ref, config_json, folder, force) -> CQLOutput | Skipped:
+    """Train CQL (or find it cached); :class:`Skipped` says why it was not."""
+    system, config, ctx = _context(ref, config_json, folder, force)
+    t = time.perf_counter()
+    try:
+        from ..cql import CQLConfig, require_extra
+
+        require_extra()
+    except MissingExtra as exc:
+        ctx.advance(2)
+        return Skipped(CQL.name, str(exc))
+    run = ctx.folder
+    ds, data_key = run.load_dataset(system), run.stage_key(run.data)
+    cfg = CQLConfig(steps=config.cql_steps, seed=config.seed)
+    stage = CQLStage(system, ds, data_key, cfg, run)
+    train_time = stage.get(ctx)
+    return CQLOutput(train_time, cfg.to_json(), time.perf_counter() - t, stage.key)
+
+
+def summary_job(ref, config_json, folder, force, results: dict[str, Any]) -> SystemResult:
+    """Evaluate CQL, draw the figures and assemble the system's result, from the other jobs' results."""
+    system, config, ctx = _context(ref, config_json, folder, force)
+    run, name = ctx.folder, system.name
+    ds = run.load_dataset(system)
+    core: ModelsOutput = results[f"{name} models"]
+    timings = {"data": results[f"{name} data"], **core.timings_s}
+    methods, curves, skipped = dict(core.methods), dict(core.curves), []
+    cql = results.get(f"{name} CQL")
+    if isinstance(cql, Skipped):
+        skipped.append(cql)
+    elif cql is not None:
+        t = time.perf_counter()
+
+        def go():
+            from ..cql import CQLController, load_cql
+
+            model0 = None if system.has_true_dynamics else run.load_dynamics(system)
+            eval_kw, _ = eval_setup(system, config, ds, model0)
+            ev, traj = evaluate(system, CQLController(load_cql(run.cql / "cql", system), system),
+                                criterion=Criterion.from_json(core.criterion), **eval_kw)
+            return ev.summary(), curves_of(ev, traj)
+
+        summary, curves[CQL.name] = EvaluationStage(run.cql / "evaluation", key_of(cql.key, core.eval_id),
+                                                    f"{name}: evaluating CQL", go).get(ctx)
+        methods[CQL.name] = MethodResult(**summary, train_time_s=cql.train_time_s, config=cql.config)
+        timings["cql"] = cql.stage_time_s + time.perf_counter() - t
+    from ..report import system_figures
+
+    figures = system_figures(run.figures, system, curves, core.model_family, core.traces,
+                             Criterion.from_json(core.criterion))
+    return SystemResult(
+        system=name, settings=system.describe(),
+        data={"episodes": ds.num_episodes, "transitions": len(ds),
+              **{k: v for k, v in ds.info.items() if k not in ("generator_settings", "system_card")}},
+        dynamics=core.dynamics, criterion=core.criterion, evaluated_on=core.evaluated_on,
+        has_true_dynamics=bool(system.has_true_dynamics), methods=methods, model_family=core.model_family,
+        figures=figures, notes=[], timings_s=timings, skipped=tuple(skipped))
+
+
+def system_jobs(ref, config: StudyConfig, folder: Path, force: bool, *, spec=None, given=None,
+                results: dict[str, Any]) -> list[Job]:
+    """The jobs of one system's study; the summary reads the others' results from ``results``."""
+    from ..systems import make_system
+
+    system = make_system(ref) if isinstance(ref, str) else ref
+    name, cfg, where = system.name, config.to_json(), str(folder)
+    n_models = config.family_size_of(name)
+    jobs = [Job(f"{name} data", data_job, (ref, cfg, where, force, spec, given), cost=1e9, local=given is not None),
+            # rough costs in seconds, so that the longest jobs start first
+            Job(f"{name} models", models_job, (ref, cfg, where, force), after=(f"{name} data",),
+                cost=config.policy_steps * (3 + 2 * (n_models - 1)) * 0.05)]
+    after = (f"{name} data", f"{name} models")
+    if config.cql_method is not None:
+        jobs.append(Job(f"{name} CQL", cql_job, (ref, cfg, where, force), after=(f"{name} data",),
+                        cost=config.cql_steps * 0.09))
+        after += (f"{name} CQL",)
+    jobs.append(Job(f"{name} summary", summary_job, (ref, cfg, where, force, results), after=after, local=True))
+    return jobs

@@ -1,0 +1,244 @@
+"""The study's stages. A stage is an object with its inputs, a cache ``key``, ``run`` and ``load``.
+
+:meth:`Stage.get` loads a stage whose folder holds a ``stage.json`` of the same key, and otherwise
+runs it. The marker is written last when a stage is done and removed first when it is redone, so a
+kill in between never leaves a marker vouching for files of another key.
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+import hashlib
+import json
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import numpy as np
+
+from .._io import write_json, write_npz
+from ..contraction import PolicyConfig, closed_loop, contraction_rates, contraction_terms, sample_ball, train_policy
+from ..data import Dataset
+from ..data.generate import ILQRDataConfig, generate_dataset
+from ..dynamics import DTYPE, DynamicsConfig, LearnedDynamics, fit_dynamics
+from ..methods import PolicyMethod
+from ..policy import load_policy, save_policy
+from ..scaling import StateScaling
+
+
+def key_of(*parts: Any) -> str:
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+@dataclasses.dataclass
+class Context:
+    """What every stage of one system shares: its run folder, ``force``, and the progress hooks
+    (``say(message)`` when a stage starts work, ``advance(n)`` when stages are done)."""
+
+    folder: Any  # RunFolder
+    force: bool = False
+    say: Callable[[str], None] = lambda message: None
+    advance: Callable[[int], None] = lambda n=1: None
+
+
+class Stage(abc.ABC):
+    """A cached step of the study, in its own folder."""
+
+    folder: Path
+    label: str
+
+    @property
+    @abc.abstractmethod
+    def key(self) -> str:
+        """A hash of every input: a change of any of them redoes the stage."""
+
+    @abc.abstractmethod
+    def run(self) -> tuple[Any, dict[str, Any]]:
+        """Do the work and write the files; return the output and what ``stage.json`` records."""
+
+    @abc.abstractmethod
+    def load(self, info: dict[str, Any]) -> Any:
+        """The output of a finished stage, from its files and what ``stage.json`` recorded."""
+
+    def get(self, ctx: Context) -> Any:
+        marker = self.folder / "stage.json"
+        doc = json.loads(marker.read_text()) if marker.exists() else {}
+        key = self.key
+        if not ctx.force and doc.get("key") == key:
+            out = self.load(doc)
+        else:
+            marker.unlink(missing_ok=True)
+            ctx.say(self.label)
+            out, info = self.run()
+            write_json(marker, {"key": key, **info})
+        ctx.advance(1)
+        return out
+
+
+def dataset_digest(ds: Dataset) -> str:
+    h = hashlib.sha256()
+    for k in ("states", "controls", "next_states", "episode_ids"):
+        h.update(np.ascontiguousarray(getattr(ds, k)).tobytes())
+    return h.hexdigest()[:16]
+
+
+class DataStage(Stage):
+    """iLQR data on the true dynamics, or the given trajectories."""
+
+    def __init__(self, system, config, folder, spec: str | None, given: Dataset | None = None):
+        self.system, self.config, self.spec, self.given = system, config, spec, given
+        self.folder = folder.data
+        self.label = (f"{system.name}: the given data" if given is not None else
+                      f"{system.name}: iLQR data ({config.episodes} episodes)")
+        self.data_config = ILQRDataConfig(episodes=config.episodes, seed=config.seed, max_iter=config.data_max_iter)
+
+    @property
+    def key(self) -> str:
+        name = self.system.name
+        if self.given is not None:
+            return key_of(name, "given", dataset_digest(self.given), self.system.describe())
+        return key_of(name if self.spec in (None, name) else self.spec, self.data_config.to_json())
+
+    def _given(self) -> Dataset:
+        return dataclasses.replace(self.given, system_name=self.spec,
+                                   info={**self.given.info, "system_card": self.system.describe()})
+
+    def run(self):
+        if self.given is not None:
+            ds = self._given()
+        else:
+            ds = generate_dataset(self.system, self.data_config, checkpoint_dir=self.folder)
+            ds = dataclasses.replace(ds, system_name=self.spec or self.system.name)
+        ds.save(self.folder)
+        return ds, {}
+
+    def load(self, info):
+        if self.given is not None:
+            return self._given()
+        return Dataset.load(self.folder / "dataset.npz", system=self.system)
+
+
+class DynamicsStage(Stage):
+    """One learned model f' (member ``index`` of the family)."""
+
+    def __init__(self, system, ds: Dataset, data_key: str, config: DynamicsConfig, folder, index: int, count: int):
+        self.system, self.ds, self.data_key, self.config, self.index = system, ds, data_key, config, index
+        self.folder, self.label = folder.dynamics(index), f"{system.name}: dynamics model {index + 1}/{count}"
+
+    @property
+    def key(self) -> str:
+        return key_of(self.data_key, self.config.to_json())
+
+    def run(self):
+        model, rep = fit_dynamics(self.ds, angle_indices=self.system.angle_indices, config=self.config,
+                                  checkpoint_dir=self.folder)
+        model.save(self.folder / "model", system=self.system.name)
+        write_json(self.folder / "dynamics.json", rep.to_json())
+        return (model, rep.to_json()), {}
+
+    def load(self, info):
+        model = LearnedDynamics.load(self.folder / "model", n=self.system.n, m=self.system.m)
+        return model, json.loads((self.folder / "dynamics.json").read_text())
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainedPolicy:
+    policy: Any
+    metric: Any
+    train_time_s: float
+    key: str
+
+
+class PolicyStage(Stage):
+    """A policy of ``method`` trained on learned model ``index``."""
+
+    def __init__(self, system, method: PolicyMethod, config: PolicyConfig, model, dyn_key: str, states, folder,
+                 index: int):
+        self.system, self.method, self.config, self.model = system, method, config, model
+        self.dyn_key, self.states = dyn_key, states
+        self.folder = folder.policy(method.name, index)
+        self.label = f"{system.name}: {method.name} policy on model {index + 1}"
+
+    @property
+    def key(self) -> str:
+        return key_of(self.dyn_key, self.config.to_json())
+
+    def run(self):
+        res = train_policy(self.system, self.model, self.states, self.config, checkpoint_dir=self.folder)
+        save_policy(self.folder / "policy", res.policy, res.metric, self.system, {"config": self.config.to_json()})
+        return TrainedPolicy(res.policy, res.metric, res.train_time_s, self.key), {"train_time_s": res.train_time_s}
+
+    def load(self, info):
+        pol, met, _ = load_policy(self.folder / "policy", self.system)
+        return TrainedPolicy(pol, met, info["train_time_s"], self.key)
+
+
+class EvaluationStage(Stage):
+    """``evaluate()``'s (summary, curves), cached: ``stage.json`` holds the summary, ``curves.npz`` the curves."""
+
+    def __init__(self, folder: Path, key: str, label: str, evaluate: Callable[[], tuple[dict, dict]]):
+        self.folder, self._key, self.label, self._evaluate = folder, key, label, evaluate
+
+    @property
+    def key(self) -> str:
+        return self._key
+
+    def run(self):
+        summary, curves = self._evaluate()
+        write_npz(self.folder / "curves.npz", **{k: v for k, v in curves.items() if v is not None})
+        return (summary, curves), {"summary": summary}
+
+    def load(self, info):
+        with np.load(self.folder / "curves.npz", allow_pickle=False) as f:
+            return info["summary"], {"position_error": None, **{k: f[k] for k in f.files}}
+
+
+class CQLStage(Stage):
+    """CQL trained on the data (the ``cql`` extra)."""
+
+    def __init__(self, system, ds: Dataset, data_key: str, config, folder):
+        self.system, self.ds, self.data_key, self.config = system, ds, data_key, config
+        self.folder, self.label = folder.cql, f"{system.name}: CQL ({config.steps} steps)"
+
+    @property
+    def key(self) -> str:
+        return key_of(self.data_key, self.config.to_json())
+
+    def run(self):
+        from ..cql import save_cql, train_cql
+
+        res = train_cql(self.ds, self.system, self.config, checkpoint_dir=self.folder)
+        save_cql(self.folder / "cql", res.algo, self.system, self.config)
+        return res.train_time_s, {"train_time_s": res.train_time_s}
+
+    def load(self, info):
+        return info["train_time_s"]
+
+
+def curves_of(ev, traj) -> dict[str, Any]:
+    """What the figures need of one method's evaluation (plain arrays: they travel between processes)."""
+    return {"error": np.asarray(ev.error), "initial": np.asarray(ev.initial_error),
+            "converged": np.asarray(ev.converged_error),
+            "position_error": None if ev.position_error is None else np.asarray(ev.position_error),
+            "states": np.asarray(traj.states)}
+
+
+def rate_on_data(system, model, policy, metric, states, seed, n_points: int = 1024) -> dict[str, float]:
+    """The exact rate rho on data points, and the paper's criterion C < 0 at one displacement each."""
+    import jax.numpy as jnp
+
+    rng = np.random.default_rng(seed)
+    xs = jnp.asarray(states[rng.choice(len(states), min(n_points, len(states)), replace=False)], DTYPE)
+    scaling = StateScaling.from_box(system.state_box)
+    g = closed_loop(model, policy)
+    rho = np.asarray(jax.jit(lambda p: contraction_rates(metric, g, scaling, p))(xs))
+    dz = sample_ball(jax.random.PRNGKey(seed), (xs.shape[0],), system.n, 0.1)
+    after, before = jax.jit(jax.vmap(lambda x, d: contraction_terms(metric, g, scaling, x, d)))(xs, dz)
+    return {"rho_lt_1_fraction": float(np.mean(rho < 1.0)), "rho_median": float(np.median(rho)),
+            "rho_max": float(np.max(rho)), "C_neg_fraction": float(np.mean(np.asarray(after) < np.asarray(before)))}
+
+
+def elapsed(t0: float) -> float:
+    return time.perf_counter() - t0

@@ -1,0 +1,86 @@
+"""One resumable training loop, shared by the dynamics model and the policies.
+
+A run advances a pytree ``state`` (with an integer ``step`` leaf) by jitted chunks of steps. After
+each chunk it checks that every loss is finite, logs, and, with a checkpoint path, writes the log to
+``train.jsonl`` beside it and a checkpoint (:mod:`contractlearn.checkpoint`) every
+``checkpoint_every`` steps and at the end. A rerun whose header carries the same config resumes from
+the checkpoint, its log and its elapsed time; one with another config starts over.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from ._io import write_text
+from .checkpoint import load_checkpoint, read_header, save_checkpoint
+from .errors import TrainingDiverged
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainingRun:
+    """The final state, the log (one entry per chunk) and the wall time, resumed runs included."""
+
+    state: Any
+    log: list[dict[str, float]]
+    elapsed_s: float
+
+
+def run_training(
+    state: Any,
+    run_chunk: Callable[[Any, int], tuple[Any, dict[str, Any]]],
+    *,
+    name: str,
+    config_json: dict[str, Any],
+    total: int,
+    chunk: int,
+    checkpoint_every: int,
+    checkpoint: Path | None = None,
+    progress: Callable[[int, int, dict[str, float]], None] | None = None,
+    stop: Callable[[Any], bool] | None = None,
+    diagnostics: Callable[[Any], dict[str, float]] | None = None,
+) -> TrainingRun:
+    """Run ``run_chunk(state, n) -> (state, losses)`` until ``total`` steps, or until ``stop(state)``.
+
+    ``diagnostics(state)`` adds figures to each log entry after the finiteness check (they may be
+    anything, a rate fraction for example). ``progress(step, total, entry)`` follows every chunk.
+    The checkpoint's kind is ``f"{name}_train"``.
+    """
+    kind = f"{name}_train"
+    log: list[dict[str, float]] = []
+    elapsed_before = 0.0
+    if checkpoint is not None:
+        checkpoint.parent.mkdir(parents=True, exist_ok=True)
+        if checkpoint.with_suffix(".json").exists():
+            header = read_header(checkpoint, kind=kind)
+            if header.get("config") == config_json:
+                state = load_checkpoint(checkpoint, state)
+                elapsed_before = float(header.get("elapsed_s", 0.0))
+                log = list(header.get("log", []))
+    t0 = time.perf_counter()
+    while int(state.step) < total and not (stop is not None and stop(state)):
+        before = int(state.step)
+        new_state, losses = run_chunk(state, min(chunk, total - before))
+        info = {k: float(v) for k, v in losses.items()}
+        if not all(np.isfinite(v) for v in info.values()):
+            raise TrainingDiverged(f"{name} training diverged between steps {before} and {int(new_state.step)} "
+                                   f"(losses {info}); the last good checkpoint is kept")
+        state = new_state
+        step = int(state.step)
+        if diagnostics is not None:
+            info.update(diagnostics(state))
+        log.append({"step": step, **info})
+        if checkpoint is not None:
+            write_text(checkpoint.parent / "train.jsonl", "".join(json.dumps(e) + "\n" for e in log))
+            if step % checkpoint_every < chunk or step >= total:
+                save_checkpoint(checkpoint, state, {"kind": kind, "config": config_json, "step": step,
+                                                    "elapsed_s": elapsed_before + time.perf_counter() - t0,
+                                                    "log": log})
+        if progress is not None:
+            progress(step, total, info)
+    return TrainingRun(state, log, elapsed_before + time.perf_counter() - t0)
