@@ -95,7 +95,7 @@ def test_tampered_model_file_is_refused(tmp_path):
         f.write(b"tampered")
     with pytest.raises(CheckpointError, match="sha256|does not match"):
         load_cql(tmp_path / "cql", car)
-    with pytest.raises(CheckpointError, match="m = 2"):
+    with pytest.raises(CheckpointError, match="n = 4, the system 10"):
         (tmp_path / "cql.pt").unlink()
         save_cql(tmp_path / "cql", train_cql(ds, car, cfg).algo, car, cfg)
         load_cql(tmp_path / "cql", Drone())

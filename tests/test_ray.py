@@ -10,7 +10,8 @@ from metrics_util import strip_times
 
 
 def test_smoke_study_on_ray_gives_the_local_executors_metrics(tmp_path):
-    config = StudyConfig.smoke().replace(family_systems=())
+    # the smoke study, with one policy: every kind of stage (data, dynamics, a policy, MPC, CQL in torch)
+    config = StudyConfig.smoke().replace(family_systems=(), methods=("contraction",))
     run_study(["car"], config, tmp_path / "local", executor=ProcessExecutor(2))
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
@@ -21,7 +22,7 @@ def test_smoke_study_on_ray_gives_the_local_executors_metrics(tmp_path):
         ray.shutdown()
     local = json.loads((tmp_path / "local" / "metrics.json").read_text())
     on_ray = json.loads((tmp_path / "ray" / "metrics.json").read_text())
-    assert set(local["methods"]) == {"contraction", "contraction_rate", "no_contraction", "mpc", "cql"}
+    assert set(local["methods"]) == {"contraction", "mpc", "cql"}
     assert strip_times(on_ray) == strip_times(local)
     # the stage counts came back from the tasks: every stage, once
-    assert seen[-1] == (seen[-1][1], seen[-1][1]) and seen[-1][1] == 11
+    assert seen[-1] == (7, 7)

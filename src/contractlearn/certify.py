@@ -35,7 +35,7 @@ import numpy as np
 from .config import FrozenConfig
 from .contraction import LAPACK_CHUNK, closed_loop, contraction_rates, contraction_terms, sample_ball
 from .dynamics import DTYPE, LearnedDynamics
-from .lipschitz import CHOICES, LipschitzEstimate, mlp_bound, pair_slopes, reverse_weibull, spectral_norms
+from .lipschitz import CHOICES, LipschitzEstimate, NaiveBound, mlp_bound, pair_slopes, reverse_weibull, spectral_norms
 from .policy import ContractionMetric, Policy
 from .scaling import StateScaling
 
@@ -230,8 +230,8 @@ def certify(system, model: LearnedDynamics, policy: Policy, metric: ContractionM
                           for e in range(n * n)])
     entry_naive = np.array([metric.gamma * mlp_bound(metric.mlp, "tanh", rows=e) for e in range(n * n)])
     entry_evt = np.minimum(entry_evt, entry_naive)  # the naive bound is valid; an EVT value above it is not
-    tau = {"sampled": float(np.sqrt(np.sum(entry_sampled**2))), "evt": float(np.sqrt(np.sum(entry_evt**2))),
-           "naive": float(np.sqrt(np.sum(entry_naive**2)))}
+    tau = {choice.kind: float(np.sqrt(np.sum(entries**2)))
+           for choice, entries in zip(CHOICES, (entry_sampled, entry_evt, entry_naive))}
     theta_entries = {"sampled_max": entry_sampled.reshape(n, n).tolist(), "evt_upper": entry_evt.reshape(n, n).tolist(),
                      "naive_bound": entry_naive.reshape(n, n).tolist(),
                      "note": "Lipschitz constants of the entries Theta_ij of the top block; the w_lb I block is constant"}
@@ -280,7 +280,7 @@ def certify(system, model: LearnedDynamics, policy: Policy, metric: ContractionM
     theta_f = math.sqrt(n * n * metric.gamma**2 + n * metric.w_lb**2)
     l_g_naive = lips["g"].naive_bound
     l_c_naive = (None if l_g_naive is None else
-                 tau["naive"] * lam * l_g_naive**2 + 2 * theta_f * l_g_naive + tau["naive"] * lam)
+                 tau[NaiveBound.kind] * lam * l_g_naive**2 + 2 * theta_f * l_g_naive + tau[NaiveBound.kind] * lam)
     lips["C"] = reverse_weibull(c_norms, batch=20, seed=config.seed, naive_bound=l_c_naive)
 
     # --- zeta, epsilon, Proposition 2 -------------------------------------------------------------

@@ -13,6 +13,7 @@ from rich.markup import escape
 
 from .console import console, print_certificate, progress_bar as _progress, results_table
 from .errors import ContractLearnError
+from .methods import CONTRACTION, CONTRACTION_RATE, CQL, LOSSES, POLICIES
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Learn contraction policies, with honest certificates, from offline robot data.")
@@ -128,10 +129,9 @@ def fit_dynamics_cmd(
 
 @app.command()
 def train(
-    method: str = typer.Option("contraction", help="a policy method (contraction, contraction_rate, contraction_ratio, "
-                                                   "no_contraction) or cql"),
-    loss: Optional[str] = typer.Option(None, help="with --method contraction: paper, rate or ratio (the same as "
-                                                  "contraction, contraction_rate, contraction_ratio)"),
+    method: str = typer.Option(CONTRACTION.name, help=f"a policy method ({', '.join(POLICIES)}) or {CQL.name}"),
+    loss: Optional[str] = typer.Option(None, help=f"with --method {CONTRACTION.name}: one of {', '.join(LOSSES)} "
+                                                  f"(the same as --method {', '.join(m.name for m in LOSSES.values())})"),
     dynamics: Optional[Path] = typer.Option(None, help="folder holding a dynamics checkpoint (not for cql)"),
     data: Path = typer.Option(..., help="dataset.npz (or a Minari folder) whose states form D"),
     out: Path = typer.Option(..., help="output folder"),
@@ -194,7 +194,7 @@ def train(
 @app.command()
 def certify(
     run: Path = typer.Option(..., help="a system folder of `reproduce` (holding data/, dynamics_0/, policy_*_0/)"),
-    policy: list[str] = typer.Option(["contraction", "contraction_rate"], help="which contraction policies"),
+    policy: list[str] = typer.Option([CONTRACTION.name, CONTRACTION_RATE.name], help="which contraction policies"),
     quick: bool = typer.Option(False, help="smaller samples, for a first look"),
     seed: int = typer.Option(0),
 ):
@@ -235,7 +235,8 @@ def certify(
 @app.command()
 def export(
     run: Path = typer.Option(..., help="a system folder of `reproduce`, or a `train` output folder"),
-    policy: str = typer.Option("contraction_rate", help="with a reproduce folder: contraction, contraction_rate or no_contraction"),
+    policy: str = typer.Option(CONTRACTION_RATE.name, help="with a reproduce folder: a policy method ("
+                                                          + ", ".join(POLICIES) + ")"),
     format: str = typer.Option("numpy", help="numpy (dependency-free weights plus a NumPy forward function)"),
     out: Optional[Path] = typer.Option(None, help="output folder (default RUN/export/POLICY)"),
     system: Optional[str] = typer.Option(None, help=SYSTEM_HELP + " (default: the run's)"),

@@ -24,7 +24,6 @@ import copy
 import dataclasses
 import multiprocessing
 import os
-import queue as queue_mod
 import threading
 import time
 import traceback
@@ -141,6 +140,12 @@ class _Pool(Executor):
     @abc.abstractmethod
     def _stop(self, failed: bool) -> None: ...
 
+    @staticmethod
+    def _relay(events, on_event) -> None:
+        if on_event is not None:
+            for name, event in events:
+                on_event(name, event)
+
     def run(self, jobs, on_event=None, results=None):
         _check(jobs)
         results = {} if results is None else results
@@ -159,10 +164,10 @@ class _Pool(Executor):
                         running[job.name] = self._submit(job)
                 if pending and not running and not ready:
                     raise ValueError(f"jobs {[j.name for j in pending]} wait on each other")
-                for name, event in self._events(0.2):
-                    if on_event is not None and name in running:
-                        on_event(name, event)
+                self._relay(self._events(0.2), on_event)
                 for name in [n for n, h in running.items() if self._done(h)]:
+                    # what the job emitted before it returned is in the queue by now: relay it first
+                    self._relay(self._events(0.0), on_event)
                     kind, value, tb = self._result(running.pop(name))
                     if kind == "error":
                         raise value from JobFailed(f"in the worker running {name}:\n{tb}")
@@ -218,7 +223,8 @@ class ProcessExecutor(_Pool):
 
     def _start(self):
         ctx = multiprocessing.get_context("spawn")
-        self._messages = ctx.Queue()
+        # a SimpleQueue writes in the caller's thread, so an event is in the pipe before the job returns
+        self._messages = ctx.SimpleQueue()
         self._pool = concurrent.futures.ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=_init_worker,
                                                             initargs=(self._messages, os.getpid()))
 
@@ -233,12 +239,10 @@ class ProcessExecutor(_Pool):
 
     def _events(self, timeout):
         out = []
-        try:
-            out.append(self._messages.get(timeout=timeout))
-            while True:
-                out.append(self._messages.get_nowait())
-        except queue_mod.Empty:
-            pass
+        while not self._messages.empty():
+            out.append(self._messages.get())
+        if not out and timeout:
+            time.sleep(timeout)
         return out
 
     def _stop(self, failed):
@@ -248,6 +252,7 @@ class ProcessExecutor(_Pool):
             for proc in list(getattr(self._pool, "_processes", {}).values()):
                 proc.terminate()
         self._pool.shutdown(wait=True, cancel_futures=failed)
+        self._messages.close()
 
 
 def _ray_call(name: str, fn: Callable, args: tuple, messages):
