@@ -140,7 +140,7 @@ def mpc(work: Path, quick: bool) -> dict:
     ctrl = MPCController.for_system(sys_, model, cfg)
     x0s = sys_.sample_initial(jax.random.PRNGKey(0), starts)
     timing, traj = _repeat(lambda: rollout(sys_.step, ctrl, x0s, steps), 1 if not quick else 2)
-    ev = evaluate_trajectories(traj, sys_.x_ref, sys_.position_indices)
+    ev = evaluate_trajectories(traj, sys_.x_ref, sys_.position_indices, state_box=sys_.state_box)
     return {"system": "drone", "starts": starts, "steps": steps, **timing, "config": cfg.to_json(),
             "stabilized_fraction_at_these_steps": ev.stabilized_fraction, "peak_mib": _peak_mib()}
 

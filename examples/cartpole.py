@@ -14,6 +14,7 @@ The same system works from the command line by its file path, for example
 import sys
 
 import jax.numpy as jnp
+import numpy as np
 
 from contractlearn.systems import define_system
 
@@ -52,7 +53,8 @@ def cartpole():
 
 
 def main(smoke: bool = False) -> dict:
-    from contractlearn import DynamicsConfig, PolicyConfig, PolicyController, RateLoss, evaluate, fit_dynamics, train_policy
+    from contractlearn import (DynamicsConfig, PolicyConfig, PolicyController, RateLoss, data_view, evaluate,
+                               fit_dynamics, train_policy)
     from contractlearn.certify import CertifyConfig, certify
     from contractlearn.data.generate import ILQRDataConfig, generate_dataset
 
@@ -65,7 +67,10 @@ def main(smoke: bool = False) -> dict:
     model, fit = fit_dynamics(data, angle_indices=system.angle_indices, config=DynamicsConfig(steps=size["dyn"]))
     print(f"dynamics: one-step test MSE {fit.test_mse:.3g}")
 
-    trained = train_policy(system, model, data.states, PolicyConfig(objective=RateLoss(), steps=size["pol"]))
+    # the policy sees the data view: the card, and u_r estimated from the model (not the true u_r)
+    view, u_r = data_view(system, model)
+    print(f"u_r from the model: {np.round(u_r.u_ref, 4)} (true {np.round(u_r.u_ref_true, 4)})")
+    trained = train_policy(view, model, data.states, PolicyConfig(objective=RateLoss(), steps=size["pol"]))
     evaluation, _ = evaluate(system, PolicyController(trained.policy), n_starts=size["starts"], seed=1)
     summary = evaluation.summary()
     print(f"policy on the true cart-pole: RMSE {summary['rmse_mean']:.3f}, "

@@ -158,7 +158,21 @@ def test_dataset_only_mode_on_an_independent_csv(tmp_path):
     cert = runner.invoke(app, ["certify", "--run", str(out / "pend"), "--quick", "--policy", "contraction_rate"])
     assert cert.exit_code == 0, cert.output
     c = json.loads((out / "pend" / "certificate.json").read_text())["contraction_rate"]
-    assert c["verdict"]["contraction_of_learned_closed_loop"]
+    _check_verdict_matches_its_numbers(c)
+    # no true dynamics: u_r is the learned model's, with nothing true to compare it with
+    assert np.isfinite(doc["equilibrium"]["residual"]) and doc["equilibrium"]["u_ref_true"] is None
+
+
+def _check_verdict_matches_its_numbers(cert):
+    """The contraction verdict says what the exact rates say: contracting only where rho < 1 at every
+    checked point, data and uniform samples of X alike."""
+    fractions = [cert["contraction"][k]["rho_lt_1_fraction"] for k in ("data", "uniform_X")]
+    verdict = cert["verdict"]["contraction_of_learned_closed_loop"]
+    if min(fractions) == 1.0:
+        assert verdict.startswith("contracting at every checked point"), verdict
+    else:
+        assert verdict.startswith("NOT contracting"), verdict
+        assert f"{1 - fractions[0]:.1%} of data points" in verdict
 
 
 def test_data_system_card_errors(tmp_path):
@@ -252,7 +266,7 @@ def test_tutorial_runs_at_smoke_size_and_its_system_fits_in_30_lines():
     spec.loader.exec_module(mod)
     out = mod.main(smoke=True)
     assert out["summary"]["n_starts"] == 16
-    assert set(out["certificate"]["verdict"]) >= {"contraction_of_learned_closed_loop"}
+    _check_verdict_matches_its_numbers(out["certificate"])
     # the same system by its file path
     assert make_system(f"{path}:cartpole").n == 4
 

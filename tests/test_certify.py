@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import contractlearn  # noqa: F401
-from contractlearn.certify import CertifyConfig, certify, largest_passing_l_ffp, proposition2
+from contractlearn.certify import CertifyConfig, certify, largest_passing_l_ffp, proposition2, theta_frobenius_bound
 from contractlearn.data import Dataset
 from contractlearn.dynamics import DTYPE
 from contractlearn.lipschitz import mlp_bound, pair_slopes, reverse_weibull, spectral_norms
@@ -16,35 +16,55 @@ from contractlearn.policy import ContractionMetric, Policy
 from contractlearn.systems import Box
 
 
-def test_lipschitz_estimators_bracket_the_norm_of_a_linear_map():
+def test_lipschitz_estimators_recover_the_norm_of_a_linear_map():
     rng = np.random.default_rng(0)
     a = rng.normal(size=(3, 4))
     true = np.linalg.norm(a, 2)
     x = rng.uniform(-1, 1, (4000, 4))
-    lin = eqx.nn.MLP(4, 3, 8, 0, key=jax.random.PRNGKey(0))  # depth 0: one linear layer
-    lin = eqx.tree_at(lambda m: m.layers[0].weight, lin, jnp.asarray(a, lin.layers[0].weight.dtype))
-    est = reverse_weibull(rng.permutation(pair_slopes(x, x @ a.T)), naive_bound=mlp_bound(lin, "tanh"))
-    assert est.sampled_max <= true * (1 + 1e-9)
-    assert est.naive_bound >= true * (1 - 1e-6)
-    assert abs(est.evt_location - true) <= 0.1 * true
-    assert est.evt_upper >= est.sampled_max
+    est = reverse_weibull(rng.permutation(pair_slopes(x, x @ a.T)))
+    # the slopes of a linear map never exceed ||A||, and their maximum comes close to it
+    assert 0.9 * true <= est.sampled_max <= true * (1 + 1e-9)
+    assert abs(est.evt_location - true) <= 0.1 * true  # the reverse-Weibull fit recovers ||A||
     # Jacobian norms of a linear map are all ||A||
     np.testing.assert_allclose(spectral_norms(np.broadcast_to(a, (5, 3, 4))), true, rtol=1e-10)
 
 
+def test_naive_bound_is_the_product_of_layer_norms():
+    """One layer: exactly ||W||. Two layers through tanh (Lipschitz 1): ||W2|| ||W1||, which a map can
+    come short of but never exceed."""
+    rng = np.random.default_rng(1)
+    w1, w2 = rng.normal(size=(5, 4)), rng.normal(size=(3, 5))
+    one = eqx.nn.MLP(4, 5, 8, 0, key=jax.random.PRNGKey(0))
+    one = eqx.tree_at(lambda m: m.layers[0].weight, one, jnp.asarray(w1, one.layers[0].weight.dtype))
+    np.testing.assert_allclose(mlp_bound(one, "tanh"), np.linalg.norm(w1, 2), rtol=1e-5)
+    two = eqx.nn.MLP(4, 3, 5, 1, activation=jnp.tanh, key=jax.random.PRNGKey(0))
+    two = eqx.tree_at(lambda m: (m.layers[0].weight, m.layers[1].weight), two,
+                      (jnp.asarray(w1, jnp.float32), jnp.asarray(w2, jnp.float32)))
+    np.testing.assert_allclose(mlp_bound(two, "tanh"), np.linalg.norm(w1, 2) * np.linalg.norm(w2, 2), rtol=1e-5)
+    # and it bounds the network's Jacobian norms, sampled
+    jac = jax.vmap(jax.jacfwd(two))(jnp.asarray(rng.uniform(-3, 3, (500, 4)), jnp.float32))
+    assert spectral_norms(np.asarray(jac)).max() <= mlp_bound(two, "tanh") * (1 + 1e-5)
+
+
 def test_proposition2_arithmetic_by_hand():
-    zeta, lam, eps, tau, l_g, l_ffp, l_u, n, gamma = -0.5, 0.1, 0.02, 3.0, 1.5, 0.8, 2.0, 4, 1.0
-    out = proposition2(zeta, lam, eps, tau, l_g, l_ffp, l_u, n, gamma)
-    # 0.1 * 0.02 * 3 * 1.5 = 0.009;  0.1 * (0.06 + 4) * 0.8 * 3 = 0.9744
+    zeta, lam, eps, tau, l_g, l_ffp, l_u = -0.5, 0.1, 0.02, 3.0, 1.5, 0.8, 2.0
+    # the 8 x 4 metric [gamma tanh(A); w_lb I] with gamma = 1, w_lb = 0.5: ||Theta||_F <= sqrt(16 + 4 * 0.25)
+    theta_f = theta_frobenius_bound(4, 1.0, 0.5)
+    assert theta_f == pytest.approx(np.sqrt(17.0))
+    out = proposition2(zeta, lam, eps, tau, l_g, l_ffp, l_u, theta_f)
+    # 0.1 * 0.02 * 3 * 1.5 = 0.009;  0.1 * (0.06 + sqrt(17)) * 0.8 * 3 = 1.00392...
     assert out["lambda_eps_tau_Lg"] == pytest.approx(0.009)
-    assert out["lambda_(eps_tau+n_gamma)_Lffp_(1+Lu)"] == pytest.approx(0.9744)
-    assert out["lhs"] == pytest.approx(-0.5 + 0.009 + 0.9744) and not out["holds"]
+    assert out["lambda_(eps_tau+Theta_F)_Lffp_(1+Lu)"] == pytest.approx(0.1 * (0.06 + np.sqrt(17.0)) * 0.8 * 3)
+    assert out["lhs"] == pytest.approx(-0.5 + 0.009 + out["lambda_(eps_tau+Theta_F)_Lffp_(1+Lu)"]) and not out["holds"]
     # the largest passing L_{f-f'} (with eps = e_max + L D) makes the left-hand side exactly zero
     e_max, d = 0.01, 0.2
-    l_star = largest_passing_l_ffp(zeta, lam, e_max, d, tau, l_g, l_u, n, gamma)
-    at = proposition2(zeta, lam, e_max + l_star * d, tau, l_g, l_star, l_u, n, gamma)
+    l_star = largest_passing_l_ffp(zeta, lam, e_max, d, tau, l_g, l_u, theta_f)
+    at = proposition2(zeta, lam, e_max + l_star * d, tau, l_g, l_star, l_u, theta_f)
     assert at["lhs"] == pytest.approx(0.0, abs=1e-12)
-    assert largest_passing_l_ffp(0.3, lam, e_max, d, tau, l_g, l_u, n, gamma) is None  # zeta > 0: nothing passes
+    assert largest_passing_l_ffp(0.3, lam, e_max, d, tau, l_g, l_u, theta_f) is None  # zeta > 0: nothing passes
+    # the Frobenius bound is attained: all entries of the tanh block at gamma
+    theta = np.vstack([np.full((4, 4), 1.0), 0.5 * np.eye(4)])
+    assert np.linalg.norm(theta) == pytest.approx(theta_f)
 
 
 class _Plane(eqx.Module):

@@ -88,6 +88,27 @@ def test_contraction_terms_hand_computation():
     assert float(before) == pytest.approx(0.05) and float(after) == pytest.approx(0.025)
 
 
+def test_contraction_terms_take_theta_at_x_and_at_the_image():
+    """A metric that varies with x: Theta(x) = [tanh(c z_1) I; w I]. ||Theta delta|| must use Theta at x_t
+    and ||Theta' delta'|| Theta at x'_{t+1} = g(x_t); swapping either changes the numbers."""
+    class _Sys:
+        n = 2
+        from contractlearn.systems import Box
+        state_box = Box([-1.0, -1.0], [1.0, 1.0])
+
+    c, w = 2.0, 0.5
+    metric = ContractionMetric(_Sys(), width=4, depth=0, gamma=1.0, w_lb=w, key=jax.random.PRNGKey(0))
+    weight = jnp.zeros((4, 2), DTYPE).at[0, 0].set(c).at[3, 0].set(c)  # A(z) = diag(c z_1, c z_1)
+    metric = eqx.tree_at(lambda mt: (mt.mlp.layers[0].weight, mt.mlp.layers[0].bias), metric,
+                         (weight, jnp.zeros(4, DTYPE)))
+    scaling = StateScaling.from_box(_Sys.state_box)
+    g = lambda x: 0.5 * x  # noqa: E731
+    x, dz = jnp.array([0.4, 0.0], DTYPE), jnp.array([0.1, 0.0], DTYPE)
+    after, before = contraction_terms(metric, g, scaling, x, dz)
+    assert float(before) == pytest.approx(0.1 * np.hypot(np.tanh(c * 0.4), w), rel=1e-6)
+    assert float(after) == pytest.approx(0.05 * np.hypot(np.tanh(c * 0.2), w), rel=1e-6)
+
+
 class _DoubleIntegrator(eqx.Module):
     """x' = [v, a]: open-loop it does not contract (rho of the Euler map is > 1 in every metric)."""
 

@@ -27,9 +27,21 @@ def test_ilqr_matches_discrete_riccati_on_lq_problem():
         u = -gains[t] @ x
         np.testing.assert_allclose(np.asarray(us[t]), u, atol=1e-6)
         x = a @ x + b @ u
-    # the infinite-horizon limit agrees with scipy's DARE solution
-    p_inf = scipy.linalg.solve_discrete_are(a, b, q, r)
-    assert np.all(np.linalg.eigvalsh(p_inf) > 0)
+
+
+def test_ilqr_with_the_dare_terminal_cost_applies_the_stationary_lqr_gain():
+    """With terminal cost x' P x, P the DARE solution, the finite-horizon optimum is the stationary LQR
+    law u_t = -K x_t at every step, K = (R + B'PB)^-1 B'PA: a known answer for the solver we use."""
+    a = np.array([[1.0, 0.1], [0.0, 1.0]])
+    b = np.array([[0.005], [0.1]])
+    q, r, horizon = np.eye(2), np.array([[0.5]]), 25
+    p = scipy.linalg.solve_discrete_are(a, b, q, r)
+    k = np.linalg.solve(r + b.T @ p @ b, b.T @ p @ a)
+    model = System(lambda t, x, u, th: x @ q @ x + u @ r @ u, lambda x, th: x @ jnp.asarray(p) @ x,
+                   lambda t, x, u, th: jnp.asarray(a) @ x + jnp.asarray(b) @ u, ModelDims(2, 1, horizon, 0.1))
+    x0 = jnp.array([1.0, -0.5])
+    (xs, us, _), _, _ = ilqr_solver(model, iLQRParams(x0=x0, theta=None), jnp.zeros((horizon, 1)), kkt_tol=1e-10)
+    np.testing.assert_allclose(np.asarray(us), -np.asarray(xs[:-1]) @ k.T, atol=1e-6)
 
 
 def test_generated_data_respect_boxes_and_reach_reference():

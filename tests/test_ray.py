@@ -10,8 +10,9 @@ from metrics_util import strip_times
 
 
 def test_smoke_study_on_ray_gives_the_local_executors_metrics(tmp_path):
-    # the smoke study, with one policy: every kind of stage (data, dynamics, a policy, MPC, CQL in torch)
-    config = StudyConfig.smoke().replace(family_systems=(), methods=("contraction",))
+    # the smoke study, with one policy and CQL: every kind of stage (data, dynamics, a policy, an
+    # evaluation, CQL in torch) as a Ray task; MPC is one more evaluation, left out for time
+    config = StudyConfig.smoke().replace(family_systems=(), methods=("contraction",), baselines=("cql",))
     run_study(["car"], config, tmp_path / "local", executor=ProcessExecutor(2))
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
@@ -22,7 +23,7 @@ def test_smoke_study_on_ray_gives_the_local_executors_metrics(tmp_path):
         ray.shutdown()
     local = json.loads((tmp_path / "local" / "metrics.json").read_text())
     on_ray = json.loads((tmp_path / "ray" / "metrics.json").read_text())
-    assert set(local["methods"]) == {"contraction", "mpc", "cql"}
+    assert set(local["methods"]) == {"contraction", "cql"}
     assert strip_times(on_ray) == strip_times(local)
     # the stage counts came back from the tasks: every stage, once
-    assert seen[-1] == (7, 7)
+    assert seen[-1] == (6, 6)

@@ -10,33 +10,43 @@ from contractlearn.study import StudyConfig, run_study
 from metrics_util import strip_times
 
 
-def test_smoke_study_writes_valid_metrics_and_caches(tmp_path):
+def test_smoke_study_writes_valid_metrics_caches_and_is_deterministic(tmp_path):
+    """A smoke study (every stage: iLQR data, the family, three policies, MPC, CQL): its metrics.json is
+    the typed result's document; a rerun with nothing changed comes from the cache; and a second run
+    from scratch gives identical metrics apart from wall times. (Two runs on worker processes are
+    compared the same way by test_kill_resume.py::test_reproduce, through the CLI.)"""
+    first_run = tmp_path / "a"
     t0 = time.perf_counter()
     # the car: a drone study once stopped making progress inside XLA on this CPU (see the notes)
     config = StudyConfig.smoke().replace(family_systems=("car",))
-    run_study(["car"], config, tmp_path)
+    run_study(["car"], config, first_run)
     first = time.perf_counter() - t0
-    doc = json.loads((tmp_path / "metrics.json").read_text())
+    doc = json.loads((first_run / "metrics.json").read_text())
     result = StudyResult.from_json(doc)  # the schema
     assert result.to_json() == doc  # and metrics.json is exactly its document
     assert len(doc["model_family"]) == 2
-    assert (tmp_path / "report.md").exists()
-    figures = sorted(p.name for p in (tmp_path / "figures").iterdir())
+    assert (first_run / "report.md").exists()
+    figures = sorted(p.name for p in (first_run / "figures").iterdir())
     assert "car_error_vs_time.png" in figures and "car_rmse_vs_model_error.png" in figures
+
     def evaluation_markers():
-        paths = [*tmp_path.glob("car/*/evaluation/stage.json"), *tmp_path.glob("car/mpc_*/stage.json")]
+        paths = [*first_run.glob("car/*/evaluation/stage.json"), *first_run.glob("car/mpc_*/stage.json")]
         return {p: p.stat().st_mtime_ns for p in paths}
 
     evaluations = evaluation_markers()
     # every policy, both MPC models and CQL (when installed) were evaluated once
     assert len(evaluations) == 3 + 2 + 2 + ("cql" in doc["methods"])
+    assert "cql" in doc["methods"] or any("CQL skipped" in n for n in doc["notes"])
     # nothing changed: every stage and every evaluation comes from the cache
     t0 = time.perf_counter()
-    run_study(["car"], config, tmp_path)
+    run_study(["car"], config, first_run)
     assert time.perf_counter() - t0 < first
-    again = json.loads((tmp_path / "metrics.json").read_text())
+    again = json.loads((first_run / "metrics.json").read_text())
     assert again["methods"] == doc["methods"] and again["model_family"] == doc["model_family"]
     assert evaluation_markers() == evaluations
+    # from scratch in another folder: the same numbers
+    run_study(["car"], config, tmp_path / "b")
+    assert strip_times(json.loads((tmp_path / "b" / "metrics.json").read_text())) == strip_times(doc)
 
 
 def test_schema_rejects_missing_keys_and_unknown_methods():
@@ -50,19 +60,6 @@ def test_schema_rejects_missing_keys_and_unknown_methods():
         StudyResult.from_json({**doc, "methods": {"mcp": method}})
     with pytest.raises(InputError, match="stabilized_fraction"):
         StudyResult.from_json({**doc, "methods": {"contraction": {**method, "stabilized_fraction": 1.5}}})
-
-
-def test_smoke_study_is_deterministic(tmp_path):
-    """Two runs from scratch, every stage (iLQR data, the family, three policies, MPC, CQL): identical
-    metrics.json apart from wall times. (Two runs on worker processes are compared the same way by
-    test_kill_resume.py::test_reproduce, through the CLI.)"""
-    config = StudyConfig.smoke().replace(family_systems=("car",))
-    run_study(["car"], config, tmp_path / "a")
-    run_study(["car"], config, tmp_path / "b")
-    a = json.loads((tmp_path / "a" / "metrics.json").read_text())
-    b = json.loads((tmp_path / "b" / "metrics.json").read_text())
-    assert "cql" in a["methods"] or any("CQL skipped" in n for n in a["notes"])
-    assert strip_times(a) == strip_times(b)
 
 
 @pytest.mark.slow
@@ -106,7 +103,9 @@ def _method(rmse, std, ok, n=256):
 
 
 def _system_result(methods, family=()):
-    return SystemResult("car", {}, {}, {}, {}, "true dynamics", True, methods, list(family), [], [], {})
+    return SystemResult(system="car", settings={}, data={}, dynamics={}, equilibrium={}, criterion={},
+                        evaluated_on="true dynamics", has_true_dynamics=True, methods=methods,
+                        model_family=list(family), figures=[], notes=[], timings_s={})
 
 
 def test_claims_are_verdicts_of_tests_not_of_orderings():

@@ -26,11 +26,45 @@ def test_rk4_fourth_order_on_linear_ode():
 
 
 @pytest.mark.parametrize("cls", [Car, Drone, DoublePendulum])
-def test_reference_is_equilibrium(cls):
+def test_reference_and_starts_lie_in_the_boxes(cls):
     s = cls()
     np.testing.assert_allclose(s.vector_field(s.x_ref, s.u_ref), 0.0, atol=1e-12)
     assert bool(s.state_box.contains(s.x_ref)) and bool(s.control_box.contains(s.u_ref))
     assert bool(jnp.all(s.state_box.contains(s.sample_initial(jax.random.PRNGKey(0), 100))))
+
+
+def test_car_field_by_hand_at_a_moving_state():
+    x, u = jnp.array([1.0, -2.0, 0.7, 1.5]), jnp.array([0.3, -0.4])
+    want = [1.5 * np.cos(0.7), 1.5 * np.sin(0.7), -0.4, 0.3]
+    np.testing.assert_allclose(Car().vector_field(x, u), want, rtol=1e-12)
+
+
+def test_drone_accelerations_by_hand_at_a_tilted_attitude():
+    """z points down: v' = [-F sin theta, F cos theta sin phi, g - F cos theta cos phi]. At phi = 0.3,
+    theta = -0.2 the thrust tilts forward in x and sideways in y, with these signs."""
+    from contractlearn.systems.drone import GRAVITY
+
+    force, phi, theta = 12.0, 0.3, -0.2
+    x = jnp.array([0.0, 0.0, 0.0, 0.5, -0.25, 0.1, force, phi, theta, 1.0])
+    u = jnp.array([1.0, 2.0, -3.0, 0.5])
+    f = np.asarray(Drone().vector_field(x, u))
+    np.testing.assert_allclose(f[:3], [0.5, -0.25, 0.1], rtol=1e-12)  # p' = v
+    np.testing.assert_allclose(f[3], -12.0 * np.sin(-0.2), rtol=1e-12)  # +2.384: theta < 0 pushes along +x
+    np.testing.assert_allclose(f[4], 12.0 * np.cos(-0.2) * np.sin(0.3), rtol=1e-12)  # +3.467: phi > 0 pushes +y
+    np.testing.assert_allclose(f[5], GRAVITY - 12.0 * np.cos(-0.2) * np.cos(0.3), rtol=1e-12)
+    np.testing.assert_allclose(f[6:], u, rtol=1e-12)
+    assert f[3] > 0 and f[4] > 0
+
+
+def test_pendulum_reference_input_holds_the_arms_by_an_independent_statics():
+    """Statics of two point masses on rods, absolute angles from the downward vertical: the elbow
+    carries m2 g l2 sin theta2, the shoulder both arms' weight, (m1 + m2) g l1 sin theta1 + elbow."""
+    s = DoublePendulum()
+    g, (t1, t2) = 9.81, (np.pi / 6, np.pi / 4)
+    elbow = s.m2 * g * s.l2 * np.sin(t2)
+    shoulder = (s.m1 + s.m2) * g * s.l1 * np.sin(t1) + elbow
+    np.testing.assert_allclose(np.asarray(s.x_ref), [t1, t2, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(s.tau_max * np.tanh(np.asarray(s.u_ref)), [shoulder, elbow], rtol=1e-9)
 
 
 def test_pendulum_holds_with_gravity_compensation():

@@ -38,6 +38,7 @@ _LAZY = {
     "MPCConfig": "mpc", "MPCController": "mpc", "LQRTerminal": "mpc", "WeightTerminal": "mpc",
     "CertifyConfig": "certify", "Certificate": "certify", "certify": "certify",
     "StudyConfig": "study", "run_study": "study", "RunFolder": "study",
+    "data_view": "equilibrium", "estimate_u_ref": "equilibrium", "EquilibriumEstimate": "equilibrium",
 }
 
 

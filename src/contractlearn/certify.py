@@ -12,7 +12,8 @@ Lipschitz constant below are dimensionless and comparable.
 * gamma = max |Theta_ij| and epsilon = e_max + L_{f-f'} D (Lemma 1).
 * Contraction on the data and on a uniform sample of X: the paper's criterion E_Delta[C] < 0 and the
   exact rate rho(x) = sigma_max(Theta(g(x)) J(x) Theta(x)^+), which decides contraction.
-* zeta and Proposition 2's left-hand side, zeta + lambda (eps tau L_g + (eps tau + n gamma) L_{f-f'} (1 + L_u)),
+* zeta and Proposition 2's left-hand side, zeta + lambda (eps tau L_g + (eps tau + ||Theta||_F) L_{f-f'} (1 + L_u)),
+  with ||Theta||_F <= sqrt(n^2 gamma^2 + n w_lb^2) for our 2n x n metric (the paper's n gamma is for n x n),
   with a verdict for each choice of Lipschitz estimate, and the largest L_{f-f'} that would still pass.
 
 Proposition 2 certifies E_Delta[C] < 0 on the true system, the paper's averaged criterion, which does
@@ -79,25 +80,33 @@ class Certificate:
         return dataclasses.asdict(self)
 
 
+def theta_frobenius_bound(n: int, gamma: float, w_lb: float) -> float:
+    """sup ||Theta||_F for the 2n x n metric [gamma tanh(A); w_lb I]: sqrt(n^2 gamma^2 + n w_lb^2).
+
+    The paper's n gamma bounds an n x n Theta with entries up to gamma; ours has the extra w_lb I block."""
+    return math.sqrt(n * n * gamma**2 + n * w_lb**2)
+
+
 def proposition2(zeta: float, lam: float, eps: float, tau: float, l_g: float, l_ffp: float, l_u: float,
-                 n: int, gamma: float) -> dict[str, float | bool]:
-    """Proposition 2's left-hand side and its terms (a pure function, so it can be checked by hand)."""
+                 theta_f: float) -> dict[str, float | bool]:
+    """Proposition 2's left-hand side and its terms (a pure function, so it can be checked by hand).
+    ``theta_f`` bounds ||Theta||_F (:func:`theta_frobenius_bound`)."""
     term_metric = lam * eps * tau * l_g
-    term_model = lam * (eps * tau + n * gamma) * l_ffp * (1.0 + l_u)
+    term_model = lam * (eps * tau + theta_f) * l_ffp * (1.0 + l_u)
     lhs = zeta + term_metric + term_model
-    return {"zeta": zeta, "lambda_eps_tau_Lg": term_metric, "lambda_(eps_tau+n_gamma)_Lffp_(1+Lu)": term_model,
+    return {"zeta": zeta, "lambda_eps_tau_Lg": term_metric, "lambda_(eps_tau+Theta_F)_Lffp_(1+Lu)": term_model,
             "lhs": lhs, "margin": -lhs, "holds": bool(lhs < 0)}
 
 
 def largest_passing_l_ffp(zeta: float, lam: float, e_max: float, d: float, tau: float, l_g: float, l_u: float,
-                          n: int, gamma: float) -> float | None:
+                          theta_f: float) -> float | None:
     """The largest L_{f-f'} for which Proposition 2 would hold, with epsilon = e_max + L D.
 
     The left-hand side is a L^2 + b L + c with a = lam D tau (1 + L_u),
-    b = lam (D tau L_g + (e_max tau + n gamma)(1 + L_u)), c = zeta + lam e_max tau L_g; ``None`` if c >= 0.
+    b = lam (D tau L_g + (e_max tau + theta_f)(1 + L_u)), c = zeta + lam e_max tau L_g; ``None`` if c >= 0.
     """
     a = lam * d * tau * (1.0 + l_u)
-    b = lam * (d * tau * l_g + (e_max * tau + n * gamma) * (1.0 + l_u))
+    b = lam * (d * tau * l_g + (e_max * tau + theta_f) * (1.0 + l_u))
     c = zeta + lam * e_max * tau * l_g
     if c >= 0:
         return None
@@ -277,7 +286,7 @@ def certify(system, model: LearnedDynamics, policy: Policy, metric: ContractionM
     grad_c = np.asarray(jax.jit(jax.vmap(jax.grad(c_of_x)))(zs_u[: min(1024, len(zs_u))]))
     c_norms = np.linalg.norm(grad_c, axis=1)
     gamma = float(max(metric.gamma, metric.w_lb))
-    theta_f = math.sqrt(n * n * metric.gamma**2 + n * metric.w_lb**2)
+    theta_f = theta_frobenius_bound(n, metric.gamma, metric.w_lb)
     l_g_naive = lips["g"].naive_bound
     l_c_naive = (None if l_g_naive is None else
                  tau[NaiveBound.kind] * lam * l_g_naive**2 + 2 * theta_f * l_g_naive + tau[NaiveBound.kind] * lam)
@@ -303,15 +312,17 @@ def certify(system, model: LearnedDynamics, policy: Policy, metric: ContractionM
             prop2[which] = {"holds": None}
             continue
         prop2[which] = {
-            **proposition2(zeta[which], lam, epsilon[which], tau[which], l_g, l_ffp, l_u, n, gamma),
+            **proposition2(zeta[which], lam, epsilon[which], tau[which], l_g, l_ffp, l_u, theta_f),
             "L_f_minus_fprime_used": l_ffp,
             "largest_passing_L_f_minus_fprime": largest_passing_l_ffp(zeta[which], lam, e_max, d_cov, tau[which],
-                                                                       l_g, l_u, n, gamma),
+                                                                       l_g, l_u, theta_f),
         }
-    for which in (c.kind for c in CHOICES):
-        holds = prop2[which].get("holds")
-        verdict[f"proposition2_{which}"] = ("holds: E[C] < 0 on the true system, if the estimates are upper bounds"
-                                            if holds else "does not hold" if holds is not None else "not computed")
+    for choice in CHOICES:
+        holds = prop2[choice.kind].get("holds")
+        # zeta is a maximum over sampled points, a lower bound on the true sup: a pass is evidence only
+        verdict[f"proposition2_{choice.kind}"] = (
+            ("holds at the sampled estimates, which is no guarantee: zeta is a sampled lower bound, "
+             f"{choice.caveat}" if holds else "does not hold, " + choice.caveat) if holds is not None else "not computed")
     rho_ok = contraction["data"]["rho_lt_1_fraction"] == 1.0 and contraction["uniform_X"]["rho_lt_1_fraction"] == 1.0
     verdict["contraction_of_learned_closed_loop"] = (
         "contracting at every checked point (rho < 1)" if rho_ok else

@@ -183,9 +183,14 @@ def train(
         cfg = cfg.replace(steps=steps)
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "config.json", cfg.to_json())
+    from .equilibrium import data_view
+
+    view, estimate = data_view(sys_, model, seed=seed)  # the card and u_r from the model, nothing true
+    console.print(f"u_r from the learned model: {[round(u, 4) for u in estimate.u_ref]} "
+                  f"(residual {estimate.residual:.3g})")
     with _progress() as bar:
         task = bar.add_task(f"{chosen.name} policy", total=cfg.steps, info="")
-        res = train_policy(sys_, model, ds.states, cfg, checkpoint_dir=out,
+        res = train_policy(view, model, ds.states, cfg, checkpoint_dir=out,
                            progress=lambda s, t, i: bar.update(task, completed=s, info=_fmt(i)))
     save_policy(out / "policy", res.policy, res.metric, sys_, {"config": cfg.to_json(), "dynamics": str(dynamics)})
     console.print(f"wrote {out / 'policy.eqx'} ({res.train_time_s:.1f} s)")

@@ -41,7 +41,7 @@ def print_certificate(name, cert, choices) -> None:
     t.add_row("tau", *[f"{cert.tau[c]:.4g}" for c in choices])
     t.add_row("epsilon", *["n/a" if cert.epsilon[c] is None else f"{cert.epsilon[c]:.4g}" for c in choices])
     t.add_row("zeta", *["n/a" if cert.zeta[c] is None else f"{cert.zeta[c]:.4g}" for c in choices])
-    for c_key in ("lambda_eps_tau_Lg", "lambda_(eps_tau+n_gamma)_Lffp_(1+Lu)", "lhs", "margin",
+    for c_key in ("lambda_eps_tau_Lg", "lambda_(eps_tau+Theta_F)_Lffp_(1+Lu)", "lhs", "margin",
                   "largest_passing_L_f_minus_fprime"):
         t.add_row(c_key, *[("n/a" if cert.proposition2[c].get(c_key) is None else f"{cert.proposition2[c][c_key]:.4g}")
                            for c in choices])

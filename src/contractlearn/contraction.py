@@ -14,7 +14,7 @@ The objective is a strategy (:class:`PolicyObjective`), holding only its own par
   rho^2, instead of the averaged difference of norms (which can be met while rho > 1 everywhere).
 * :class:`RatioLoss`: hinge on ||Theta' delta'|| / ||Theta delta|| above ``1 - margin`` at every sample.
 * :class:`TrackingOnly`: the ablation, the same policy with no metric, trained on a discounted
-  cumulative tracking loss of rollouts from the data points (paper Section 6.2).
+  cumulative tracking loss of rollouts (paper Section 6.2) from the same starts Y as L_tr.
 """
 
 from __future__ import annotations
@@ -178,8 +178,9 @@ class RateLoss(ContractionObjective):
 
 @dataclasses.dataclass(frozen=True)
 class TrackingOnly(PolicyObjective):
-    """The ablation: no metric; the discounted mean tracking error of ``horizon``-step rollouts from
-    as many data points as the contraction policy rolls out starts of Y (the same rollout budget)."""
+    """The ablation: no metric; the discounted mean tracking error of ``horizon``-step rollouts from the
+    same fresh set Y of starts in X0 as the contraction policy's L_tr (equal conditions: the same starts,
+    the same number of rollouts per step)."""
 
     kind: ClassVar[str] = "tracking"
     uses_metric: ClassVar[bool] = False
@@ -188,7 +189,7 @@ class TrackingOnly(PolicyObjective):
 
     def loss(self, policy, metric, dynamics, scaling, z_ref, x_data, x0s, dz, config):
         h = self.horizon
-        traj = jax.vmap(lambda x: tracking_rollout(dynamics, policy, x, h))(x_data[: config.n_starts])
+        traj = jax.vmap(lambda x: tracking_rollout(dynamics, policy, x, h))(x0s)
         err = _norm(scaling.to_scaled(traj) - z_ref)
         w = self.discount ** jnp.arange(h, dtype=DTYPE)
         loss = jnp.mean(err @ w) / jnp.sum(w)

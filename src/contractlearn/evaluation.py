@@ -5,6 +5,12 @@ system has positions), the initial error, the converged error (mean over the las
 RMSE sqrt(mean_t ||e_t||^2) and whether it stabilised (converged < ``ratio`` x initial error).
 Per method: mean and std of the RMSE, the median initial and converged errors, and the stabilised
 fraction; a method is reported N/A (not stabilising) below ``min_fraction``.
+
+Every start counts. A start *diverges* at the first step where its state is not finite or leaves X
+widened by ``divergence_margin`` half-widths on each side (so, by default, a box twice the size of X
+about its centre). From then on its error is the cap, the diameter of that widened box (and likewise
+for the position error), so it enters the RMSE with a bounded, documented value instead of being
+dropped, and it counts as not stabilised.
 """
 
 from __future__ import annotations
@@ -29,6 +35,8 @@ class Criterion(FrozenConfig):
     ratio: float = 0.1
     min_fraction: float = 0.9
     converged_window: int = 10
+    #: A start diverges where it leaves X widened by this many half-widths on each side (module docstring).
+    divergence_margin: float = 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +56,7 @@ class Evaluation:
     rmse: np.ndarray
     stabilized: np.ndarray
     criterion: Criterion
+    diverged: np.ndarray | None = None  # [B]; None: every start stayed in range
 
     @property
     def stabilized_fraction(self) -> float:
@@ -58,15 +67,15 @@ class Evaluation:
         return self.stabilized_fraction >= self.criterion.min_fraction
 
     def summary(self) -> dict[str, Any]:
-        finite = np.isfinite(self.rmse)
+        diverged = np.zeros(len(self.rmse), bool) if self.diverged is None else self.diverged
         out = {
-            "rmse_mean": float(np.mean(self.rmse[finite])) if finite.any() else float("nan"),
-            "rmse_std": float(np.std(self.rmse[finite])) if finite.any() else float("nan"),
+            "rmse_mean": float(np.mean(self.rmse)),
+            "rmse_std": float(np.std(self.rmse)),
             "stabilized_fraction": self.stabilized_fraction,
             "converged_error_median": float(np.median(self.converged_error)),
             "initial_error_median": float(np.median(self.initial_error)),
             "stabilizing": bool(self.stabilizing),
-            "diverged_fraction": float(np.mean(~finite)),
+            "diverged_fraction": float(np.mean(diverged)),
             "n_starts": int(len(self.rmse)),
         }
         if self.position_error is not None:
@@ -110,17 +119,33 @@ def _rollout_jit(step, controller, x0s, horizon):
     return Trajectories(np.asarray(xs), np.asarray(us))
 
 
-def evaluate_trajectories(traj: Trajectories, x_ref, position_indices=(), criterion: Criterion = Criterion()) -> Evaluation:
-    err_vec = traj.states - np.asarray(x_ref)[None, None]
-    error = np.linalg.norm(err_vec, axis=-1)
-    error = np.where(np.isfinite(error), error, np.inf)
-    pos = np.linalg.norm(err_vec[..., list(position_indices)], axis=-1) if position_indices else None
+def evaluate_trajectories(traj: Trajectories, x_ref, position_indices=(), criterion: Criterion = Criterion(),
+                          state_box=None) -> Evaluation:
+    """Per-start figures of ``traj`` (module docstring); divergence is judged against ``state_box`` (X)."""
+    states = np.asarray(traj.states, np.float64)
+    err_vec = states - np.asarray(x_ref)[None, None]
+    pos_idx = list(position_indices)
+    with np.errstate(over="ignore", invalid="ignore"):
+        error = np.linalg.norm(err_vec, axis=-1)
+        pos = np.linalg.norm(err_vec[..., pos_idx], axis=-1) if pos_idx else None
+        outside = ~np.isfinite(error)
+        if state_box is not None:
+            c, h = np.asarray(state_box.center), np.asarray(state_box.half_width) * (1.0 + criterion.divergence_margin)
+            outside |= np.any(~(np.abs(states - c) <= h), axis=-1)
+            cap, pos_cap = float(np.linalg.norm(2 * h)), float(np.linalg.norm(2 * h[pos_idx])) if pos_idx else 0.0
+        else:  # no box to judge by: only non-finite states diverge, at the largest finite error seen
+            finite = error[np.isfinite(error)]
+            cap = pos_cap = float(finite.max()) if finite.size else 1.0
+    gone = np.logical_or.accumulate(outside, axis=1)  # once diverged, diverged for good
+    error = np.where(gone, cap, error)
+    if pos is not None:
+        pos = np.where(gone, pos_cap, pos)
+    diverged = gone[:, -1]
     initial = error[:, 0]
     converged = error[:, -criterion.converged_window:].mean(axis=1)
-    with np.errstate(over="ignore", invalid="ignore"):
-        rmse = np.sqrt(np.mean(error**2, axis=1))
-    stabilized = np.isfinite(converged) & (converged < criterion.ratio * initial)
-    return Evaluation(error, pos, initial, converged, rmse, stabilized, criterion)
+    rmse = np.sqrt(np.mean(error**2, axis=1))
+    stabilized = ~diverged & (converged < criterion.ratio * initial)
+    return Evaluation(error, pos, initial, converged, rmse, stabilized, criterion, diverged)
 
 
 def evaluate(system, controller, *, n_starts: int = 256, seed: int = 0, step: Callable | None = None,
@@ -130,4 +155,4 @@ def evaluate(system, controller, *, n_starts: int = 256, seed: int = 0, step: Ca
     if x0s is None:
         x0s = system.sample_initial(jax.random.PRNGKey(seed), n_starts)
     traj = rollout(step or system.step, controller, x0s, system.horizon)
-    return evaluate_trajectories(traj, system.x_ref, system.position_indices, criterion), traj
+    return evaluate_trajectories(traj, system.x_ref, system.position_indices, criterion, system.state_box), traj

@@ -43,7 +43,10 @@ class LipschitzEstimate:
 
 
 class LipschitzChoice(Strategy):
-    """Which of an estimate's values a verdict uses; ``kind`` names it in the certificate."""
+    """Which of an estimate's values a verdict uses; ``kind`` names it in the certificate, and
+    ``caveat`` says what a verdict on these values is worth."""
+
+    caveat: ClassVar[str] = ""
 
     @abc.abstractmethod
     def of(self, estimate: LipschitzEstimate) -> float | None:
@@ -59,6 +62,7 @@ class SampledMax(LipschitzChoice):
     """The sampled maximum: a hard lower bound."""
 
     kind: ClassVar[str] = "sampled"
+    caveat: ClassVar[str] = "and so is every Lipschitz value (sampled maxima)"
 
     def of(self, estimate):
         return estimate.sampled_max
@@ -69,6 +73,7 @@ class ReverseWeibullUpper(LipschitzChoice):
     """The reverse-Weibull location plus 1.96 bootstrap standard errors: an estimate, not a bound."""
 
     kind: ClassVar[str] = "evt"
+    caveat: ClassVar[str] = "and the reverse-Weibull values are estimates, not bounds"
 
     def of(self, estimate):
         return estimate.evt_upper
@@ -79,6 +84,8 @@ class NaiveBound(LipschitzChoice):
     """The product of layer norms: a valid upper bound for a network."""
 
     kind: ClassVar[str] = "naive"
+    caveat: ClassVar[str] = ("with layer-norm upper bounds for f', u, g and C; L_{f-f'} has none (f is unknown) "
+                             "and takes its reverse-Weibull estimate")
 
     def of(self, estimate):
         return estimate.naive_bound

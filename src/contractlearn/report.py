@@ -166,6 +166,18 @@ def write_report(out: Path, results: StudyResult, config, system_notes: dict[str
     write_text(Path(out) / "report.md", "\n".join(lines) + "\n")
 
 
+def _equilibrium_text(eq: dict) -> list[str]:
+    """What the learned methods took for u_r (estimated from model 0), beside the true u_r."""
+    if not eq:
+        return []
+    vec = lambda v: "[" + ", ".join(f"{x:.4g}" for x in v) + "]"  # noqa: E731
+    text = (f"Equilibrium input seen by the policies and MPC: u_r' = {vec(eq['u_ref'])}, estimated from the learned "
+            f"model (residual ||f'(x_r, u_r') - x_r|| = {eq['residual']:.3g})")
+    if eq.get("u_ref_true") is not None:
+        text += f"; the true u_r is {vec(eq['u_ref_true'])} (distance {eq['distance_to_true']:.3g}), used by none of them"
+    return [text + ".", ""]
+
+
 def _system_section(name: str, r: SystemResult, note: str) -> list[str]:
     st = r.settings
     lines = [f"## {name}", "", f"Boxes and reference: `{st['state_box']}` (X), "
@@ -174,13 +186,15 @@ def _system_section(name: str, r: SystemResult, note: str) -> list[str]:
               if "reached_fraction" in r.data else f"Data: {r.data.get('episodes')} given episodes. ") +
              f"Dynamics: one-step test MSE {r.dynamics['test_mse']:.3g}, {rollout_error_text(r.dynamics)} "
              "(open-loop, held-out test episodes).", "",
+             *_equilibrium_text(r.equilibrium),
              f"Evaluated on: {r.evaluated_on}.", "",
-             "| method | RMSE | stabilised | median converged error | median converged position error | rho<1 on data | C<0 on data |",
-             "|---|---|---|---|---|---|---|"]
+             "| method | RMSE | stabilised | diverged | median converged error | median converged position error | rho<1 on data | E[C]<0 on data |",
+             "|---|---|---|---|---|---|---|---|"]
     for m, s in r.methods.items():
-        lines.append(f"| {label(m)} | {_cell(s)} | {s.stabilized_fraction:.1%} | {s.converged_error_median:.3g} | "
+        lines.append(f"| {label(m)} | {_cell(s)} | {s.stabilized_fraction:.1%} | {s.diverged_fraction:.1%} | "
+                     f"{s.converged_error_median:.3g} | "
                      f"{_num(s.converged_position_error_median)} | "
-                     f"{_pct(s.rho_lt_1_fraction)} | {_pct(s.C_neg_fraction)} |")
+                     f"{_pct(s.rho_lt_1_fraction)} | {_pct(s.EC_neg_fraction)} |")
     lines.append("")
     if note:
         lines += [note, ""]
@@ -278,6 +292,6 @@ def claims(r: SystemResult) -> list[tuple[str, str]]:
             and rate_result.rho_lt_1_fraction is not None else "the rate variant was not run")
     nan = float("nan")
     out.append(("the paper's averaged criterion certifies contraction",
-                f"C<0 on {c.C_neg_fraction if c.C_neg_fraction is not None else nan:.0%} of data points but rho<1 on only "
+                f"E[C]<0 on {c.EC_neg_fraction if c.EC_neg_fraction is not None else nan:.0%} of data points but rho<1 on only "
                 f"{c.rho_lt_1_fraction if c.rho_lt_1_fraction is not None else nan:.0%} ({rate})"))
     return out

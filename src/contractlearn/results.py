@@ -48,7 +48,8 @@ class MethodResult:
     rho_lt_1_fraction: float | None = None
     rho_median: float | None = None
     rho_max: float | None = None
-    C_neg_fraction: float | None = None
+    #: the fraction of data points where E_Delta[C] < 0 (C averaged over displacements in the lambda-ball)
+    EC_neg_fraction: float | None = None
     train_time_s: float | None = None
     config: dict[str, Any] | None = None
 
@@ -122,6 +123,8 @@ class SystemResult:
     settings: dict[str, Any]
     data: dict[str, Any]
     dynamics: dict[str, Any]
+    #: u_r as the learned methods saw it (:class:`~contractlearn.equilibrium.EquilibriumEstimate`)
+    equilibrium: dict[str, Any]
     criterion: dict[str, Any]
     evaluated_on: str
     has_true_dynamics: bool
@@ -135,7 +138,7 @@ class SystemResult:
     def to_json(self) -> dict[str, Any]:
         doc = {
             "system": self.system, "settings": self.settings, "data": self.data, "dynamics": self.dynamics,
-            "criterion": self.criterion, "evaluated_on": self.evaluated_on,
+            "equilibrium": self.equilibrium, "criterion": self.criterion, "evaluated_on": self.evaluated_on,
             "has_true_dynamics": self.has_true_dynamics,
             "methods": {k: v.to_json() for k, v in self.methods.items()},
             "model_family": [r.to_json() for r in self.model_family], "figures": list(self.figures),
@@ -161,7 +164,8 @@ class SystemResult:
         notes = [n for n in doc.get("notes", []) if n not in {s.note for s in skipped}]
         timings = _timings(doc, where or "metrics")
         return cls(doc["system"], dict(doc.get("settings", {})), dict(doc.get("data", {})),
-                   dict(doc.get("dynamics", {})), _object(doc, "criterion", where or "metrics"),
+                   dict(doc.get("dynamics", {})), dict(doc.get("equilibrium", {})),
+                   _object(doc, "criterion", where or "metrics"),
                    str(doc.get("evaluated_on", "true dynamics, starts drawn from X0")),
                    bool(doc.get("has_true_dynamics", True)), methods, family, list(doc.get("figures", [])), notes,
                    timings, skipped)

@@ -19,6 +19,7 @@ import numpy as np
 from ..controllers import PolicyController
 from ..data import Dataset
 from ..dynamics import DTYPE, DynamicsConfig, family_configs
+from ..equilibrium import data_view
 from ..errors import MissingExtra
 from ..evaluation import Criterion, evaluate, rollout
 from ..methods import CONTRACTION, CQL, PolicyMethod
@@ -80,6 +81,7 @@ class ModelsOutput:
     curves: dict[str, dict[str, Any]]
     model_family: list[FamilyRow]
     traces: dict[str, np.ndarray] | None
+    equilibrium: dict[str, Any]
 
 
 def models_job(ref, config_json, folder, force) -> ModelsOutput:
@@ -98,6 +100,11 @@ def models_job(ref, config_json, folder, force) -> ModelsOutput:
     models, dyn_reports, dyn_keys = [m for m, _ in fitted], [r for _, r in fitted], [s.key for s in dyn_stages]
     timings["dynamics"] = time.perf_counter() - t
 
+    # what training and MPC see of the system: its card, and u_r estimated from each learned model
+    views, estimates = zip(*(data_view(system, model, seed=config.seed) for model in models))
+    # the states of D: in dataset-only mode only the training episodes, since the evaluation starts are
+    # the first states of the held-out ones
+    states = ds.states if system.has_true_dynamics else ds.split(seed=base.split_seed)[0].states
     eval_kw, evaluated_on = eval_setup(system, config, ds, models[0])
     eval_id = key_of(config.n_starts, config.seed, criterion.to_json(), evaluated_on, data_key)
 
@@ -106,10 +113,12 @@ def models_job(ref, config_json, folder, force) -> ModelsOutput:
 
     trained: dict[tuple[str, int], Any] = {}
 
+    policy_lambda = PolicyConfig().lambda_
+
     def policy(method: PolicyMethod, i: int):
         if (method.name, i) not in trained:
             cfg = PolicyConfig(objective=method.objective, steps=config.policy_steps, seed=config.seed)
-            trained[method.name, i] = PolicyStage(system, method, cfg, models[i], dyn_keys[i], ds.states, run,
+            trained[method.name, i] = PolicyStage(views[i], method, cfg, models[i], dyn_keys[i], states, run,
                                                   i).get(ctx)
         return trained[method.name, i]
 
@@ -121,7 +130,8 @@ def models_job(ref, config_json, folder, force) -> ModelsOutput:
             ev, traj = run_eval(PolicyController(tp.policy))
             summary = ev.summary()
             if with_rate:
-                summary.update(rate_on_data(system, models[i], tp.policy, tp.metric, ds.states, config.seed))
+                summary.update(rate_on_data(system, models[i], tp.policy, tp.metric, states, config.seed,
+                                            lambda_=policy_lambda))
             return summary, curves_of(ev, traj)
 
         summary, curve = EvaluationStage(run.evaluation(method.name, i), key_of(tp.key, eval_id),
@@ -130,10 +140,11 @@ def models_job(ref, config_json, folder, force) -> ModelsOutput:
 
     def evaluate_mpc(i: int) -> tuple[MethodResult, dict]:
         def go():
-            ev, traj = run_eval(MPCController.for_system(system, models[i], config.mpc))
+            ev, traj = run_eval(MPCController.for_system(views[i], models[i], config.mpc))
             return {**ev.summary(), "config": config.mpc.to_json()}, curves_of(ev, traj)
 
-        summary, curve = EvaluationStage(run.mpc(i), key_of(dyn_keys[i], config.mpc.to_json(), eval_id),
+        summary, curve = EvaluationStage(run.mpc(i), key_of(dyn_keys[i], views[i].describe(), config.mpc.to_json(),
+                                                            eval_id),
                                          f"{name}: MPC on model {i + 1}", go).get(ctx)
         return MethodResult(**summary), curve
 
@@ -169,7 +180,7 @@ def models_job(ref, config_json, folder, force) -> ModelsOutput:
     if system.trace_groups:
         traces = _traces(system, models[0], policy(CONTRACTION, 0).policy, config.seed)
     return ModelsOutput(timings, criterion.to_json(), evaluated_on, eval_id, dyn_reports[0], methods, curves, family,
-                        traces)
+                        traces, estimates[0].to_json())
 
 
 def _traces(system, model, policy, seed) -> dict[str, np.ndarray]:
@@ -243,7 +254,7 @@ def summary_job(ref, config_json, folder, force, results: dict[str, Any]) -> Sys
         system=name, settings=system.describe(),
         data={"episodes": ds.num_episodes, "transitions": len(ds),
               **{k: v for k, v in ds.info.items() if k not in ("generator_settings", "system_card")}},
-        dynamics=core.dynamics, criterion=core.criterion, evaluated_on=core.evaluated_on,
+        dynamics=core.dynamics, equilibrium=core.equilibrium, criterion=core.criterion, evaluated_on=core.evaluated_on,
         has_true_dynamics=bool(system.has_true_dynamics), methods=methods, model_family=core.model_family,
         figures=figures, notes=[], timings_s=timings, skipped=tuple(skipped))
 

@@ -163,7 +163,9 @@ class PolicyStage(Stage):
 
     @property
     def key(self) -> str:
-        return key_of(self.dyn_key, self.config.to_json())
+        # the system here is the data view: its u_r is the estimate from the model
+        digest = hashlib.sha256(np.ascontiguousarray(self.states).tobytes()).hexdigest()[:16]
+        return key_of(self.dyn_key, self.system.describe(), self.config.to_json(), digest)
 
     def run(self):
         res = train_policy(self.system, self.model, self.states, self.config, checkpoint_dir=self.folder)
@@ -225,8 +227,10 @@ def curves_of(ev, traj) -> dict[str, Any]:
             "states": np.asarray(traj.states)}
 
 
-def rate_on_data(system, model, policy, metric, states, seed, n_points: int = 1024) -> dict[str, float]:
-    """The exact rate rho on data points, and the paper's criterion C < 0 at one displacement each."""
+def rate_on_data(system, model, policy, metric, states, seed, *, lambda_: float, n_points: int = 1024,
+                 displacements: int = 16) -> dict[str, float]:
+    """The exact rate rho on data points, and the paper's averaged criterion E_Delta[C] < 0 there: C's
+    mean over ``displacements`` draws of Delta in the lambda-ball (``lambda_``, the policy's own)."""
     import jax.numpy as jnp
 
     rng = np.random.default_rng(seed)
@@ -234,10 +238,12 @@ def rate_on_data(system, model, policy, metric, states, seed, n_points: int = 10
     scaling = StateScaling.from_box(system.state_box)
     g = closed_loop(model, policy)
     rho = np.asarray(jax.jit(lambda p: contraction_rates(metric, g, scaling, p))(xs))
-    dz = sample_ball(jax.random.PRNGKey(seed), (xs.shape[0],), system.n, 0.1)
-    after, before = jax.jit(jax.vmap(lambda x, d: contraction_terms(metric, g, scaling, x, d)))(xs, dz)
+    dz = sample_ball(jax.random.PRNGKey(seed), (xs.shape[0], displacements), system.n, lambda_)
+    terms = jax.vmap(jax.vmap(lambda x, d: contraction_terms(metric, g, scaling, x, d), in_axes=(None, 0)))
+    after, before = jax.jit(terms)(xs, dz)
+    expected_c = np.mean(np.asarray(after) - np.asarray(before), axis=1)
     return {"rho_lt_1_fraction": float(np.mean(rho < 1.0)), "rho_median": float(np.median(rho)),
-            "rho_max": float(np.max(rho)), "C_neg_fraction": float(np.mean(np.asarray(after) < np.asarray(before)))}
+            "rho_max": float(np.max(rho)), "EC_neg_fraction": float(np.mean(expected_c < 0))}
 
 
 def elapsed(t0: float) -> float:

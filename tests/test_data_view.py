@@ -1,0 +1,70 @@
+"""The learned methods see only the data: u_r estimated from the model, and a poisoned true system that
+changes nothing they train or plan."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import contractlearn  # noqa: F401
+from contractlearn.data.generate import ILQRDataConfig, generate_dataset
+from contractlearn.equilibrium import data_view, estimate_u_ref
+from contractlearn.mpc import MPCConfig, MPCController
+from contractlearn.study import RunFolder, StudyConfig, run_study
+from contractlearn.systems import Box, Car, define_system
+
+
+def test_estimate_is_the_least_squares_input_of_an_affine_model():
+    """x+ = A x + B u + c: the u minimising ||x+ - x_r|| at x_r is the least-squares solution of
+    B u = x_r - A x_r - c (inside U here)."""
+    rng = np.random.default_rng(0)
+    a, b, c = rng.normal(size=(3, 3)), rng.normal(size=(3, 2)), rng.normal(size=3)
+    x_r = np.array([0.3, -0.2, 0.5])
+    model = lambda x, u: jnp.asarray(a) @ x + jnp.asarray(b) @ u + jnp.asarray(c)  # noqa: E731
+    want, *_ = np.linalg.lstsq(b, x_r - a @ x_r - c, rcond=None)
+    est = estimate_u_ref(model, x_r, Box(-10 * np.ones(2), 10 * np.ones(2)))
+    np.testing.assert_allclose(est.u_ref, want, atol=1e-6)
+    np.testing.assert_allclose(est.residual, np.linalg.norm(a @ x_r + b @ want + c - x_r), rtol=1e-6)
+    # a box that excludes it: the estimate stays in U, on the bound
+    tight = estimate_u_ref(model, x_r, Box(want - 2.0, want - 1.0))
+    assert np.all(np.asarray(tight.u_ref) <= want - 1.0 + 1e-12)
+
+
+def _car_twin():
+    """The built-in car as a user-defined system, so that its field and u_r can be poisoned."""
+    c = Car()
+    return define_system("car", c.vector_field, state_box=c.state_box, control_box=c.control_box, x_ref=c.x_ref,
+                         u_ref=c.u_ref, initial_box=c.initial_box, angle_indices=c.angle_indices,
+                         position_indices=c.position_indices, state_names=c.state_names)
+
+
+def test_poisoned_true_system_changes_no_policy_and_no_mpc_plan(tmp_path):
+    clean = _car_twin()
+    data = generate_dataset(clean, ILQRDataConfig(episodes=6, max_iter=20, seed=0))
+    nan_field = lambda x, u: jnp.full_like(x, jnp.nan)  # noqa: E731
+    poisoned = dataclasses.replace(clean, fn=nan_field, u_ref=jnp.full_like(clean.u_ref, jnp.nan))
+    assert not np.isfinite(np.asarray(poisoned.step(clean.x_ref, clean.u_ref))).any()
+
+    # the policies of the study; MPC, which needs no training, is checked below on the study's data view
+    config = StudyConfig.smoke().replace(baselines=(), family_systems=(), methods=("contraction", "no_contraction"))
+    mpc_config = MPCConfig(horizon=5, max_iter=2)
+    runs = {}
+    for label, system in (("clean", clean), ("poisoned", poisoned)):
+        run_study([system], config, tmp_path / label, dataset=data)
+        runs[label] = RunFolder(tmp_path / label / "car")
+    for method in config.methods:
+        a = (runs["clean"].policy(method) / "policy.eqx").read_bytes()
+        b = (runs["poisoned"].policy(method) / "policy.eqx").read_bytes()
+        assert a == b, method
+    # MPC: the controller the study builds, from the data view of each, plans bit-identically
+    x0s = clean.initial_box.sample(jax.random.PRNGKey(3), 4)
+    plans = []
+    for label, system in (("clean", clean), ("poisoned", poisoned)):
+        model = runs[label].load_dynamics(system)
+        view, estimate = data_view(system, model)
+        mpc = MPCController.for_system(view, model, mpc_config)
+        plans.append(np.asarray(mpc.act(mpc.reset(x0s), x0s)[0]))
+        assert np.all(np.isfinite(estimate.u_ref))
+    np.testing.assert_array_equal(plans[0], plans[1])
+    assert np.isfinite(plans[0]).all()
