@@ -13,7 +13,6 @@
 
 from __future__ import annotations
 
-import abc
 import dataclasses
 import warnings
 from typing import Any, ClassVar
@@ -43,18 +42,25 @@ class LipschitzEstimate:
 
 
 class LipschitzChoice(Strategy):
-    """Which of an estimate's values a verdict uses; ``kind`` names it in the certificate, and
-    ``caveat`` says what a verdict on these values is worth."""
+    """Which of an estimate's values a verdict uses: the field ``attribute`` of a
+    :class:`LipschitzEstimate`. ``kind`` names the choice in the certificate, ``caveat`` says what a
+    verdict on these values is worth, and ``model_error_fallback`` names the field L_{f-f'} takes where
+    this kind has no value for it (f is unknown, so f - f' has no naive bound)."""
 
-    caveat: ClassVar[str] = ""
+    attribute: ClassVar[str]
+    caveat: ClassVar[str]
+    model_error_fallback: ClassVar[str | None] = None
 
-    @abc.abstractmethod
     def of(self, estimate: LipschitzEstimate) -> float | None:
-        """The value chosen from ``estimate`` (``None`` where this kind has none)."""
+        """The chosen value of ``estimate`` (``None`` where this kind has none)."""
+        return getattr(estimate, self.attribute)
 
     def of_model_error(self, estimate: LipschitzEstimate) -> float | None:
         """The value for L_{f-f'}, which is known only through data pairs."""
-        return self.of(estimate)
+        value = self.of(estimate)
+        if value is None and self.model_error_fallback is not None:
+            return getattr(estimate, self.model_error_fallback)
+        return value
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,10 +68,8 @@ class SampledMax(LipschitzChoice):
     """The sampled maximum: a hard lower bound."""
 
     kind: ClassVar[str] = "sampled"
+    attribute: ClassVar[str] = "sampled_max"
     caveat: ClassVar[str] = "and so is every Lipschitz value (sampled maxima)"
-
-    def of(self, estimate):
-        return estimate.sampled_max
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,10 +77,8 @@ class ReverseWeibullUpper(LipschitzChoice):
     """The reverse-Weibull location plus 1.96 bootstrap standard errors: an estimate, not a bound."""
 
     kind: ClassVar[str] = "evt"
+    attribute: ClassVar[str] = "evt_upper"
     caveat: ClassVar[str] = "and the reverse-Weibull values are estimates, not bounds"
-
-    def of(self, estimate):
-        return estimate.evt_upper
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,15 +86,10 @@ class NaiveBound(LipschitzChoice):
     """The product of layer norms: a valid upper bound for a network."""
 
     kind: ClassVar[str] = "naive"
+    attribute: ClassVar[str] = "naive_bound"
     caveat: ClassVar[str] = ("with layer-norm upper bounds for f', u, g and C; L_{f-f'} has none (f is unknown) "
                              "and takes its reverse-Weibull estimate")
-
-    def of(self, estimate):
-        return estimate.naive_bound
-
-    def of_model_error(self, estimate):
-        # f is unknown, so f - f' has no naive bound: the EVT value stands in
-        return estimate.naive_bound if estimate.naive_bound is not None else estimate.evt_upper
+    model_error_fallback: ClassVar[str | None] = "evt_upper"
 
 
 #: The three choices a certificate reports side by side, in this order.
