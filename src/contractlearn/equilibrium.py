@@ -84,8 +84,8 @@ def data_view(system, model, *, seed: int = 0):
 
     card = system.describe()
     view_card = {k: card[k] for k in VIEW_FIELDS if k in card}
-    box = DataSystem.from_card({**view_card, "u_ref": list(np.asarray(system.control_box.center))}, "system card")
-    estimate = estimate_u_ref(model, box.x_ref, box.control_box, seed=seed)
+    view = DataSystem.from_card(view_card, "system card")  # u_r: the centre of U until estimated
+    estimate = estimate_u_ref(model, view.x_ref, view.control_box, seed=seed)
     if system.has_true_dynamics:
         estimate = estimate.compared_with(card["u_ref"])
-    return DataSystem.from_card({**view_card, "u_ref": list(estimate.u_ref)}, "system card"), estimate
+    return dataclasses.replace(view, u_ref=jnp.asarray(estimate.u_ref, jnp.float64)), estimate

@@ -11,7 +11,6 @@ import abc
 import dataclasses
 import hashlib
 import json
-import time
 from pathlib import Path
 from typing import Any, Callable
 
@@ -244,7 +243,3 @@ def rate_on_data(system, model, policy, metric, states, seed, *, lambda_: float,
     expected_c = np.mean(np.asarray(after) - np.asarray(before), axis=1)
     return {"rho_lt_1_fraction": float(np.mean(rho < 1.0)), "rho_median": float(np.median(rho)),
             "rho_max": float(np.max(rho)), "EC_neg_fraction": float(np.mean(expected_c < 0))}
-
-
-def elapsed(t0: float) -> float:
-    return time.perf_counter() - t0
