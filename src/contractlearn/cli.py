@@ -242,9 +242,14 @@ def export(
     run: Path = typer.Option(..., help="a system folder of `reproduce`, or a `train` output folder"),
     policy: str = typer.Option(CONTRACTION_RATE.name, help="with a reproduce folder: a policy method ("
                                                           + ", ".join(POLICIES) + ")"),
-    format: str = typer.Option("numpy", help="numpy (dependency-free weights plus a NumPy forward function)"),
+    format: str = typer.Option("numpy", help="numpy (dependency-free weights plus a NumPy forward function) or "
+                                             "onnx (a policy.onnx graph; the onnx extra)"),
     out: Optional[Path] = typer.Option(None, help="output folder (default RUN/export/POLICY)"),
     system: Optional[str] = typer.Option(None, help=SYSTEM_HELP + " (default: the run's)"),
+    with_metric: bool = typer.Option(True, "--metric/--no-metric", help="export Theta(x) beside u(x) where the "
+                                                                        "policy has a metric"),
+    precision: str = typer.Option("float32", help="onnx: float32 (as the networks train) or float64 (as "
+                                                  "contractlearn's controllers run them)"),
 ):
     """Export a trained policy (and its metric) for deployment without JAX or contractlearn."""
     import numpy as np
@@ -256,9 +261,10 @@ def export(
     from .checkpoint import read_header
     from .study import RunFolder
 
-    if format != "numpy":
-        raise typer.BadParameter(f"expected numpy, got {format!r} (ONNX is not offered yet; see docs/export.md)",
-                                 param_hint="--format")
+    if format not in ("numpy", "onnx"):
+        raise typer.BadParameter(f"expected numpy or onnx, got {format!r}", param_hint="--format")
+    if precision not in ("float32", "float64"):
+        raise typer.BadParameter(f"expected float32 or float64, got {precision!r}", param_hint="--precision")
     folder = RunFolder(run)
     if (run / "policy.json").exists():
         path, label = run / "policy", run.name
@@ -274,7 +280,17 @@ def export(
             raise typer.BadParameter("the policy names no system; pass one", param_hint="--system")
         sys_ = _system(name)
     pol, met, header = load_policy(path, sys_)
+    met = met if with_metric else None
     target = out or folder.export(label)
+    if format == "onnx":
+        from .export.onnx_graph import export_onnx, verify_onnx
+
+        file = export_onnx(pol, target / "policy.onnx", met, dtype=np.dtype(precision))
+        check = verify_onnx(file, pol, met, np.asarray(sys_.state_box.sample(jax.random.PRNGKey(0), 2048)))
+        theta = f", Theta by {check['theta_max_abs_diff']:.2g}" if "theta_max_abs_diff" in check else ""
+        console.print(f"wrote {file}; run by onnxruntime on 2048 states of X it differs from the {precision} JAX "
+                      f"policy by {check['u_max_abs_diff']:.2g} in u{theta}")
+        return
     export_numpy(pol, target, met, info={"system": sys_.describe(), "source": str(path)})
     check = verify_numpy(target, pol, met, np.asarray(sys_.state_box.sample(jax.random.PRNGKey(0), 1024)))
     console.print(f"wrote {target / 'policy.npz'} and {target / 'policy_numpy.py'}; on 1024 states of X the NumPy "

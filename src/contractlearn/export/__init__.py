@@ -1,4 +1,4 @@
-"""Deployment artifacts of a trained policy: dependency-free NumPy, and ONNX where it is available.
+"""Deployment artifacts of a trained policy: dependency-free NumPy, and ONNX (:mod:`.onnx_graph`, the onnx extra).
 
 ``export_numpy`` writes a folder holding ``policy.npz`` (the weights, scalings and a JSON header:
 plain arrays, no code) and ``policy_numpy.py`` (:mod:`contractlearn.export.runtime`, copied verbatim),
@@ -42,15 +42,6 @@ def export_numpy(policy, out: str | os.PathLike, metric=None, info: dict | None 
     with atomic_path(out / "policy_numpy.py") as tmp:
         shutil.copyfile(runtime.__file__, tmp)
     return out
-
-
-def onnx_available() -> bool:
-    try:
-        import jax2onnx  # noqa: F401
-        import onnx  # noqa: F401
-    except ImportError:
-        return False
-    return True
 
 
 def as_float64(module):

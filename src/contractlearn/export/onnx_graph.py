@@ -1,0 +1,145 @@
+"""The policy u(x), and the metric Theta(x) if asked, as an ONNX model (the ``onnx`` extra).
+
+The graph is written with the ``onnx`` package's helpers, node by node, because the network is small
+and fixed: an MLP of the box-scaled state with tanh layers. A converter (jax2onnx) would bring flax,
+orbax and tensorstore into the install for the same dozen nodes (docs/byo.md).
+
+Inputs and outputs, batch dimension ``batch`` free:
+
+* ``x``: ``[batch, n]``, the state in the system's units;
+* ``u``: ``[batch, m]``, the control, in the open box U;
+* ``theta`` (with the metric): ``[batch, 2n, n]``.
+
+The float type is float32 by default, the precision the networks train in. With exact equilibrium the
+offset v(x_r) is one constant, computed by the same float32 network in JAX, so the graph holds
+no second pass through the MLP.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .._io import atomic_path
+from ..errors import MissingExtra
+
+#: The ONNX opset: every op used (MatMul, Add, Sub, Mul, Div, Tanh, Reshape, Concat, Expand, Shape)
+#: has had its present form since opset 13.
+OPSET = 17
+
+
+def require_onnx():
+    try:
+        import onnx  # noqa: F401
+    except ImportError as exc:
+        raise MissingExtra("onnx", "onnx") from exc
+
+
+class _Graph:
+    """Nodes and constants of one graph, with fresh names."""
+
+    def __init__(self, dtype):
+        from onnx import helper
+
+        self.helper, self.dtype = helper, np.dtype(dtype)
+        self.nodes, self.initializers, self._count = [], [], 0
+
+    def name(self, stem: str) -> str:
+        self._count += 1
+        return f"{stem}_{self._count}"
+
+    def const(self, value, stem: str = "c", dtype=None) -> str:
+        from onnx import numpy_helper
+
+        name = self.name(stem)
+        self.initializers.append(numpy_helper.from_array(np.asarray(value, dtype or self.dtype), name))
+        return name
+
+    def op(self, kind: str, *inputs: str, stem: str | None = None, **attrs) -> str:
+        out = self.name(stem or kind.lower())
+        self.nodes.append(self.helper.make_node(kind, list(inputs), [out], **attrs))
+        return out
+
+    def mlp(self, layers, z: str, stem: str) -> str:
+        for i, layer in enumerate(layers):
+            z = self.op("MatMul", z, self.const(np.asarray(layer.weight).T, f"{stem}_w{i}"))
+            z = self.op("Add", z, self.const(np.asarray(layer.bias), f"{stem}_b{i}"))
+            if i < len(layers) - 1:
+                z = self.op("Tanh", z)
+        return z
+
+
+def export_onnx(policy, out: str | os.PathLike, metric=None, dtype=np.float32) -> Path:
+    """Write ``out`` (an ``.onnx`` file) computing u(x), and Theta(x) if ``metric`` is given."""
+    require_onnx()
+    import onnx
+    from onnx import TensorProto, helper
+
+    from ..policy import cast_floats
+
+    out = Path(out)
+    g = _Graph(dtype)
+    elem = {np.dtype(np.float32): TensorProto.FLOAT, np.dtype(np.float64): TensorProto.DOUBLE}[g.dtype]
+    n, m = int(policy.x_ref.shape[0]), int(policy.u_center.shape[0])
+    scaling = policy.scaling
+    z = g.op("Div", g.op("Sub", "x", g.const(scaling.center, "x_center")), g.const(scaling.half_width, "x_half"),
+             stem="z")
+    v = g.mlp(policy.mlp.layers, z, "policy")
+    offset = np.asarray(policy.v_ref, np.float64)
+    if policy.exact_equilibrium:
+        import jax.numpy as jnp
+
+        # v(x_r) by the network at the graph's precision, as the JAX policy computes it at run time
+        net = cast_floats(policy, jnp.dtype(g.dtype))
+        offset = np.asarray(net.v_ref) - np.asarray(net.mlp(net.scaling.to_scaled(net.x_ref)))
+    v = g.op("Add", v, g.const(offset, "v_offset"))
+    u = g.op("Mul", g.const(policy.u_half, "u_half"), g.op("Tanh", v))
+    u = g.op("Add", g.const(policy.u_center, "u_center"), u)
+    g.nodes.append(helper.make_node("Identity", [u], ["u"]))
+    outputs = [helper.make_tensor_value_info("u", elem, ["batch", m])]
+    if metric is not None:
+        a = g.op("Tanh", g.mlp(metric.mlp.layers, z, "metric"))
+        a = g.op("Reshape", a, g.const([-1, n, n], "shape_a", np.int64))
+        top = g.op("Mul", a, g.const(metric.gamma, "gamma"))
+        batch = g.op("Slice", g.op("Shape", "x"), g.const([0], "s0", np.int64), g.const([1], "s1", np.int64))
+        shape = g.op("Concat", batch, g.const([n, n], "nn", np.int64), axis=0)
+        low = g.op("Expand", g.const(metric.w_lb * np.eye(n)[None], "w_lb_eye"), shape)
+        g.nodes.append(helper.make_node("Concat", [top, low], ["theta"], axis=1))
+        outputs.append(helper.make_tensor_value_info("theta", elem, ["batch", 2 * n, n]))
+    graph = helper.make_graph(g.nodes, "contractlearn_policy", [helper.make_tensor_value_info("x", elem, ["batch", n])],
+                              outputs, g.initializers)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)],
+                              producer_name="contractlearn")
+    model.ir_version = min(model.ir_version, 10)  # readable by onnxruntime releases of the last two years
+    onnx.checker.check_model(model, full_check=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(out) as tmp:
+        onnx.save_model(model, str(tmp))
+    return out
+
+
+def verify_onnx(path: str | os.PathLike, policy, metric, states: np.ndarray) -> dict[str, float]:
+    """Largest differences on ``states`` between the ONNX model, run by onnxruntime, and the JAX
+    networks at the model's precision."""
+    try:
+        import onnxruntime as ort
+    except ImportError as exc:
+        raise MissingExtra("onnx", "onnxruntime") from exc
+    import jax
+    import jax.numpy as jnp
+
+    from ..policy import cast_floats
+
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    dtype = np.float32 if session.get_inputs()[0].type == "tensor(float)" else np.float64
+    xs = np.asarray(states, dtype)
+    outs = dict(zip([o.name for o in session.get_outputs()], session.run(None, {"x": xs})))
+    net = cast_floats(policy, jnp.dtype(dtype))
+    report = {"u_max_abs_diff": float(np.max(np.abs(outs["u"] - np.asarray(jax.vmap(net)(xs))))),
+              "points": int(len(xs)), "dtype": np.dtype(dtype).name}
+    if metric is not None and "theta" in outs:
+        met = cast_floats(metric, jnp.dtype(dtype))
+        report["theta_max_abs_diff"] = float(np.max(np.abs(outs["theta"] - np.asarray(jax.vmap(met)(xs)))))
+    return report
