@@ -84,39 +84,41 @@ class Evaluation:
         return out
 
 
-def rollout(step: Callable, controller, x0s, horizon: int) -> Trajectories:
-    """Closed-loop rollout of a batched controller under ``step(x, u) -> x_next`` (single sample)."""
+def rollout(step: Callable, controller, x0s, horizon: int, disturbance=None) -> Trajectories:
+    """Closed-loop rollout of a batched controller under ``step(x, u) -> x_next`` (single sample).
+
+    ``disturbance`` (``[horizon, B, n]``) is added to the state after each step (process noise).
+    """
     x0s = jnp.asarray(x0s)
+    w = None if disturbance is None else jnp.asarray(disturbance, x0s.dtype)
     if isinstance(controller, AbstractController):
-        return _rollout_jit(step, controller, x0s, horizon)
+        xs, us = _scan(step, controller, x0s, horizon, w)
+        return Trajectories(np.asarray(xs), np.asarray(us))
     state = controller.reset(np.asarray(x0s))
     xs, us = [x0s], []
     step_b = jax.jit(jax.vmap(step))
     x = x0s
-    for _ in range(horizon):
+    for t in range(horizon):
         u, state = controller.act(state, np.asarray(x))
         u = jnp.asarray(u, x.dtype)
-        x = step_b(x, u)
+        x = step_b(x, u) if w is None else step_b(x, u) + w[t]
         xs.append(x)
         us.append(u)
     return Trajectories(np.stack([np.asarray(a) for a in xs], 1), np.stack([np.asarray(a) for a in us], 1))
 
 
 @eqx.filter_jit
-def _scan(step, controller, x0s, horizon):
-    def body(carry, _):
+def _scan(step, controller, x0s, horizon, w):
+    def body(carry, w_t):
         x, st = carry
         u, st = controller.act(st, x)
         x_next = jax.vmap(step)(x, u.astype(x.dtype))
+        if w_t is not None:
+            x_next = x_next + w_t
         return (x_next, st), (x_next, u)
 
-    _, (xs, us) = jax.lax.scan(body, (x0s, controller.reset(x0s)), None, length=horizon)
+    _, (xs, us) = jax.lax.scan(body, (x0s, controller.reset(x0s)), w, length=horizon)
     return jnp.concatenate([x0s[None], xs], 0).swapaxes(0, 1), us.swapaxes(0, 1)
-
-
-def _rollout_jit(step, controller, x0s, horizon):
-    xs, us = _scan(step, controller, x0s, horizon)
-    return Trajectories(np.asarray(xs), np.asarray(us))
 
 
 def evaluate_trajectories(traj: Trajectories, x_ref, position_indices=(), criterion: Criterion = Criterion(),

@@ -7,7 +7,8 @@ A system is an equinox module (a pytree), so every method below works under ``ji
 from __future__ import annotations
 
 import abc
-from typing import ClassVar
+import dataclasses
+from typing import Any, ClassVar
 
 import equinox as eqx
 import jax
@@ -127,6 +128,9 @@ class AbstractSystem(eqx.Module):
 
     #: RK4 steps per sample; the double pendulum needs several for stability at fast swings.
     substeps: ClassVar[int] = 1
+    #: Named parameter shifts for the robustness scenarios (:mod:`contractlearn.scenarios`):
+    #: ``(name, ((field, value), ...))`` pairs; :meth:`shifted` replaces those fields.
+    parameter_shifts: ClassVar[tuple[tuple[str, tuple[tuple[str, Any], ...]], ...]] = ()
 
     def step(self, x: Float[Array, " n"], u: Float[Array, " m"]) -> Float[Array, " n"]:
         """The discrete-time true dynamics ``x_{t+1} = f_d(x_t, u_t)`` (RK4, zero-order hold)."""
@@ -134,6 +138,13 @@ class AbstractSystem(eqx.Module):
         for _ in range(self.substeps):
             x = rk4_step(self.vector_field, x, u, h)
         return x
+
+    def shifted(self, name: str) -> "AbstractSystem":
+        """The system under its parameter shift ``name`` (the robot with, say, a 20% heavier frame)."""
+        shifts = dict(self.parameter_shifts)
+        if name not in shifts:
+            raise KeyError(f"system {self.name!r} declares no parameter shift {name!r}; it declares {sorted(shifts)}")
+        return dataclasses.replace(self, **dict(shifts[name]))
 
     def sample_initial(self, key: PRNGKeyArray, n: int) -> Float[Array, "n n_x"]:
         """``n`` initial states drawn uniformly from X0 (seeded by ``key``)."""

@@ -23,6 +23,9 @@ class Car(AbstractSystem):
         U  = [-2, 2] x [-1.5, 1.5]
         X0 = [-2, 2]^2 x [-pi/4, pi/4] x [-0.5, 0.5]
     The farthest start (2.8 m away) is reachable in well under T = 10 s at |a| <= 2 m/s^2.
+
+    ``steering_gain`` scales the turn rate the steering input produces (1 nominal; 0.8 in the
+    robustness scenario ``steering-0.8``).
     """
 
     state_box: Box = eqx.field(default_factory=lambda: Box([-5.0, -5.0, -jnp.pi, -2.0], [5.0, 5.0, jnp.pi, 2.0]))
@@ -34,12 +37,14 @@ class Car(AbstractSystem):
     u_ref: Float[Array, " 2"] = eqx.field(default_factory=lambda: jnp.zeros(2))
     dt: float = eqx.field(default=0.1, static=True)
     horizon: int = eqx.field(default=100, static=True)
+    steering_gain: float = eqx.field(default=1.0, static=True)
 
     name: ClassVar[str] = "car"
     state_names: ClassVar[tuple[str, ...]] = ("p_x", "p_y", "theta", "v")
     control_names: ClassVar[tuple[str, ...]] = ("a", "omega")
     angle_indices: ClassVar[tuple[int, ...]] = (2,)
     position_indices: ClassVar[tuple[int, ...]] = (0, 1)
+    parameter_shifts: ClassVar = (("steering-0.8", (("steering_gain", 0.8),)),)
     report_note: ClassVar[str] = (
         "The car is nonholonomic: no smooth static feedback drives it to a point (Brockett), so the "
         "full-state error plateaus; the position error is shown beside it.")
@@ -47,4 +52,4 @@ class Car(AbstractSystem):
     def vector_field(self, x, u):
         _, _, theta, v = x
         a, omega = u
-        return jnp.stack([v * jnp.cos(theta), v * jnp.sin(theta), omega, a])
+        return jnp.stack([v * jnp.cos(theta), v * jnp.sin(theta), self.steering_gain * omega, a])

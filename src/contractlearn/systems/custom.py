@@ -59,6 +59,7 @@ class CustomSystem(AbstractSystem):
     cost_weights: tuple[float, ...] = eqx.field(static=True)
     substeps: int = eqx.field(static=True)
     warm_start: Callable | None = eqx.field(static=True, default=None)
+    parameter_shifts: tuple = eqx.field(static=True)
 
     def warm_start_control(self, x):
         return self.u_ref if self.warm_start is None else self.warm_start(x)
@@ -167,13 +168,15 @@ def _indices(v, dim, source, field) -> tuple[int, ...]:
 def define_system(name: str, f: Callable, *, state_box, control_box, x_ref, u_ref=None, initial_box=None,
                   dt: float = 0.1, horizon: int = 100, discrete: bool = False, state_names=(), control_names=(),
                   angle_indices=(), position_indices=(), cost_weights=(), substeps: int = 1,
-                  warm_start: Callable | None = None) -> CustomSystem:
+                  warm_start: Callable | None = None,
+                  parameter_shifts: dict[str, Callable] | None = None) -> CustomSystem:
     """A system from a JAX function ``f(x, u)``, checked (shape, finiteness, differentiability).
 
     Boxes are ``(low, high)`` pairs or :class:`Box`; ``initial_box`` defaults to the middle half of X,
     ``u_ref`` to the centre of U. ``cost_weights`` weight each state in the data generator's iLQR cost;
     ``warm_start(x) -> u``, a crude stabilising feedback, seeds its iLQR (default: u_ref), which an
-    open-loop unstable system needs.
+    open-loop unstable system needs. ``parameter_shifts`` names other functions ``f`` (the robot
+    with a heavier payload, say) for the robustness scenarios: ``{"payload+1kg": f_heavy}``.
     """
     as_box = lambda b: b if isinstance(b, Box) else Box(*b)  # noqa: E731
     X, U = as_box(state_box), as_box(control_box)
@@ -186,8 +189,11 @@ def define_system(name: str, f: Callable, *, state_box, control_box, x_ref, u_re
         state_names=tuple(state_names), control_names=tuple(control_names),
         angle_indices=_indices(list(angle_indices), X.dim, name, "angle_indices"),
         position_indices=_indices(list(position_indices), X.dim, name, "position_indices"),
-        cost_weights=tuple(float(w) for w in cost_weights), substeps=int(substeps), warm_start=warm_start)
+        cost_weights=tuple(float(w) for w in cost_weights), substeps=int(substeps), warm_start=warm_start,
+        parameter_shifts=tuple((str(k), (("fn", fn),)) for k, fn in (parameter_shifts or {}).items()))
     check_system(system, source=name)
+    for shift, _ in system.parameter_shifts:
+        check_system(system.shifted(shift), source=f"{name} (parameter shift {shift!r})")
     return system
 
 

@@ -24,6 +24,10 @@ class Drone(AbstractSystem):
     three Euler angles are integrators of the four inputs. The paper drops F from v_z' and lists
     three inputs; both are errata (NOTES.md). psi does not enter the translational dynamics.
 
+    F is the thrust per unit of the nominal mass. ``mass_ratio`` is the actual mass over the nominal
+    one, so the acceleration that F produces is F / mass_ratio, and hover needs F = mass_ratio g (the
+    robustness scenarios' mass shifts, +-20%).
+
     Boxes (m, m/s, m/s^2 for the normalised thrust F, rad; inputs per second):
         X  = [-5, 5]^3 x [-3, 3]^3 x [0.5 g, 2 g] x [-pi/3, pi/3]^2 x [-pi, pi]
         U  = [-5, 5] x [-2, 2]^3
@@ -48,6 +52,7 @@ class Drone(AbstractSystem):
     u_ref: Float[Array, " 4"] = eqx.field(default_factory=lambda: jnp.zeros(4))
     dt: float = eqx.field(default=0.1, static=True)
     horizon: int = eqx.field(default=100, static=True)
+    mass_ratio: float = eqx.field(default=1.0, static=True)
 
     name: ClassVar[str] = "drone"
     state_names: ClassVar[tuple[str, ...]] = ("p_x", "p_y", "p_z", "v_x", "v_y", "v_z", "F", "phi", "theta", "psi")
@@ -55,10 +60,11 @@ class Drone(AbstractSystem):
     angle_indices: ClassVar[tuple[int, ...]] = (7, 8, 9)
     position_indices: ClassVar[tuple[int, ...]] = (0, 1, 2)
     cost_weights: ClassVar[tuple[float, ...]] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.5, 1.0, 1.0, 1.0)
+    parameter_shifts: ClassVar = (("mass+20%", (("mass_ratio", 1.2),)), ("mass-20%", (("mass_ratio", 0.8),)))
 
     def vector_field(self, x, u):
         v = x[3:6]
-        force, phi, theta = x[6], x[7], x[8]
+        force, phi, theta = x[6] / self.mass_ratio, x[7], x[8]
         acc = jnp.stack(
             [
                 -force * jnp.sin(theta),

@@ -49,6 +49,8 @@ class DoublePendulum(AbstractSystem):
     control_names: ClassVar[tuple[str, ...]] = ("u1", "u2")
     angle_indices: ClassVar[tuple[int, ...]] = (0, 1)
     position_indices: ClassVar[tuple[int, ...]] = ()
+    #: both masses and both lengths 10% larger (the robustness scenario)
+    parameter_shifts: ClassVar = (("links+10%", (("m1", 1.1), ("m2", 1.1), ("l1", 1.1), ("l2", 1.1))),)
     trace_groups: ClassVar[tuple[tuple[str, tuple[int, ...]], ...]] = (
         ("angle (rad)", (0, 1)), ("angular velocity (rad/s)", (2, 3)))
     # A single RK4 step of 0.1 s diverges (NaN) on fast swings from X0; four 25 ms steps do not.
