@@ -18,7 +18,7 @@ def test_smoke_study_writes_valid_metrics_caches_and_is_deterministic(tmp_path):
     first_run = tmp_path / "a"
     t0 = time.perf_counter()
     # the car: a drone study once stopped making progress inside XLA on this CPU (see the notes)
-    config = StudyConfig.smoke().replace(family_systems=("car",))
+    config = StudyConfig.smoke().replace(family_systems=("car",), scenarios=("noise", "delay"))
     run_study(["car"], config, first_run)
     first = time.perf_counter() - t0
     doc = json.loads((first_run / "metrics.json").read_text())
@@ -28,6 +28,12 @@ def test_smoke_study_writes_valid_metrics_caches_and_is_deterministic(tmp_path):
     assert (first_run / "report.md").exists()
     figures = sorted(p.name for p in (first_run / "figures").iterdir())
     assert "car_error_vs_time.png" in figures and "car_rmse_vs_model_error.png" in figures
+    assert "car_robustness.png" in figures
+    # every method under both scenarios, and the tube of the two policies with a metric
+    rb = result.systems["car"].robustness
+    assert list(rb.results) == ["noise", "delay"] and all(set(r) == set(doc["methods"]) for r in rb.results.values())
+    assert set(rb.tubes) == {"contraction", "contraction_rate"}
+    assert "### Robustness" in (first_run / "report.md").read_text()
 
     def evaluation_markers():
         paths = [*first_run.glob("car/*/evaluation/stage.json"), *first_run.glob("car/mpc_*/stage.json")]
@@ -36,6 +42,7 @@ def test_smoke_study_writes_valid_metrics_caches_and_is_deterministic(tmp_path):
     evaluations = evaluation_markers()
     # every policy, both MPC models and CQL (when installed) were evaluated once
     assert len(evaluations) == 3 + 2 + 2 + ("cql" in doc["methods"])
+    assert len(list(first_run.glob("car/*/scenarios/*/stage.json"))) == 2 * len(doc["methods"])
     assert "cql" in doc["methods"] or any("CQL skipped" in n for n in doc["notes"])
     # nothing changed: every stage and every evaluation comes from the cache
     t0 = time.perf_counter()

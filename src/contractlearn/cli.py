@@ -313,6 +313,9 @@ def reproduce(
     force: bool = typer.Option(False, help="redo every stage, ignoring the cache"),
     family: bool = typer.Option(True, help="train the graded model family (the drone's model-mismatch study)"),
     baselines: str = typer.Option("mpc,cql", help="comma-separated baselines: mpc, cql (empty for none)"),
+    scenarios: Optional[str] = typer.Option(None, help="comma-separated perturbation scenarios: noise, shift, gain, "
+                                                       "delay, wide, or none (default: all; with --quick, "
+                                                       "noise,delay); see docs/robustness.md"),
     seed: int = typer.Option(0),
     workers: Optional[int] = typer.Option(None, min=1, help="processes running independent stages side by side "
                                                             "(default: 2 on a CPU with 2 or more cores, 1 on a GPU; "
@@ -355,6 +358,15 @@ def reproduce(
         raise typer.BadParameter(f"unknown baseline {unknown[0]!r}; expected {' or '.join(registry.BASELINES)}",
                                  param_hint="--baselines")
     cfg = cfg.replace(baselines=chosen, **({} if family else {"family_systems": ()}))
+    if scenarios is not None:
+        from .scenarios import SCENARIOS
+
+        picked = () if scenarios.strip() == "none" else tuple(s for s in (x.strip() for x in scenarios.split(",")) if s)
+        unknown = sorted(set(picked) - set(SCENARIOS))
+        if unknown:
+            raise typer.BadParameter(f"unknown scenario {unknown[0]!r}; expected names among {', '.join(SCENARIOS)} "
+                                     "or none", param_hint="--scenarios")
+        cfg = cfg.replace(scenarios=picked)
     with _progress() as bar:
         task = bar.add_task("study", total=None, info="")
 

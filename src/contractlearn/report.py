@@ -14,7 +14,7 @@ import numpy as np  # noqa: E402
 from ._io import atomic_path, write_text  # noqa: E402
 from .evaluation import Criterion  # noqa: E402
 from .methods import CONTRACTION, CONTRACTION_RATE, NO_CONTRACTION, label  # noqa: E402
-from .results import FamilyRow, MethodResult, StudyResult, SystemResult  # noqa: E402
+from .results import FamilyRow, MethodResult, Robustness, StudyResult, SystemResult  # noqa: E402
 PAPER_TABLE = [
     ("5.67e-5", "1.905 ± 0.651", "2.391 ± 0.968", "2.161 ± 0.913"),
     ("8.19e-5", "2.026 ± 0.676", "2.528 ± 0.880", "2.966 ± 1.593"),
@@ -32,9 +32,11 @@ def _save(fig, path: Path) -> str:
 
 
 def system_figures(folder: Path, system, curves: dict[str, Any], family_rows: list[FamilyRow],
-                   traces: dict[str, np.ndarray] | None, criterion: Criterion = Criterion()) -> list[str]:
+                   traces: dict[str, np.ndarray] | None, criterion: Criterion = Criterion(), *,
+                   robustness: Robustness | None = None, nominal: dict[str, MethodResult] | None = None) -> list[str]:
     """Draw the system's figures into ``folder``; return their file names. ``traces`` (``"true"`` and
-    ``"learned"`` states of two starts) feed the figure of ``system.trace_groups``."""
+    ``"learned"`` states of two starts) feed the figure of ``system.trace_groups``; ``robustness`` and
+    the ``nominal`` results, the stabilised fractions under each scenario."""
     folder = Path(folder)
     names = []
     t = np.arange(system.horizon + 1) * system.dt
@@ -127,7 +129,32 @@ def system_figures(folder: Path, system, curves: dict[str, Any], family_rows: li
                 ax.legend(fontsize=7)
         fig.suptitle(f"{system.name} under the contraction policy: learned model (dashed) vs true dynamics (solid)")
         names.append(_save(fig, folder / f"{system.name}_trajectories.png"))
+    if robustness is not None and robustness.results:
+        names.append(_robustness_figure(folder, system.name, robustness, nominal or {}))
     return names
+
+
+def _robustness_figure(folder: Path, name: str, robustness: Robustness, nominal: dict[str, MethodResult]) -> str:
+    rows = {"nominal": nominal, **robustness.results}
+    methods = [m for m in nominal if all(m in r for r in robustness.results.values())]
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+    width = 0.8 / max(len(methods), 1)
+    x = np.arange(len(rows))
+    for j, m in enumerate(methods):
+        stab = [rows[s][m].stabilized_fraction for s in rows]
+        conv = [rows[s][m].converged_error_median for s in rows]
+        axes[0].bar(x + j * width, stab, width, label=label(m))
+        axes[1].bar(x + j * width, conv, width, label=label(m))
+    for ax in axes:
+        ax.set_xticks(x + 0.4 - width / 2, list(rows), rotation=30, ha="right", fontsize=8)
+        ax.grid(True, axis="y", alpha=0.3)
+    axes[0].set_ylabel("stabilised fraction of starts")
+    axes[0].set_ylim(0, 1)
+    axes[1].set_ylabel("median converged error ||x - x_r||")
+    axes[1].set_yscale("log")
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"{name}: every method under each perturbation scenario (true dynamics)")
+    return _save(fig, folder / f"{name}_robustness.png")
 
 
 def _num(v) -> str:
@@ -222,11 +249,41 @@ def _system_section(name: str, r: SystemResult, note: str) -> list[str]:
                   "- the boxes X, U and X0 are the data's ranges unless a system card gave them.", ""]
     for text in [s.note for s in r.skipped] + list(r.notes):
         lines += [f"Note: {text}", ""]
+    if r.robustness is not None:
+        lines += _robustness_section(r)
     lines += ["### The paper's claims, as measured here", "", "| claim | verdict |", "|---|---|"]
     lines += [f"| {c} | {v} |" for c, v in claims(r)]
     lines.append("")
     for fig in r.figures:
         lines += [f"![{fig}](figures/{fig})", ""]
+    return lines
+
+
+def _robustness_section(r: SystemResult) -> list[str]:
+    rb = r.robustness
+    assert rb is not None
+    methods = list(r.methods)
+    lines = ["### Robustness (docs/robustness.md)", "",
+             "Each cell: stabilised fraction · RMSE (every start, diverged ones capped) · median converged error.",
+             "", "| scenario | " + " | ".join(label(m) for m in methods) + " |", "|---|" + "---|" * len(methods)]
+    cell = lambda s: "—" if s is None else (f"{s.stabilized_fraction:.0%} · {s.rmse_mean:.3g} · "  # noqa: E731
+                                           f"{s.converged_error_median:.3g}")
+    lines.append("| nominal | " + " | ".join(cell(r.methods.get(m)) for m in methods) + " |")
+    for name, row in rb.results.items():
+        lines.append(f"| {name} | " + " | ".join(cell(row.get(m)) for m in methods) + " |")
+    lines += [""] + [f"- {name}: {text}" for name, text in rb.scenarios.items()] + [""]
+    if rb.tubes:
+        lines += ["Under process noise, the tube that contraction predicts (scaled units, docs/robustness.md): "
+                  "beta and the metric's singular values are sampled on the visited states of the true closed "
+                  "loop, so the bound is an estimate, not a guarantee.", "",
+                  "| policy | beta | delta | kappa | predicted ultimate bound | measured converged (median / max) | "
+                  "starts within |", "|---|---|---|---|---|---|---|"]
+        for m, t in rb.tubes.items():
+            bound = t.get("ultimate_bound")
+            lines.append(f"| {label(m)} | {t['beta']:.4g} | {t['delta']:.3g} | {t['sigma_hi'] / t['sigma_lo']:.3g} | "
+                         f"{'none (beta >= 1)' if bound is None else f'{bound:.3g}'} | "
+                         f"{t['converged_median']:.3g} / {t['converged_max']:.3g} | {_pct(t['within_bound_fraction'])} |")
+        lines.append("")
     return lines
 
 
@@ -236,7 +293,7 @@ def _budget_note(config) -> list[str]:
     mine = config.to_json()
     cut = [f"{k} {mine[k]} (full study: {full[k]})" for k in
            ("episodes", "data_max_iter", "dynamics_steps", "policy_steps", "family_size", "n_starts", "cql_steps",
-            "methods") if mine[k] != full[k]]
+            "methods", "scenarios") if mine[k] != full[k]]
     if not cut:
         return []
     return [f"**A reduced study.** It ran with smaller budgets than the full study: {'; '.join(cut)}. Its numbers "

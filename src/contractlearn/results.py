@@ -116,6 +116,34 @@ def _methods(doc: Any, where: str) -> dict[str, MethodResult]:
 
 
 @dataclasses.dataclass(frozen=True)
+class Robustness:
+    """Every method under each perturbation scenario (:mod:`contractlearn.scenarios`, on the true
+    dynamics), and the tube of each policy with a metric under process noise (:mod:`contractlearn.tube`)."""
+
+    #: scenario name -> what it does to the system, with its size
+    scenarios: dict[str, str]
+    #: scenario name -> method -> its evaluation under the scenario
+    results: dict[str, dict[str, MethodResult]]
+    #: method -> :class:`~contractlearn.tube.TubeReport` as JSON
+    tubes: dict[str, dict[str, Any]]
+
+    def to_json(self) -> dict[str, Any]:
+        return {"scenarios": dict(self.scenarios),
+                "results": {s: {m: r.to_json() for m, r in row.items()} for s, row in self.results.items()},
+                "tubes": dict(self.tubes)}
+
+    @classmethod
+    def from_json(cls, doc: Any, where: str) -> "Robustness":
+        doc = _object(doc, None, where)
+        scenarios = _object(doc, "scenarios", where)
+        results = {s: _methods(row, f"{where}.results.{s}") for s, row in _object(doc, "results", where).items()}
+        unknown = sorted(set(results) - set(scenarios))
+        if unknown:
+            raise InputError(where, "results", f"scenario {unknown[0]!r} has results but no description")
+        return cls({str(k): str(v) for k, v in scenarios.items()}, results, dict(_object(doc, "tubes", where)))
+
+
+@dataclasses.dataclass(frozen=True)
 class SystemResult:
     """Everything the study measured on one system."""
 
@@ -134,6 +162,7 @@ class SystemResult:
     notes: list[str]
     timings_s: dict[str, float]
     skipped: tuple[Skipped, ...] = ()
+    robustness: Robustness | None = None
 
     def to_json(self) -> dict[str, Any]:
         doc = {
@@ -146,6 +175,8 @@ class SystemResult:
         }
         if self.skipped:
             doc["skipped"] = [dataclasses.asdict(s) for s in self.skipped]
+        if self.robustness is not None:
+            doc["robustness"] = self.robustness.to_json()
         return doc
 
     @classmethod
@@ -163,12 +194,14 @@ class SystemResult:
                         if isinstance(s, dict))
         notes = [n for n in doc.get("notes", []) if n not in {s.note for s in skipped}]
         timings = _timings(doc, where or "metrics")
+        robustness = (Robustness.from_json(doc["robustness"], at("robustness")) if doc.get("robustness") is not None
+                      else None)
         return cls(doc["system"], dict(doc.get("settings", {})), dict(doc.get("data", {})),
                    dict(doc.get("dynamics", {})), dict(doc.get("equilibrium", {})),
                    _object(doc, "criterion", where or "metrics"),
                    str(doc.get("evaluated_on", "true dynamics, starts drawn from X0")),
                    bool(doc.get("has_true_dynamics", True)), methods, family, list(doc.get("figures", [])), notes,
-                   timings, skipped)
+                   timings, skipped, robustness)
 
     def method(self, name: str) -> MethodResult | None:
         return self.methods.get(name)

@@ -202,14 +202,18 @@ def scenarios_for(system, names=SCENARIOS) -> list[Scenario]:
     return out
 
 
+def disturbance_of(system, scenario: Scenario, *, n_starts: int, seed: int) -> np.ndarray | None:
+    """The disturbance :func:`evaluate_scenario` adds with these arguments."""
+    return scenario.disturbance(system, jax.random.fold_in(jax.random.PRNGKey(seed), 1), system.horizon, n_starts)
+
+
 def evaluate_scenario(system, controller, scenario: Scenario, *, n_starts: int = 256, seed: int = 0,
                       criterion: Criterion = Criterion()) -> tuple[Evaluation, Trajectories]:
     """``controller`` on the robot of ``scenario``, from the nominal evaluation's seeded starts (for
     :class:`WideStarts`, its own starts from the same key), judged against the nominal x_r and X."""
-    key = jax.random.PRNGKey(seed)
     robot = scenario.system(system)
-    x0s = scenario.starts(system, key, n_starts)
-    disturbance = scenario.disturbance(system, jax.random.fold_in(key, 1), system.horizon, n_starts)
+    x0s = scenario.starts(system, jax.random.PRNGKey(seed), n_starts)
+    disturbance = disturbance_of(system, scenario, n_starts=n_starts, seed=seed)
     step = lambda x, u: robot.step(x, scenario.input_map(u))  # noqa: E731
     traj = rollout(step, scenario.controller(controller), x0s, system.horizon, disturbance=disturbance)
     return evaluate_trajectories(traj, system.x_ref, system.position_indices, criterion, system.state_box), traj

@@ -61,7 +61,8 @@ class TubeReport:
     ultimate_bound: float
     converged_median: float
     converged_max: float
-    within_bound_fraction: float
+    #: the fraction of starts whose converged error is within the bound; None when there is no bound
+    within_bound_fraction: float | None
     points: int
 
     def to_json(self) -> dict:
@@ -91,4 +92,4 @@ def predict_tube(system, policy, metric, states: np.ndarray, disturbance: np.nda
     converged = np.where(np.isfinite(converged), converged, np.inf)
     return TubeReport(beta, "sampled: the largest exact rho of the true closed loop on the visited states", hi, lo,
                       delta, bound, float(np.median(converged)), float(np.max(converged)),
-                      float(np.mean(converged <= bound)), int(len(pts)))
+                      float(np.mean(converged <= bound)) if math.isfinite(bound) else None, int(len(pts)))

@@ -9,6 +9,7 @@ from ..config import FrozenConfig
 from ..errors import InputError
 from ..methods import CQLMethod, MPCMethod, PolicyMethod
 from ..mpc import MPCConfig
+from ..scenarios import SCENARIOS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -29,6 +30,9 @@ class StudyConfig(FrozenConfig):
     seed: int = 0
     #: The policies trained, among the registry's policies; the paper's contraction policy is required.
     methods: tuple[str, ...] = registry.STUDY_POLICIES
+    #: The perturbation scenarios every method is evaluated under, on the true dynamics
+    #: (:mod:`contractlearn.scenarios`; "shift" stands for each parameter shift the system declares).
+    scenarios: tuple[str, ...] = SCENARIOS
 
     def __post_init__(self):
         policies = registry.POLICIES
@@ -36,6 +40,10 @@ class StudyConfig(FrozenConfig):
         if unknown or registry.CONTRACTION.name not in self.methods:
             raise InputError("StudyConfig", "methods", f"expected names among {sorted(policies)}, including "
                                                        f"{registry.CONTRACTION.name!r}; got {list(self.methods)}")
+        unknown = sorted(set(self.scenarios) - set(SCENARIOS))
+        if unknown:
+            raise InputError("StudyConfig", "scenarios", f"expected names among {list(SCENARIOS)}; got "
+                                                         f"{list(self.scenarios)}")
         unknown = sorted(set(self.baselines) - set(registry.BASELINES))
         if unknown:
             raise InputError("StudyConfig", "baselines", f"expected names among {sorted(registry.BASELINES)}; "
@@ -65,10 +73,11 @@ class StudyConfig(FrozenConfig):
     def smoke(cls, seed: int = 0) -> "StudyConfig":
         """A tiny study for tests: exercises every stage in about a minute, results meaningless."""
         return cls(episodes=6, dynamics_steps=100, policy_steps=20, family_size=2, n_starts=16, cql_steps=20,
-                   mpc=MPCConfig(horizon=5, max_iter=1), seed=seed)
+                   mpc=MPCConfig(horizon=5, max_iter=1), scenarios=(), seed=seed)
 
     @classmethod
     def quick(cls, seed: int = 0) -> "StudyConfig":
         """A first look in about three minutes: less data and training, 64 starts, no rate variant."""
         return cls(episodes=24, data_max_iter=40, dynamics_steps=400, policy_steps=200, family_size=2, n_starts=64,
-                   cql_steps=150, methods=(registry.CONTRACTION.name, registry.NO_CONTRACTION.name), seed=seed)
+                   cql_steps=150, methods=(registry.CONTRACTION.name, registry.NO_CONTRACTION.name),
+                   scenarios=("noise", "delay"), seed=seed)

@@ -8,6 +8,7 @@ STUDY/SYSTEM/               system.json (how to rebuild the system), certificate
     policy_METHOD_I/        policy.eqx/.json, stage.json, evaluation/{stage.json, curves.npz}
     mpc_I/                  stage.json, curves.npz
     cql/                    cql.pt/.json (weights only), stage.json, evaluation/
+    .../scenarios/NAME/     one method under one perturbation scenario: stage.json, curves.npz
 ```
 """
 
@@ -54,6 +55,12 @@ class RunFolder:
 
     def mpc(self, index: int = 0) -> Path:
         return self.path / f"mpc_{index}"
+
+    @staticmethod
+    def scenario(method_folder: Path, scenario: str) -> Path:
+        """Where a method (its folder: a policy's, ``mpc_I`` or ``cql``) is evaluated under a scenario."""
+        slug = scenario.replace(":", "_").replace("%", "pct").replace("+", "plus").replace("/", "_")
+        return Path(method_folder) / "scenarios" / slug
 
     def export(self, label: str) -> Path:
         return self.path / "export" / label

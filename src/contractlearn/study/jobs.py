@@ -24,8 +24,9 @@ from ..errors import MissingExtra
 from ..evaluation import Criterion, evaluate, rollout
 from ..methods import CONTRACTION, CQL, PolicyMethod
 from ..mpc import MPCController
-from ..results import FamilyRow, MethodResult, Skipped, SystemResult
+from ..results import FamilyRow, MethodResult, Robustness, Skipped, SystemResult
 from ..contraction import PolicyConfig
+from ..scenarios import ProcessNoise, Scenario, disturbance_of, evaluate_scenario, scenarios_for
 from .config import StudyConfig
 from .executors import Job, emit
 from .folder import RunFolder
@@ -41,13 +42,40 @@ def _context(ref, config_json: dict, folder, force: bool):
     return system, StudyConfig.from_json(config_json), ctx
 
 
+def scenarios_of(system, config: StudyConfig) -> list[Scenario]:
+    """The perturbation scenarios of the study: none where there are no true dynamics to perturb."""
+    return scenarios_for(system, config.scenarios) if system.has_true_dynamics else []
+
+
 def stage_count(system, config: StudyConfig) -> int:
     """How many stages one system's study has (the progress bar's total)."""
     n_models = config.family_size_of(system.name)
     family_policies = [m for m in config.policies if m.in_family]
     per_extra_model = 2 * len(family_policies) + (config.mpc_method is not None and config.mpc_method.in_family)
+    per_scenario = len(config.policies) + (config.mpc_method is not None) + (config.cql_method is not None)
     return (1 + n_models + 2 * len(config.policies) + (config.mpc_method is not None)
-            + (n_models - 1) * per_extra_model + 2 * (config.cql_method is not None))
+            + (n_models - 1) * per_extra_model + 2 * (config.cql_method is not None)
+            + len(scenarios_of(system, config)) * per_scenario)
+
+
+def scenario_stage(system, config: StudyConfig, criterion: Criterion, folder: Path, key: str, label: str,
+                   scenario: Scenario, make_controller, metric_of=None) -> EvaluationStage:
+    """One method under one scenario, from the nominal evaluation's starts. With ``metric_of``, a
+    function returning ``(policy, metric)``, the summary carries the contraction tube under noise."""
+
+    def go():
+        ev, traj = evaluate_scenario(system, make_controller(), scenario, n_starts=config.n_starts,
+                                     seed=config.seed + 1000, criterion=criterion)
+        summary = ev.summary()
+        if metric_of is not None and isinstance(scenario, ProcessNoise):
+            from ..tube import predict_tube
+
+            w = disturbance_of(system, scenario, n_starts=config.n_starts, seed=config.seed + 1000)
+            summary["tube"] = predict_tube(system, *metric_of(), traj.states, w, seed=config.seed).to_json()
+        return summary, {"error": np.asarray(ev.error, np.float32)}
+
+    return EvaluationStage(RunFolder.scenario(folder, scenario.name), key_of(key, scenario.to_json()),
+                           f"{label} under {scenario.name}", go)
 
 
 def data_job(ref, config_json, folder, force, spec=None, given: Dataset | None = None) -> float:
@@ -82,6 +110,9 @@ class ModelsOutput:
     model_family: list[FamilyRow]
     traces: dict[str, np.ndarray] | None
     equilibrium: dict[str, Any]
+    #: scenario name -> method -> result (every method but CQL), and method -> tube
+    robustness: dict[str, dict[str, MethodResult]]
+    tubes: dict[str, dict[str, Any]]
 
 
 def models_job(ref, config_json, folder, force) -> ModelsOutput:
@@ -160,6 +191,30 @@ def models_job(ref, config_json, folder, force) -> ModelsOutput:
         methods[mpc.name], curves[mpc.name] = evaluate_mpc(0)
         timings["mpc"] = time.perf_counter() - t
 
+    robustness: dict[str, dict[str, MethodResult]] = {}
+    tubes: dict[str, dict[str, Any]] = {}
+    scenarios = scenarios_of(system, config)
+    if scenarios:
+        t = time.perf_counter()
+        for sc in scenarios:
+            row = robustness.setdefault(sc.name, {})
+            for method in config.policies:
+                tp = policy(method, 0)
+                stage = scenario_stage(system, config, criterion, run.policy(method.name, 0), key_of(tp.key, eval_id),
+                                       f"{name}: {method.name}", sc, lambda tp=tp: PolicyController(tp.policy),
+                                       None if tp.metric is None else lambda tp=tp: (tp.policy, tp.metric))
+                summary = dict(stage.get(ctx)[0])
+                if "tube" in summary:
+                    tubes[method.name] = summary.pop("tube")
+                row[method.name] = MethodResult(**summary)
+            if mpc is not None:
+                stage = scenario_stage(system, config, criterion, run.mpc(0),
+                                       key_of(dyn_keys[0], views[0].describe(), config.mpc.to_json(), eval_id),
+                                       f"{name}: MPC", sc,
+                                       lambda: MPCController.for_system(views[0], models[0], config.mpc))
+                row[mpc.name] = MethodResult(**stage.get(ctx)[0])
+        timings["robustness"] = time.perf_counter() - t
+
     family: list[FamilyRow] = []
     if len(models) > 1:
         t = time.perf_counter()
@@ -180,7 +235,7 @@ def models_job(ref, config_json, folder, force) -> ModelsOutput:
     if system.trace_groups:
         traces = _traces(system, models[0], policy(CONTRACTION, 0).policy, config.seed)
     return ModelsOutput(timings, criterion.to_json(), evaluated_on, eval_id, dyn_reports[0], methods, curves, family,
-                        traces, estimates[0].to_json())
+                        traces, estimates[0].to_json(), robustness, tubes)
 
 
 def _traces(system, model, policy, seed) -> dict[str, np.ndarray]:
@@ -246,17 +301,31 @@ def summary_job(ref, config_json, folder, force, results: dict[str, Any]) -> Sys
                                                     f"{name}: evaluating CQL", go).get(ctx)
         methods[CQL.name] = MethodResult(**summary, train_time_s=cql.train_time_s, config=cql.config)
         timings["cql"] = cql.stage_time_s + time.perf_counter() - t
+    scenarios = scenarios_of(system, config)
+    robustness = {s: dict(row) for s, row in core.robustness.items()}
+    if scenarios and cql is not None and not isinstance(cql, Skipped):
+        from ..cql import CQLController, load_cql
+
+        t = time.perf_counter()
+        criterion = Criterion.from_json(core.criterion)
+        for sc in scenarios:
+            stage = scenario_stage(system, config, criterion, run.cql, key_of(cql.key, core.eval_id), f"{name}: CQL",
+                                   sc, lambda: CQLController(load_cql(run.cql / "cql", system), system))
+            robustness.setdefault(sc.name, {})[CQL.name] = MethodResult(**stage.get(ctx)[0])
+        timings["robustness"] = timings.get("robustness", 0.0) + time.perf_counter() - t
     from ..report import system_figures
 
+    robust = (Robustness({s.name: s.describe(system) for s in scenarios}, robustness, core.tubes) if scenarios
+              else None)
     figures = system_figures(run.figures, system, curves, core.model_family, core.traces,
-                             Criterion.from_json(core.criterion))
+                             Criterion.from_json(core.criterion), robustness=robust, nominal=methods)
     return SystemResult(
         system=name, settings=system.describe(),
         data={"episodes": ds.num_episodes, "transitions": len(ds),
               **{k: v for k, v in ds.info.items() if k not in ("generator_settings", "system_card")}},
         dynamics=core.dynamics, equilibrium=core.equilibrium, criterion=core.criterion, evaluated_on=core.evaluated_on,
         has_true_dynamics=bool(system.has_true_dynamics), methods=methods, model_family=core.model_family,
-        figures=figures, notes=[], timings_s=timings, skipped=tuple(skipped))
+        figures=figures, notes=[], timings_s=timings, skipped=tuple(skipped), robustness=robust)
 
 
 def system_jobs(ref, config: StudyConfig, folder: Path, force: bool, *, spec=None, given=None,
