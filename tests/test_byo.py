@@ -4,7 +4,6 @@ import csv
 import importlib.util
 import json
 import sys
-import textwrap
 import warnings
 from pathlib import Path
 
@@ -18,7 +17,7 @@ import contractlearn  # noqa: F401
 from contractlearn.cli import app
 from contractlearn.data import Dataset
 from contractlearn.errors import InputError
-from contractlearn.systems import DataSystem, SystemSpecError, define_system, make_system
+from contractlearn.systems import DataSystem, SystemSpecError, make_system
 
 ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()

@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 
 import contractlearn  # noqa: F401
-from contractlearn.cli import app
 from contractlearn.data import Dataset
 from contractlearn.errors import InputError
 from contractlearn.systems import Car

@@ -1,7 +1,6 @@
 """Faults: a full disk, an unwritable folder, missing extras, numerical faults, and code in files."""
 
 import errno
-import json
 import re
 import subprocess
 import sys
