@@ -23,9 +23,13 @@ SECTIONS = {
     "contractlearn.certify": ["CertifyConfig", "Certificate", "certify"],
     "contractlearn.envs": ["ContractLearnEnv", "policy_actor"],
     "contractlearn.export": ["export_numpy", "verify_numpy", "as_float64"],
+    "contractlearn.export.onnx_graph": ["export_onnx", "verify_onnx"],
+    "contractlearn.scenarios": ["Scenario", "ProcessNoise", "ParameterShift", "ActuatorGain", "InputDelay",
+                                "WideStarts", "scenarios_for", "evaluate_scenario"],
+    "contractlearn.tube": ["tube_bound", "ultimate_bound", "TubeReport", "predict_tube"],
     "contractlearn.study": ["StudyConfig", "run_study", "StudyProgress", "RunFolder", "LocalExecutor",
                             "ProcessExecutor", "RayExecutor", "make_executor"],
-    "contractlearn.results": ["StudyResult", "SystemResult", "MethodResult", "FamilyRow", "Skipped"],
+    "contractlearn.results": ["StudyResult", "SystemResult", "MethodResult", "FamilyRow", "Skipped", "Robustness"],
 }
 OUT = Path(__file__).resolve().parents[1] / "docs" / "api.md"
 

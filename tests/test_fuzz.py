@@ -33,8 +33,19 @@ def fast(n: int):
 FIELDS = ("states", "controls", "next_states", "episode_ids")
 
 
+# hypothesis runs many examples per test, and a function-scoped tmp_path is shared by all of them:
+# each example gets a fresh folder under one root, removed when the module is done
+_ROOT = tempfile.TemporaryDirectory(prefix="fuzz")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _remove_fuzz_folders():
+    yield
+    _ROOT.cleanup()
+
+
 def _tmp() -> Path:
-    return Path(tempfile.mkdtemp(prefix="fuzz"))
+    return Path(tempfile.mkdtemp(dir=_ROOT.name))
 
 
 # --- datasets -----------------------------------------------------------------------------------

@@ -222,10 +222,11 @@ class StudyResult:
     timings_s: dict[str, float]
 
     def to_json(self) -> dict[str, Any]:
-        """``{"systems": {...}, "timings_s": ...}``, or for one system its own document with the study's
-        ``timings_s``."""
+        """``{"systems": {...}, "timings_s": ...}``, or for one system its own document, its stages'
+        ``timings_s`` joined by the study's (``total``)."""
         if len(self.systems) == 1:
-            return {**next(iter(self.systems.values())).to_json(), "timings_s": dict(self.timings_s)}
+            one = next(iter(self.systems.values()))
+            return {**one.to_json(), "timings_s": {**one.timings_s, **self.timings_s}}
         return {"systems": {k: v.to_json() for k, v in self.systems.items()}, "timings_s": dict(self.timings_s)}
 
     @classmethod
