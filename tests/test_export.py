@@ -34,7 +34,7 @@ def _run(path, xs):
 def test_float64_graph_is_the_float64_policy_and_metric(tmp_path):
     system = Drone()
     policy, metric = _networks(system)
-    path = export_onnx(policy, tmp_path / "p.onnx", metric, dtype=np.float64)
+    path = export_onnx(policy, tmp_path / "p.onnx", metric)  # float64, the default
     xs = np.asarray(system.state_box.sample(jax.random.PRNGKey(1), 2048))
     u, theta = _run(path, xs)
     pol64, met64 = cast_floats(policy, jnp.float64), cast_floats(metric, jnp.float64)
@@ -52,7 +52,7 @@ def test_float64_graph_is_the_float64_policy_and_metric(tmp_path):
 def test_float32_graph_is_within_a_few_ulp_of_the_float32_policy(tmp_path):
     system = Drone()
     policy, metric = _networks(system, seed=3)
-    path = export_onnx(policy, tmp_path / "p.onnx", metric)
+    path = export_onnx(policy, tmp_path / "p.onnx", metric, dtype=np.float32)
     xs = np.asarray(system.state_box.sample(jax.random.PRNGKey(2), 2048), np.float32)
     check = verify_onnx(path, policy, metric, xs)
     assert check["dtype"] == "float32" and check["points"] == 2048
@@ -66,7 +66,7 @@ def test_export_command_writes_onnx_without_the_metric(tmp_path):
     policy, metric = _networks(system)
     save_policy(tmp_path / "run" / "policy", policy, metric, system)
     result = CliRunner().invoke(app, ["export", "--run", str(tmp_path / "run"), "--format", "onnx", "--no-metric",
-                                      "--out", str(tmp_path / "out")])
+                                      "--precision", "float32", "--out", str(tmp_path / "out")])
     assert result.exit_code == 0, result.output
     assert "onnxruntime" in result.output
     xs = np.asarray(system.initial_box.sample(jax.random.PRNGKey(0), 64), np.float32)

@@ -248,8 +248,8 @@ def export(
     system: Optional[str] = typer.Option(None, help=SYSTEM_HELP + " (default: the run's)"),
     with_metric: bool = typer.Option(True, "--metric/--no-metric", help="export Theta(x) beside u(x) where the "
                                                                         "policy has a metric"),
-    precision: str = typer.Option("float32", help="onnx: float32 (as the networks train) or float64 (as "
-                                                  "contractlearn's controllers run them)"),
+    precision: str = typer.Option("float64", help="onnx: float64 (as contractlearn's controllers run the policy, "
+                                                  "which the study evaluated) or float32 (as the networks train)"),
 ):
     """Export a trained policy (and its metric) for deployment without JAX or contractlearn."""
     import numpy as np

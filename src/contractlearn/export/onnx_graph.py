@@ -10,9 +10,12 @@ Inputs and outputs, batch dimension ``batch`` free:
 * ``u``: ``[batch, m]``, the control, in the open box U;
 * ``theta`` (with the metric): ``[batch, 2n, n]``.
 
-The float type is float32 by default, the precision the networks train in. With exact equilibrium the
-offset v(x_r) is one constant, computed by the same float32 network in JAX, so the graph holds
-no second pass through the MLP.
+The float type is float64 by default: the precision in which contractlearn's controllers run a policy,
+so the graph computes the controller the study evaluated (to about 1e-14). float32 is the precision
+the networks train in; there the graph and JAX differ by a few ulp, since onnxruntime's float32 tanh
+and XLA's are different approximations (docs/byo.md). With exact equilibrium the offset v(x_r) is
+one constant, computed by the same network in JAX at the graph's precision, so the graph holds no
+second pass through the MLP.
 """
 
 from __future__ import annotations
@@ -71,7 +74,7 @@ class _Graph:
         return z
 
 
-def export_onnx(policy, out: str | os.PathLike, metric=None, dtype=np.float32) -> Path:
+def export_onnx(policy, out: str | os.PathLike, metric=None, dtype=np.float64) -> Path:
     """Write ``out`` (an ``.onnx`` file) computing u(x), and Theta(x) if ``metric`` is given."""
     require_onnx()
     import onnx
