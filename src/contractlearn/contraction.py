@@ -260,6 +260,70 @@ def policy_losses(params, dynamics, system_scaling, z_ref, x_data, x0s, dz, conf
     return config.objective.loss(policy, metric, dynamics, system_scaling, z_ref, x_data, x0s, dz, config)
 
 
+def _initial_state(system, config: PolicyConfig, opt) -> tuple[_State, jax.Array]:
+    """The untrained networks and optimiser state of seed ``config.seed``, and its loop key."""
+    key = jax.random.PRNGKey(config.seed)
+    kp, km, kloop = jax.random.split(key, 3)
+    policy = Policy(system, width=config.policy_width, depth=config.policy_depth,
+                    exact_equilibrium=config.exact_equilibrium, key=kp)
+    metric = None
+    if config.objective.uses_metric:
+        metric = ContractionMetric(system, width=config.metric_width, depth=config.metric_depth,
+                                   gamma=config.gamma, w_lb=config.w_lb, key=km)
+    return _State(policy, metric, opt.init(eqx.filter(_trainable(policy, metric), eqx.is_array)), jnp.array(0)), kloop
+
+
+def _optimiser(config: PolicyConfig):
+    schedule = optax.cosine_decay_schedule(config.learning_rate, max(config.steps, 1), 0.05)
+    return optax.chain(optax.clip_by_global_norm(1.0), optax.adam(schedule))
+
+
+def _step_function(system, config: PolicyConfig, opt, batch: int):
+    """One optimiser step ``(state, dynamics, data, n_data, kloop) -> (state, info)``: a batch of
+    ``batch`` of the first ``n_data`` rows of ``data``, fresh Delta x_t in the lambda-ball and a fresh Y
+    from X0. Pure in its arguments, so a batch of seeds is its ``vmap``."""
+    scaling = StateScaling.from_box(system.state_box)
+    z_ref = scaling.to_scaled(jnp.asarray(system.x_ref, DTYPE))
+    x0_low = jnp.asarray(system.initial_box.low, DTYPE)
+    x0_high = jnp.asarray(system.initial_box.high, DTYPE)
+
+    def step(st: _State, dynamics, data, n_data, kloop):
+        k = jax.random.fold_in(kloop, st.step)
+        k1, k2, k3 = jax.random.split(k, 3)
+        idx = jax.random.randint(k1, (batch,), 0, n_data)
+        dz = sample_ball(k2, (batch,), system.n, config.lambda_)
+        x0s = jax.random.uniform(k3, (config.n_starts, system.n), DTYPE, x0_low, x0_high)
+
+        def loss_of(trainable):
+            return policy_losses(_with_trainable(st.policy, st.metric, trainable), dynamics, scaling, z_ref,
+                                 data[idx], x0s, dz, config)
+
+        trainable = _trainable(st.policy, st.metric)
+        (loss, info), grads = eqx.filter_value_and_grad(loss_of, has_aux=True)(trainable)
+        updates, opt_state = opt.update(grads, st.opt_state, eqx.filter(trainable, eqx.is_array))
+        pol, met = _with_trainable(st.policy, st.metric, eqx.apply_updates(trainable, updates))
+        return _State(pol, met, opt_state, st.step + 1), {"loss": loss, **info}
+
+    return step
+
+
+def _chunk_runner(step, static_args):
+    """``run_chunk(state, n_steps)`` for :func:`run_training`: ``n_steps`` of ``step`` in one lax.scan."""
+
+    @eqx.filter_jit
+    def run_chunk(state, n_steps: int, args):
+        dynamic, static = eqx.partition(state, eqx.is_array)
+
+        def body(dyn, _):
+            st, info = step(eqx.combine(dyn, static), *args)
+            return eqx.filter(st, eqx.is_array), info
+
+        dynamic, infos = jax.lax.scan(body, dynamic, None, length=n_steps)
+        return eqx.combine(dynamic, static), jax.tree.map(jnp.mean, infos)
+
+    return lambda state, n_steps: run_chunk(state, n_steps, static_args)
+
+
 def train_policy(
     system,
     dynamics: LearnedDynamics,
@@ -276,56 +340,20 @@ def train_policy(
     ``checkpoint_dir`` the run writes ``train.jsonl`` and a checkpoint every ``checkpoint_every``
     steps, and a rerun with the same config resumes from it.
     """
-    key = jax.random.PRNGKey(config.seed)
-    kp, km, kloop = jax.random.split(key, 3)
-    policy = Policy(system, width=config.policy_width, depth=config.policy_depth,
-                    exact_equilibrium=config.exact_equilibrium, key=kp)
-    metric = None
-    if config.objective.uses_metric:
-        metric = ContractionMetric(system, width=config.metric_width, depth=config.metric_depth,
-                                   gamma=config.gamma, w_lb=config.w_lb, key=km)
+    opt = _optimiser(config)
+    state, kloop = _initial_state(system, config, opt)
     scaling = StateScaling.from_box(system.state_box)
-    z_ref = scaling.to_scaled(jnp.asarray(system.x_ref, DTYPE))
     data = jnp.asarray(states, DTYPE)
-    x0_low = jnp.asarray(system.initial_box.low, DTYPE)
-    x0_high = jnp.asarray(system.initial_box.high, DTYPE)
-    schedule = optax.cosine_decay_schedule(config.learning_rate, max(config.steps, 1), 0.05)
-    opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(schedule))
-    state = _State(policy, metric, opt.init(eqx.filter(_trainable(policy, metric), eqx.is_array)), jnp.array(0))
     n_data = data.shape[0]
-    batch = min(config.batch_size, n_data)
-
-    @eqx.filter_jit
-    def run_chunk(state: _State, n_steps: int):
-        dynamic, static = eqx.partition(state, eqx.is_array)
-
-        def body(dyn, _):
-            st = eqx.combine(dyn, static)
-            k = jax.random.fold_in(kloop, st.step)
-            k1, k2, k3 = jax.random.split(k, 3)
-            idx = jax.random.randint(k1, (batch,), 0, n_data)
-            dz = sample_ball(k2, (batch,), system.n, config.lambda_)
-            x0s = jax.random.uniform(k3, (config.n_starts, system.n), DTYPE, x0_low, x0_high)
-
-            def loss_of(trainable):
-                return policy_losses(_with_trainable(st.policy, st.metric, trainable), dynamics, scaling, z_ref,
-                                     data[idx], x0s, dz, config)
-
-            trainable = _trainable(st.policy, st.metric)
-            (loss, info), grads = eqx.filter_value_and_grad(loss_of, has_aux=True)(trainable)
-            updates, opt_state = opt.update(grads, st.opt_state, eqx.filter(trainable, eqx.is_array))
-            pol, met = _with_trainable(st.policy, st.metric, eqx.apply_updates(trainable, updates))
-            st = _State(pol, met, opt_state, st.step + 1)
-            return eqx.filter(st, eqx.is_array), {"loss": loss, **info}
-
-        dynamic, infos = jax.lax.scan(body, dynamic, None, length=n_steps)
-        return eqx.combine(dynamic, static), jax.tree.map(jnp.mean, infos)
+    step = _step_function(system, config, opt, min(config.batch_size, n_data))
+    run_chunk = _chunk_runner(step, (dynamics, data, n_data, kloop))
 
     @eqx.filter_jit
     def sampled_rate(pol, met, xs):
         g = closed_loop(dynamics, pol)
         return jnp.mean(contraction_rates(met, g, scaling, xs) < 1.0)
 
+    metric = state.metric
     rate_points = data[jax.random.choice(jax.random.PRNGKey(config.seed + 1), n_data, (min(256, n_data),), replace=False)]
     run = run_training(state, run_chunk, name="policy", config_json=config.to_json(), total=config.steps,
                        chunk=config.log_every, checkpoint_every=config.checkpoint_every,
@@ -335,3 +363,52 @@ def train_policy(
                            "frac_rho_lt_1_sampled": float(sampled_rate(st.policy, st.metric, rate_points))})
     state = run.state
     return PolicyTrainingResult(state.policy, state.metric, run.log, run.elapsed_s, config)
+
+
+def _stack(trees):
+    """Trees of one structure, their arrays stacked along a new leading (seed) axis."""
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves) if eqx.is_array(leaves[0]) else leaves[0], *trees)
+
+
+def train_policies(
+    system,
+    dynamics: list[LearnedDynamics],
+    states: list[np.ndarray],
+    config: PolicyConfig = PolicyConfig(),
+    seeds: list[int] | None = None,
+    *,
+    checkpoint_dir: str | Path | None = None,
+    progress: Callable[[int, int, dict[str, float]], None] | None = None,
+) -> list[PolicyTrainingResult]:
+    """One policy per seed, each on its own model and data, trained together: the seeds are a batch
+    dimension (``vmap``) of one jitted step, so K seeds cost far less than K runs.
+
+    Seed ``k`` starts from the networks and draws of ``config.replace(seed=seeds[k])``; its data are
+    padded to the longest and sampled from its own rows only. The log holds the losses' mean over
+    seeds; each seed's final networks are its own.
+    """
+    seeds = list(range(len(dynamics))) if seeds is None else list(seeds)
+    if not (len(seeds) == len(dynamics) == len(states)) or not seeds:
+        raise ValueError(f"need one model and one state array per seed; got {len(seeds)} seeds, {len(dynamics)} "
+                         f"models and {len(states)} state arrays")
+    opt = _optimiser(config)
+    starts = [_initial_state(system, config.replace(seed=s), opt) for s in seeds]
+    state = _stack([s for s, _ in starts])
+    kloops = jnp.stack([k for _, k in starts])
+    n_data = np.array([len(x) for x in states])
+    longest = int(n_data.max())
+    data = jnp.stack([jnp.asarray(np.concatenate([x, np.zeros((longest - len(x), x.shape[1]))]), DTYPE)
+                      for x in states])
+    step = eqx.filter_vmap(_step_function(system, config, opt, min(config.batch_size, int(n_data.min()))))
+    run_chunk = _chunk_runner(step, (_stack(dynamics), data, jnp.asarray(n_data), kloops))
+    run = run_training(state, lambda st, n: run_chunk(st, n), name="policy_seeds",
+                       config_json={**config.to_json(), "seeds": seeds}, total=config.steps, chunk=config.log_every,
+                       checkpoint_every=config.checkpoint_every,
+                       checkpoint=Path(checkpoint_dir) / "policy_seeds_train" if checkpoint_dir is not None else None,
+                       progress=progress)
+    out = []
+    for k, s in enumerate(seeds):
+        pick = lambda a, k=k: a[k] if eqx.is_array(a) else a  # noqa: E731
+        policy, metric = jax.tree.map(pick, (run.state.policy, run.state.metric))
+        out.append(PolicyTrainingResult(policy, metric, run.log, run.elapsed_s, config.replace(seed=s)))
+    return out

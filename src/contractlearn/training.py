@@ -63,15 +63,15 @@ def run_training(
                 elapsed_before = float(header.get("elapsed_s", 0.0))
                 log = list(header.get("log", []))
     t0 = time.perf_counter()
-    while int(state.step) < total and not (stop is not None and stop(state)):
-        before = int(state.step)
+    while _step_of(state) < total and not (stop is not None and stop(state)):
+        before = _step_of(state)
         new_state, losses = run_chunk(state, min(chunk, total - before))
         info = {k: float(v) for k, v in losses.items()}
         if not all(np.isfinite(v) for v in info.values()):
-            raise TrainingDiverged(f"{name} training diverged between steps {before} and {int(new_state.step)} "
+            raise TrainingDiverged(f"{name} training diverged between steps {before} and {_step_of(new_state)} "
                                    f"(losses {info}); the last good checkpoint is kept")
         state = new_state
-        step = int(state.step)
+        step = _step_of(state)
         if diagnostics is not None:
             info.update(diagnostics(state))
         log.append({"step": step, **info})
@@ -84,3 +84,8 @@ def run_training(
         if progress is not None:
             progress(step, total, info)
     return TrainingRun(state, log, elapsed_before + time.perf_counter() - t0)
+
+
+def _step_of(state) -> int:
+    # a batch of runs (seeds) advances in lockstep: its step leaf holds one equal count per run
+    return int(np.asarray(state.step).reshape(-1)[0])
