@@ -317,6 +317,8 @@ def reproduce(
                                                        "delay, wide, or none (default: all; with --quick, "
                                                        "noise,delay); see docs/robustness.md"),
     seed: int = typer.Option(0),
+    seeds: int = typer.Option(1, min=1, help="full replicates, seeds SEED onwards, each in OUT/seed_S; the claims "
+                                             "become paired tests across them (OUT/report.md)"),
     workers: Optional[int] = typer.Option(None, min=1, help="processes running independent stages side by side "
                                                             "(default: 2 on a CPU with 2 or more cores, 1 on a GPU; "
                                                             "with --executor ray: at most this many tasks at once)"),
@@ -373,7 +375,15 @@ def reproduce(
         def show(p) -> None:
             bar.update(task, completed=p.done, total=p.total, description="study", info=p.message)
 
-        result = run_study(names, cfg, out, force=force, progress_fn=show, dataset=given, spec=spec, executor=runner)
+        if seeds > 1:
+            from .study import run_replicates
+
+            replicated = run_replicates(names, cfg, out, seeds, force=force, progress_fn=show, dataset=given,
+                                        spec=spec, executor=runner)
+            result = replicated.replicates[replicated.seeds[0]]
+        else:
+            result = run_study(names, cfg, out, force=force, progress_fn=show, dataset=given, spec=spec,
+                               executor=runner)
     Console().print(results_table(result))
     console.print(f"report: {out / 'report.md'}")
 

@@ -25,8 +25,8 @@ from .executors import Executor, LocalExecutor, ProcessExecutor, RayExecutor, de
 from .folder import RunFolder
 from .jobs import stage_count, system_jobs
 
-__all__ = ["Executor", "LocalExecutor", "ProcessExecutor", "RayExecutor", "RunFolder", "StudyConfig",
-           "StudyProgress", "make_executor", "run_study"]
+__all__ = ["Executor", "LocalExecutor", "ProcessExecutor", "RayExecutor", "ReplicatedStudy", "RunFolder",
+           "StudyConfig", "StudyProgress", "make_executor", "run_replicates", "run_study"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,3 +104,6 @@ def run_study(systems: list, config: StudyConfig, out: Path, *, force: bool = Fa
 
     write_report(out, result, config, notes)
     return result
+
+
+from .replicates import ReplicatedStudy, run_replicates  # noqa: E402  (it runs run_study)

@@ -1,0 +1,60 @@
+"""``reproduce --seeds K``: K full replicates of the study (data, dynamics, policies, baselines, each
+from its own seed), and the claims as paired tests across them (:mod:`contractlearn.seed_tests`).
+
+Replicate ``s`` is an ordinary study in ``OUT/seed_S`` with ``StudyConfig.seed = s``, cached and
+resumable as any other; ``OUT/seeds.json`` and ``OUT/report.md`` hold the tests across seeds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any, Callable
+
+from .._io import write_json, write_text
+from ..seed_tests import PairedTest, claims_table, seed_claims
+from ..results import StudyResult
+from .config import StudyConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class ReplicatedStudy:
+    """The replicates, by seed, and each system's claims tested across them."""
+
+    seeds: tuple[int, ...]
+    replicates: dict[int, StudyResult]
+    claims: dict[str, list[PairedTest]]
+
+    def to_json(self) -> dict[str, Any]:
+        return {"seeds": list(self.seeds), "folders": [f"seed_{s}" for s in self.seeds],
+                "claims": {name: [t.to_json() for t in tests] for name, tests in self.claims.items()},
+                "timings_s": {f"seed_{s}": r.timings_s.get("total") for s, r in self.replicates.items()}}
+
+
+def run_replicates(systems: list, config: StudyConfig, out: Path, seeds: int, *,
+                   progress_fn: Callable | None = None, **kwargs) -> ReplicatedStudy:
+    """Run ``seeds`` replicates, seeds ``config.seed`` onwards, then test the claims across them."""
+    from . import StudyProgress, run_study
+
+    out = Path(out)
+    chosen = tuple(range(config.seed, config.seed + seeds))
+    replicates: dict[int, StudyResult] = {}
+    for i, s in enumerate(chosen):
+        def tagged(p, i=i, s=s):
+            if progress_fn is not None:
+                progress_fn(StudyProgress(p.done, p.total, {"seed": f"seed {s} ({i + 1} of {seeds})", **p.running}))
+
+        replicates[s] = run_study(systems, config.replace(seed=s), out / f"seed_{s}", progress_fn=tagged, **kwargs)
+    names = list(replicates[chosen[0]].systems)
+    claims = {n: seed_claims([replicates[s].systems[n] for s in chosen]) for n in names}
+    result = ReplicatedStudy(chosen, replicates, claims)
+    write_json(out / "seeds.json", result.to_json())
+    lines = [f"# contractlearn study: {seeds} seeds", "",
+             f"Seeds {', '.join(map(str, chosen))}, each a full replicate (its own data, dynamics, policies and "
+             "baselines) in `seed_S/`, with its own report. The claims below pair the two policies seed by "
+             "seed (docs/results.md, contractlearn.seed_tests).", ""]
+    for n, tests in claims.items():
+        lines += claims_table(n, tests)
+    lines += ["Replicates: " + ", ".join(f"[seed {s}](seed_{s}/report.md)" for s in chosen), ""]
+    write_text(out / "report.md", "\n".join(lines))
+    return result

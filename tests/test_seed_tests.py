@@ -1,0 +1,85 @@
+"""The claims across seeds: paired tests with known answers, and the replicated study's files."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from contractlearn.results import FamilyRow, MethodResult, StudyResult, SystemResult
+from contractlearn.seed_tests import paired_test, seed_claims
+
+
+def _m(rmse, stab=1.0, conv=1e-3, std=0.1):
+    return MethodResult(rmse_mean=rmse, rmse_std=std, stabilized_fraction=stab, converged_error_median=conv,
+                        initial_error_median=1.0, stabilizing=stab >= 0.9, diverged_fraction=0.0, n_starts=256)
+
+
+def _system(c, nc, family=()):
+    return SystemResult("toy", {}, {}, {}, {}, {}, "true dynamics", True,
+                        {"contraction": c, "no_contraction": nc}, list(family), [], [], {"total": 1.0})
+
+
+def test_paired_t_and_wilcoxon_match_their_hand_computations():
+    a = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
+    d = np.array([0.5, 0.6, 0.4, 0.55, 0.45])
+    t = paired_test("x", a, a + d)
+    assert t.difference == pytest.approx(0.5)
+    sd = np.std(d, ddof=1)
+    assert t.t_statistic == pytest.approx(0.5 / (sd / math.sqrt(5)))
+    assert t.t_p == pytest.approx(2 * stats.t.sf(t.t_statistic, 4))
+    half = stats.t.ppf(0.975, 4) * sd / math.sqrt(5)
+    assert t.interval == pytest.approx((0.5 - half, 0.5 + half))
+    # every difference positive: W = 0, and the exact two-sided p is 2 / 2^5
+    assert t.wilcoxon_statistic == 0.0 and t.wilcoxon_p == pytest.approx(2 / 32)
+    assert t.verdict == "holds"
+    assert paired_test("x", a + d, a).verdict == "does not hold"
+
+
+def test_noise_is_not_a_finding_and_one_seed_is_not_tested():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=5)
+    t = paired_test("x", a, a + rng.normal(scale=1e-3, size=5) - 2e-4)
+    assert t.verdict.startswith("not distinguishable")
+    one = paired_test("x", [1.0], [2.0])
+    assert one.verdict.startswith("not tested") and one.t_p is None
+    assert json.dumps(one.to_json())  # NaN-free JSON
+
+
+def test_seed_claims_use_every_seed_and_say_both_fail_where_both_are_na():
+    reps = []
+    for s in range(5):
+        family = [FamilyRow(1e-4, {"contraction": _m(1.0 + 0.01 * s), "no_contraction": _m(1.5 + 0.01 * s)}),
+                  FamilyRow(1e-3, {"contraction": _m(9.0, stab=0.1), "no_contraction": _m(8.0 + s, stab=0.2)})]
+        reps.append(_system(_m(1.0 + 0.01 * s, conv=1e-3), _m(1.2 + 0.02 * s, conv=1e-2), family))
+    claims = {t.claim: t for t in seed_claims(reps)}
+    rmse = claims["lower tracking RMSE than no contraction"]
+    assert rmse.a == pytest.approx([1.0, 1.01, 1.02, 1.03, 1.04]) and rmse.verdict == "holds"
+    conv = claims["lower converged error (log10 of the median)"]
+    assert conv.difference == pytest.approx(1.0) and conv.verdict == "holds"
+    assert claims["model 1 of the family: lower RMSE"].verdict == "holds"
+    assert claims["model 2 of the family: lower RMSE"].verdict.startswith("both fail")
+    assert claims["model 2 of the family: stabilises more starts"].verdict.startswith("both fail")
+
+
+def test_replicates_are_full_studies_and_their_claims_are_written(tmp_path, monkeypatch):
+    import contractlearn.study as study
+    from contractlearn.study import StudyConfig, run_replicates
+
+    seen = []
+
+    def fake_run_study(systems, config, out, **kwargs):
+        seen.append((config.seed, out.name))
+        s = config.seed
+        return StudyResult({"toy": _system(_m(1.0 + 0.1 * s), _m(2.0 + 0.1 * s))}, {"total": 1.0})
+
+    monkeypatch.setattr(study, "run_study", fake_run_study)
+    result = run_replicates(["car"], StudyConfig.smoke(seed=3), tmp_path, 4)
+    assert seen == [(3, "seed_3"), (4, "seed_4"), (5, "seed_5"), (6, "seed_6")]
+    doc = json.loads((tmp_path / "seeds.json").read_text())
+    assert doc["seeds"] == [3, 4, 5, 6]
+    first = doc["claims"]["toy"][0]
+    assert first["claim"] == "lower tracking RMSE than no contraction" and first["verdict"] == "holds"
+    assert "paired t" in (tmp_path / "report.md").read_text()
+    assert result.claims["toy"][0].difference == pytest.approx(1.0)
