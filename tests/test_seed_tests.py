@@ -83,3 +83,41 @@ def test_replicates_are_full_studies_and_their_claims_are_written(tmp_path, monk
     assert first["claim"] == "lower tracking RMSE than no contraction" and first["verdict"] == "holds"
     assert "paired t" in (tmp_path / "report.md").read_text()
     assert result.claims["toy"][0].difference == pytest.approx(1.0)
+
+
+def test_a_batch_of_seeds_trains_each_seed_as_it_would_train_alone():
+    """train_policies vmaps the training step over seeds: seed k's policy is the policy that
+    train_policy gives for seed k on its own model and data, to float32 rounding."""
+    import jax
+
+    from contractlearn.contraction import PaperLoss, PolicyConfig, train_policies, train_policy
+    from contractlearn.dynamics import LearnedDynamics
+    from contractlearn.systems import Car
+
+    system = Car()
+    models = [LearnedDynamics(system.n, system.m, width=32, depth=2, key=jax.random.PRNGKey(i)) for i in range(2)]
+    states = [np.asarray(system.state_box.sample(jax.random.PRNGKey(10 + i), 300 + 40 * i)) for i in range(2)]
+    cfg = PolicyConfig(objective=PaperLoss(), steps=20, log_every=10, batch_size=256, n_starts=16, k=10,
+                       policy_width=32, metric_width=32)
+    batch = train_policies(system, models, states, cfg, seeds=[3, 4])
+    x = np.asarray(system.initial_box.sample(jax.random.PRNGKey(99), 16))
+    for k, seed in enumerate((3, 4)):
+        alone = train_policy(system, models[k], states[k], cfg.replace(seed=seed))
+        assert batch[k].config.seed == seed
+        np.testing.assert_allclose(jax.vmap(batch[k].policy)(x), jax.vmap(alone.policy)(x), atol=2e-5)
+        np.testing.assert_allclose(jax.vmap(batch[k].metric)(x), jax.vmap(alone.metric)(x), atol=2e-5)
+    # and the two seeds did learn different policies
+    assert np.abs(np.asarray(jax.vmap(batch[0].policy)(x)) - np.asarray(jax.vmap(batch[1].policy)(x))).max() > 1e-3
+
+
+@pytest.mark.slow
+def test_replicated_smoke_study_trains_the_seeds_together(tmp_path):
+    from contractlearn.study import StudyConfig, run_replicates
+
+    cfg = StudyConfig.smoke().replace(baselines=(), family_systems=(), methods=("contraction", "no_contraction"))
+    result = run_replicates(["car"], cfg, tmp_path, 2)
+    for s in (0, 1):
+        marker = json.loads((tmp_path / f"seed_{s}" / "car" / "policy_contraction_0" / "stage.json").read_text())
+        assert marker["trained_with_seeds"] == 2  # the replicate's study found it done and kept it
+        assert (tmp_path / f"seed_{s}" / "metrics.json").exists()
+    assert [t.claim for t in result.claims["car"]][0] == "lower tracking RMSE than no contraction"

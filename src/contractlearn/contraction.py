@@ -384,15 +384,18 @@ def train_policies(
     dimension (``vmap``) of one jitted step, so K seeds cost far less than K runs.
 
     Seed ``k`` starts from the networks and draws of ``config.replace(seed=seeds[k])``; its data are
-    padded to the longest and sampled from its own rows only. The log holds the losses' mean over
+    padded to the longest and sampled from its own rows only. ``system`` is one system, or one per
+    seed (data views that differ in their estimated u_r only). The log holds the losses' mean over
     seeds; each seed's final networks are its own.
     """
     seeds = list(range(len(dynamics))) if seeds is None else list(seeds)
-    if not (len(seeds) == len(dynamics) == len(states)) or not seeds:
+    systems = list(system) if isinstance(system, (list, tuple)) else [system] * len(seeds)
+    if not (len(seeds) == len(dynamics) == len(states) == len(systems)) or not seeds:
         raise ValueError(f"need one model and one state array per seed; got {len(seeds)} seeds, {len(dynamics)} "
                          f"models and {len(states)} state arrays")
+    system = systems[0]  # the boxes and x_r; each seed's own u_r (its data view) is in its policy
     opt = _optimiser(config)
-    starts = [_initial_state(system, config.replace(seed=s), opt) for s in seeds]
+    starts = [_initial_state(sys_k, config.replace(seed=s), opt) for sys_k, s in zip(systems, seeds)]
     state = _stack([s for s, _ in starts])
     kloops = jnp.stack([k for _, k in starts])
     n_data = np.array([len(x) for x in states])

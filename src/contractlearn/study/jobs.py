@@ -115,27 +115,61 @@ class ModelsOutput:
     tubes: dict[str, dict[str, Any]]
 
 
-def models_job(ref, config_json, folder, force) -> ModelsOutput:
-    """Dynamics (and family), the policies and MPC, each evaluated: everything but CQL."""
-    system, config, ctx = _context(ref, config_json, folder, force)
+@dataclasses.dataclass(frozen=True)
+class PolicyInputs:
+    """What the policies of one system train on: the learned models (the family), their stage keys and
+    data views (u_r estimated from each), and the states of D."""
+
+    ds: Dataset
+    data_key: str
+    models: list
+    dyn_reports: list[dict[str, Any]]
+    dyn_keys: list[str]
+    views: list
+    estimates: list
+    states: np.ndarray
+
+    def stage(self, method: PolicyMethod, i: int, config: StudyConfig, run: RunFolder) -> PolicyStage:
+        cfg = PolicyConfig(objective=method.objective, steps=config.policy_steps, seed=config.seed)
+        return PolicyStage(self.views[i], method, cfg, self.models[i], self.dyn_keys[i], self.states, run, i)
+
+
+def policy_inputs(system, config: StudyConfig, ctx: Context) -> PolicyInputs:
+    """Fit (or load) the dynamics models of one system, and build the data views the policies see."""
     run = ctx.folder
     ds, data_key = run.load_dataset(system), run.stage_key(run.data)
-    name, criterion, timings = system.name, Criterion(), {}
-
     base = DynamicsConfig(steps=config.dynamics_steps, seed=config.seed)
-    n_models = config.family_size_of(name)
+    n_models = config.family_size_of(system.name)
     dyn_cfgs = family_configs(base, n_models) if n_models > 1 else [base]
-    t = time.perf_counter()
     dyn_stages = [DynamicsStage(system, ds, data_key, cfg, run, i, len(dyn_cfgs)) for i, cfg in enumerate(dyn_cfgs)]
     fitted = [s.get(ctx) for s in dyn_stages]
-    models, dyn_reports, dyn_keys = [m for m, _ in fitted], [r for _, r in fitted], [s.key for s in dyn_stages]
-    timings["dynamics"] = time.perf_counter() - t
-
+    models = [m for m, _ in fitted]
     # what training and MPC see of the system: its card, and u_r estimated from each learned model
     views, estimates = zip(*(data_view(system, model, seed=config.seed) for model in models))
     # the states of D: in dataset-only mode only the training episodes, since the evaluation starts are
     # the first states of the held-out ones
     states = ds.states if system.has_true_dynamics else ds.split(seed=base.split_seed)[0].states
+    return PolicyInputs(ds, data_key, models, [r for _, r in fitted], [s.key for s in dyn_stages], list(views),
+                        list(estimates), states)
+
+
+def planned_policies(config: StudyConfig, n_models: int) -> list[tuple[PolicyMethod, int]]:
+    """Every (method, model index) whose policy the study trains."""
+    return [(m, 0) for m in config.policies] + [(m, i) for i in range(1, n_models) for m in config.policies
+                                                if m.in_family]
+
+
+def models_job(ref, config_json, folder, force) -> ModelsOutput:
+    """Dynamics (and family), the policies and MPC, each evaluated: everything but CQL."""
+    system, config, ctx = _context(ref, config_json, folder, force)
+    run = ctx.folder
+    name, criterion, timings = system.name, Criterion(), {}
+    t = time.perf_counter()
+    inputs = policy_inputs(system, config, ctx)
+    ds, data_key, models, dyn_reports, dyn_keys = (inputs.ds, inputs.data_key, inputs.models, inputs.dyn_reports,
+                                                   inputs.dyn_keys)
+    views, estimates, states = inputs.views, inputs.estimates, inputs.states
+    timings["dynamics"] = time.perf_counter() - t
     eval_kw, evaluated_on = eval_setup(system, config, ds, models[0])
     eval_id = key_of(config.n_starts, config.seed, criterion.to_json(), evaluated_on, data_key)
 
@@ -148,9 +182,7 @@ def models_job(ref, config_json, folder, force) -> ModelsOutput:
 
     def policy(method: PolicyMethod, i: int):
         if (method.name, i) not in trained:
-            cfg = PolicyConfig(objective=method.objective, steps=config.policy_steps, seed=config.seed)
-            trained[method.name, i] = PolicyStage(views[i], method, cfg, models[i], dyn_keys[i], states, run,
-                                                  i).get(ctx)
+            trained[method.name, i] = inputs.stage(method, i, config, run).get(ctx)
         return trained[method.name, i]
 
     def evaluate_policy(method: PolicyMethod, i: int) -> tuple[MethodResult, dict]:

@@ -18,7 +18,8 @@ import jax
 import numpy as np
 
 from .._io import write_json, write_npz
-from ..contraction import PolicyConfig, closed_loop, contraction_rates, contraction_terms, sample_ball, train_policy
+from ..contraction import (PolicyConfig, closed_loop, contraction_rates, contraction_terms, sample_ball, train_policies,
+                           train_policy)
 from ..data import Dataset
 from ..data.generate import ILQRDataConfig, generate_dataset
 from ..dynamics import DTYPE, DynamicsConfig, LearnedDynamics, fit_dynamics
@@ -60,6 +61,12 @@ class Stage(abc.ABC):
     @abc.abstractmethod
     def load(self, info: dict[str, Any]) -> Any:
         """The output of a finished stage, from its files and what ``stage.json`` recorded."""
+
+    @property
+    def done(self) -> bool:
+        """Whether the folder holds this stage's result (a marker of the same key)."""
+        marker = self.folder / "stage.json"
+        return marker.exists() and json.loads(marker.read_text()).get("key") == self.key
 
     def get(self, ctx: Context) -> Any:
         marker = self.folder / "stage.json"
@@ -174,6 +181,29 @@ class PolicyStage(Stage):
     def load(self, info):
         pol, met, _ = load_policy(self.folder / "policy", self.system)
         return TrainedPolicy(pol, met, info["train_time_s"], self.key)
+
+
+def train_together(stages: list[PolicyStage], ctx: Context, checkpoint_dir: Path | None = None) -> int:
+    """Train the stages not yet done (one per seed: the same method and settings, each its own seed,
+    model and data) as one batch of seeds (:func:`~contractlearn.contraction.train_policies`), and
+    write each one's files and marker, so that each seed's study then finds its policy done.
+    Returns how many were trained."""
+    todo = [s for s in stages if not s.done]
+    if len(todo) < 2:
+        return 0  # a single policy trains in its own study, as usual
+    first = todo[0].config
+    if any(s.config.replace(seed=first.seed) != first for s in todo):
+        raise ValueError("a batch of seeds needs one policy config, apart from the seed")
+    for s in todo:
+        (s.folder / "stage.json").unlink(missing_ok=True)
+    ctx.say(f"{todo[0].label}: {len(todo)} seeds at once")
+    results = train_policies([s.system for s in todo], [s.model for s in todo], [s.states for s in todo], first,
+                             seeds=[s.config.seed for s in todo], checkpoint_dir=checkpoint_dir)
+    for s, res in zip(todo, results):
+        save_policy(s.folder / "policy", res.policy, res.metric, s.system, {"config": s.config.to_json()})
+        write_json(s.folder / "stage.json", {"key": s.key, "train_time_s": res.train_time_s,
+                                             "trained_with_seeds": len(todo)})
+    return len(todo)
 
 
 class EvaluationStage(Stage):
