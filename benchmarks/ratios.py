@@ -61,7 +61,6 @@ def _models(n=10, m=4, seed=0, drone=True):
 
 def _batch(system, batch, n_starts, seed=1):
     import jax
-    import jax.numpy as jnp
 
     from contractlearn.contraction import sample_ball
     from contractlearn.dynamics import DTYPE

@@ -23,7 +23,6 @@ ROOT = Path(__file__).resolve().parent
 def _step_flops(system, model, states, config, k: int) -> float:
     """XLA's count of the floating-point operations of one (vmapped) optimiser step."""
     import equinox as eqx
-    import jax
     import jax.numpy as jnp
 
     from contractlearn.contraction import _initial_state, _optimiser, _stack, _step_function
