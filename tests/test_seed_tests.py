@@ -121,3 +121,28 @@ def test_replicated_smoke_study_trains_the_seeds_together(tmp_path):
         assert marker["trained_with_seeds"] == 2  # the replicate's study found it done and kept it
         assert (tmp_path / f"seed_{s}" / "metrics.json").exists()
     assert [t.claim for t in result.claims["car"]][0] == "lower tracking RMSE than no contraction"
+
+
+def test_a_batch_of_dynamics_seeds_fits_each_as_alone_early_stopping_included():
+    import jax
+
+    from contractlearn.data.generate import ILQRDataConfig, generate_dataset
+    from contractlearn.dynamics import DynamicsConfig, fit_dynamics, fit_dynamics_seeds
+    from contractlearn.systems import Car
+
+    system = Car()
+    data = [generate_dataset(system, ILQRDataConfig(episodes=6 + 2 * i, max_iter=10, seed=i)) for i in range(2)]
+    # patience 1 at every 10 steps: the seeds stop early, at different steps
+    cfg = DynamicsConfig(steps=300, eval_every=10, width=16, depth=1, patience=1, learning_rate=3e-2)
+    batch = fit_dynamics_seeds(data, angle_indices=system.angle_indices, config=cfg, seeds=[5, 6])
+    x = np.asarray(system.state_box.sample(jax.random.PRNGKey(0), 32))
+    u = np.asarray(system.control_box.sample(jax.random.PRNGKey(1), 32))
+    steps = []
+    for k, seed in enumerate((5, 6)):
+        alone, report = fit_dynamics(data[k], angle_indices=system.angle_indices, config=cfg.replace(seed=seed))
+        model, rep = batch[k]
+        assert (rep.steps_run, rep.best_step) == (report.steps_run, report.best_step)
+        np.testing.assert_allclose(jax.vmap(model)(x, u), jax.vmap(alone)(x, u), atol=1e-5)
+        assert rep.test_mse == pytest.approx(report.test_mse, rel=1e-4)
+        steps.append(rep.steps_run)
+    assert min(steps) < 300  # early stopping did happen

@@ -165,8 +165,10 @@ def compute_stats(data: Dataset, angle_indices) -> dict[str, np.ndarray]:
             "delta_mean": delta.mean(0), "delta_std": delta.std(0) + 1e-8}
 
 
-def multistep_loss(model: LearnedDynamics, xs: Float[Array, "b h1 n"], us: Float[Array, "b h m"], discount: float):
-    """The discounted multi-step prediction loss (module docstring), in standardised increments."""
+def multistep_loss(model: LearnedDynamics, xs: Float[Array, "b h1 n"], us: Float[Array, "b h m"], discount: float,
+                   weights=None):
+    """The discounted multi-step prediction loss (module docstring), in standardised increments.
+    ``weights`` (``[b]``, 0 or 1) leave out padding windows."""
     horizon = us.shape[1]
 
     def rollout(x0, u_seq):
@@ -177,7 +179,8 @@ def multistep_loss(model: LearnedDynamics, xs: Float[Array, "b h1 n"], us: Float
 
     pred = jax.vmap(rollout)(xs[:, 0].astype(DTYPE), us.astype(DTYPE))
     err = (pred - xs[:, 1:].astype(DTYPE)) / model.delta_std
-    per_h = jnp.mean(jnp.sum(err**2, axis=-1), axis=0)
+    sq = jnp.sum(err**2, axis=-1)
+    per_h = jnp.mean(sq, axis=0) if weights is None else (weights @ sq) / jnp.sum(weights)
     w = discount ** jnp.arange(horizon, dtype=DTYPE)
     return jnp.sum(w * per_h) / jnp.sum(w)
 
@@ -221,6 +224,83 @@ class _TrainState(eqx.Module):
     stale: jax.Array
 
 
+def _setup(data: Dataset, angle_indices, config: DynamicsConfig):
+    """The split, the untrained model (its statistics from the training split) and the windows."""
+    train, val, test = data.split(seed=config.split_seed)
+    if config.data_fraction < 1.0:
+        keep = max(1, int(math.ceil(config.data_fraction * train.num_episodes)))
+        train = train.select_episodes(np.arange(keep))
+    stats = compute_stats(train, angle_indices)
+    init_key, data_key = jax.random.split(jax.random.PRNGKey(config.seed))
+    model = LearnedDynamics(data.n, data.m, width=config.width, depth=config.depth, activation=config.activation,
+                            angle_indices=angle_indices, key=init_key, stats=stats)
+    return (train, val, test), model, _windows(train, config.horizon), _windows(val, config.horizon), data_key
+
+
+def _initial_train_state(model, opt) -> _TrainState:
+    return _TrainState(model, opt.init(eqx.filter(model.mlp, eqx.is_array)), model, jnp.array(0),
+                       jnp.array(jnp.inf, DTYPE), jnp.array(0), jnp.array(0))
+
+
+def _chunk_function(config: DynamicsConfig, opt):
+    """``chunk(state, xs, us, n_windows, vxs, vus, v_weights, data_key, n_steps) -> (state, train, val)``:
+    ``n_steps`` Adam steps on windows drawn from the first ``n_windows``, then the validation loss and
+    the best-model bookkeeping. A run whose validation loss has not improved for ``patience``
+    evaluations is frozen, so that a batch of seeds (its ``vmap``) trains each as it trains alone."""
+    params_filter = lambda mdl: mdl.mlp  # noqa: E731  (statistics stay frozen)
+
+    def loss_fn(mlp, model, bx, bu):
+        return multistep_loss(eqx.tree_at(params_filter, model, mlp), bx, bu, config.discount)
+
+    def chunk(state: _TrainState, xs, us, n_windows, vxs, vus, v_weights, data_key, n_steps: int):
+        dynamic, static = eqx.partition(state, eqx.is_array)
+        active = state.stale < config.patience
+
+        def body(dyn, _):
+            st = eqx.combine(dyn, static)
+            idx = jax.random.randint(jax.random.fold_in(data_key, st.step), (config.batch_size,), 0, n_windows)
+            loss, grads = eqx.filter_value_and_grad(loss_fn)(st.model.mlp, st.model, xs[idx], us[idx])
+            updates, opt_state = opt.update(grads, st.opt_state, eqx.filter(st.model.mlp, eqx.is_array))
+            mlp = eqx.apply_updates(st.model.mlp, updates)
+            new = dataclasses.replace(st, model=eqx.tree_at(params_filter, st.model, mlp), opt_state=opt_state,
+                                      step=st.step + 1)
+            new = jax.tree.map(lambda a, b: jnp.where(active, a, b), eqx.filter(new, eqx.is_array), dyn)
+            return new, loss
+
+        dynamic, losses = jax.lax.scan(body, dynamic, None, length=n_steps)
+        state = eqx.combine(dynamic, static)
+        val_loss = multistep_loss(state.model, vxs, vus, config.discount, v_weights)
+        better = active & (val_loss < state.best_val)
+        state = dataclasses.replace(
+            state,
+            best_model=eqx.combine(
+                jax.tree.map(lambda a, b: jnp.where(better, a, b), eqx.filter(state.model, eqx.is_array),
+                             eqx.filter(state.best_model, eqx.is_array)),
+                eqx.filter(state.model, eqx.is_array, inverse=True)),
+            best_val=jnp.where(better, val_loss, state.best_val),
+            best_step=jnp.where(better, state.step, state.best_step),
+            stale=jnp.where(better, 0, jnp.where(active, state.stale + 1, state.stale)),
+        )
+        return state, jnp.mean(losses), val_loss
+
+    return chunk
+
+
+def _report(best, splits, config: DynamicsConfig, steps_run: int, best_step: int, train_time: float) -> DynamicsReport:
+    train, val, test = splits
+    return DynamicsReport(
+        test_mse=one_step_mse(best, test),
+        val_mse=one_step_mse(best, val),
+        train_mse=one_step_mse(best, train),
+        rollout_error=rollout_error(best, test),
+        train_time_s=train_time,
+        steps_run=steps_run,
+        best_step=best_step,
+        samples_per_s=steps_run * config.batch_size * config.horizon / max(train_time, 1e-9),
+        config=config.to_json(),
+    )
+
+
 def fit_dynamics(
     data: Dataset,
     *,
@@ -235,78 +315,78 @@ def fit_dynamics(
     the state is saved every ``config.checkpoint_every`` steps and a rerun resumes from it.
     ``progress(step, total, losses)`` is called at every evaluation.
     """
-    train, val, test = data.split(seed=config.split_seed)
-    if config.data_fraction < 1.0:
-        keep = max(1, int(math.ceil(config.data_fraction * train.num_episodes)))
-        train = train.select_episodes(np.arange(keep))
-    stats = compute_stats(train, angle_indices)
-    key = jax.random.PRNGKey(config.seed)
-    init_key, data_key = jax.random.split(key)
-    model = LearnedDynamics(data.n, data.m, width=config.width, depth=config.depth, activation=config.activation,
-                            angle_indices=angle_indices, key=init_key, stats=stats)
-    xs_np, us_np = _windows(train, config.horizon)
+    splits, model, (xs_np, us_np), (vxs_np, vus_np), data_key = _setup(data, angle_indices, config)
     xs, us = jnp.asarray(xs_np, DTYPE), jnp.asarray(us_np, DTYPE)
-    vxs, vus = (jnp.asarray(a, DTYPE) for a in _windows(val, config.horizon))
-    n_windows = xs.shape[0]
+    vxs, vus = jnp.asarray(vxs_np, DTYPE), jnp.asarray(vus_np, DTYPE)
     opt = _optimizer(config)
-    params_filter = lambda mdl: mdl.mlp  # noqa: E731  (statistics stay frozen)
-
-    def loss_fn(mlp, model, bx, bu):
-        return multistep_loss(eqx.tree_at(params_filter, model, mlp), bx, bu, config.discount)
-
-    @eqx.filter_jit
-    def run_chunk(state: _TrainState, n_steps: int):
-        dynamic, static = eqx.partition(state, eqx.is_array)
-
-        def body(dyn, _):
-            st = eqx.combine(dyn, static)
-            idx = jax.random.randint(jax.random.fold_in(data_key, st.step), (config.batch_size,), 0, n_windows)
-            loss, grads = eqx.filter_value_and_grad(loss_fn)(st.model.mlp, st.model, xs[idx], us[idx])
-            updates, opt_state = opt.update(grads, st.opt_state, eqx.filter(st.model.mlp, eqx.is_array))
-            mlp = eqx.apply_updates(st.model.mlp, updates)
-            st = dataclasses.replace(st, model=eqx.tree_at(params_filter, st.model, mlp), opt_state=opt_state, step=st.step + 1)
-            return eqx.filter(st, eqx.is_array), loss
-
-        dynamic, losses = jax.lax.scan(body, dynamic, None, length=n_steps)
-        state = eqx.combine(dynamic, static)
-        val_loss = multistep_loss(state.model, vxs, vus, config.discount)
-        better = val_loss < state.best_val
-        state = dataclasses.replace(
-            state,
-            best_model=eqx.combine(
-                jax.tree.map(lambda a, b: jnp.where(better, a, b), eqx.filter(state.model, eqx.is_array),
-                             eqx.filter(state.best_model, eqx.is_array)),
-                eqx.filter(state.model, eqx.is_array, inverse=True)),
-            best_val=jnp.where(better, val_loss, state.best_val),
-            best_step=jnp.where(better, state.step, state.best_step),
-            stale=jnp.where(better, 0, state.stale + 1),
-        )
-        return state, jnp.mean(losses), val_loss
-
-    state = _TrainState(model, opt.init(eqx.filter(model.mlp, eqx.is_array)), model, jnp.array(0), jnp.array(jnp.inf, DTYPE), jnp.array(0), jnp.array(0))
+    run_chunk = eqx.filter_jit(_chunk_function(config, opt))
 
     def chunk(state, n):
-        state, train_loss, val_loss = run_chunk(state, n)
+        state, train_loss, val_loss = run_chunk(state, xs, us, xs.shape[0], vxs, vus, None, data_key, n)
         return state, {"train": train_loss, "val": val_loss}
 
-    run = run_training(state, chunk, name="dynamics", config_json=config.to_json(), total=config.steps,
-                       chunk=config.eval_every, checkpoint_every=config.checkpoint_every,
+    run = run_training(_initial_train_state(model, opt), chunk, name="dynamics", config_json=config.to_json(),
+                       total=config.steps, chunk=config.eval_every, checkpoint_every=config.checkpoint_every,
                        checkpoint=Path(checkpoint_dir) / "dynamics_train" if checkpoint_dir is not None else None,
                        progress=progress, stop=lambda st: int(st.stale) >= config.patience)
-    state, train_time = run.state, run.elapsed_s
-    best = state.best_model
-    report = DynamicsReport(
-        test_mse=one_step_mse(best, test),
-        val_mse=one_step_mse(best, val),
-        train_mse=one_step_mse(best, train),
-        rollout_error=rollout_error(best, test),
-        train_time_s=train_time,
-        steps_run=int(state.step),
-        best_step=int(state.best_step),
-        samples_per_s=int(state.step) * config.batch_size * config.horizon / max(train_time, 1e-9),
-        config=config.to_json(),
-    )
-    return best, report
+    state = run.state
+    return state.best_model, _report(state.best_model, splits, config, int(state.step), int(state.best_step),
+                                     run.elapsed_s)
+
+
+def _pad(arrays: list[np.ndarray]) -> tuple[jax.Array, jax.Array]:
+    """Stacked along a new seed axis, padded with zeros to the longest; and the 0/1 weights of real rows."""
+    longest = max(len(a) for a in arrays)
+    padded = [np.concatenate([a, np.zeros((longest - len(a), *a.shape[1:]), a.dtype)]) for a in arrays]
+    weights = [np.concatenate([np.ones(len(a)), np.zeros(longest - len(a))]) for a in arrays]
+    return jnp.asarray(np.stack(padded), DTYPE), jnp.asarray(np.stack(weights), DTYPE)
+
+
+def fit_dynamics_seeds(
+    datasets: list[Dataset],
+    *,
+    angle_indices: tuple[int, ...] = (),
+    config: DynamicsConfig = DynamicsConfig(),
+    seeds: list[int] | None = None,
+    checkpoint_dir: str | Path | None = None,
+    progress: Callable[[int, int, dict[str, float]], None] | None = None,
+) -> list[tuple[LearnedDynamics, DynamicsReport]]:
+    """One model per seed, each on its own dataset, trained together: the seeds are a batch dimension
+    (``vmap``) of one jitted chunk. Seed ``k`` uses ``config.replace(seed=seeds[k])``. Each stops early
+    on its own (a stopped seed is frozen while the others train), so each model is the one that
+    :func:`fit_dynamics` gives for its seed alone, to float32 rounding. The batch stops when every seed
+    has; the reported training time is the batch's."""
+    from .contraction import _stack
+
+    seeds = list(range(len(datasets))) if seeds is None else list(seeds)
+    if len(seeds) != len(datasets) or not seeds:
+        raise ValueError(f"need one dataset per seed; got {len(datasets)} datasets and {len(seeds)} seeds")
+    setups = [_setup(d, angle_indices, config.replace(seed=s)) for d, s in zip(datasets, seeds)]
+    opt = _optimizer(config)
+    state = _stack([_initial_train_state(model, opt) for _, model, _, _, _ in setups])
+    xs, _ = _pad([w[0] for _, _, w, _, _ in setups])
+    us, _ = _pad([w[1] for _, _, w, _, _ in setups])
+    vxs, v_weights = _pad([v[0] for _, _, _, v, _ in setups])
+    vus, _ = _pad([v[1] for _, _, _, v, _ in setups])
+    n_windows = jnp.asarray([len(w[0]) for _, _, w, _, _ in setups])
+    keys = jnp.stack([k for *_, k in setups])
+    run_chunk = eqx.filter_jit(eqx.filter_vmap(_chunk_function(config, opt), in_axes=(eqx.if_array(0),) * 8 + (None,)))
+
+    def chunk(st, n):
+        st, train_loss, val_loss = run_chunk(st, xs, us, n_windows, vxs, vus, v_weights, keys, n)
+        return st, {"train": jnp.mean(train_loss), "val": jnp.mean(val_loss)}
+
+    run = run_training(state, chunk, name="dynamics_seeds", config_json={**config.to_json(), "seeds": seeds},
+                       total=config.steps, chunk=config.eval_every, checkpoint_every=config.checkpoint_every,
+                       checkpoint=Path(checkpoint_dir) / "dynamics_seeds_train" if checkpoint_dir is not None else None,
+                       progress=progress, stop=lambda st: bool(np.all(np.asarray(st.stale) >= config.patience)))
+    out = []
+    for k, (s, (splits, *_)) in enumerate(zip(seeds, setups)):
+        pick = lambda a, k=k: a[k] if eqx.is_array(a) else a  # noqa: E731
+        best = jax.tree.map(pick, run.state.best_model)
+        out.append((best, _report(best, splits, config.replace(seed=s), int(np.asarray(run.state.step)[k]),
+                                  int(np.asarray(run.state.best_step)[k]), run.elapsed_s)))
+    return out
 
 
 def family_configs(base: DynamicsConfig, count: int = 5) -> list[DynamicsConfig]:

@@ -134,14 +134,19 @@ class PolicyInputs:
         return PolicyStage(self.views[i], method, cfg, self.models[i], self.dyn_keys[i], self.states, run, i)
 
 
-def policy_inputs(system, config: StudyConfig, ctx: Context) -> PolicyInputs:
-    """Fit (or load) the dynamics models of one system, and build the data views the policies see."""
-    run = ctx.folder
+def dynamics_stages(system, config: StudyConfig, run: RunFolder) -> list[DynamicsStage]:
+    """The stages of one system's learned models: model 0, and the rest of the graded family."""
     ds, data_key = run.load_dataset(system), run.stage_key(run.data)
     base = DynamicsConfig(steps=config.dynamics_steps, seed=config.seed)
     n_models = config.family_size_of(system.name)
     dyn_cfgs = family_configs(base, n_models) if n_models > 1 else [base]
-    dyn_stages = [DynamicsStage(system, ds, data_key, cfg, run, i, len(dyn_cfgs)) for i, cfg in enumerate(dyn_cfgs)]
+    return [DynamicsStage(system, ds, data_key, cfg, run, i, len(dyn_cfgs)) for i, cfg in enumerate(dyn_cfgs)]
+
+
+def policy_inputs(system, config: StudyConfig, ctx: Context) -> PolicyInputs:
+    """Fit (or load) the dynamics models of one system, and build the data views the policies see."""
+    dyn_stages = dynamics_stages(system, config, ctx.folder)
+    ds, data_key, base = dyn_stages[0].ds, dyn_stages[0].data_key, dyn_stages[0].config
     fitted = [s.get(ctx) for s in dyn_stages]
     models = [m for m, _ in fitted]
     # what training and MPC see of the system: its card, and u_r estimated from each learned model

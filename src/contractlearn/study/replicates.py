@@ -4,11 +4,12 @@ from its own seed), and the claims as paired tests across them (:mod:`contractle
 Replicate ``s`` is an ordinary study in ``OUT/seed_S`` with ``StudyConfig.seed = s``, cached and
 resumable as any other; ``OUT/seeds.json`` and ``OUT/report.md`` hold the tests across seeds.
 
-The seeds are a batch dimension of policy training. First each replicate's data and dynamics models
-are made (or found). Then, for each system, policy method and model of the family, the K seeds'
-policies train together, vmapped in one jitted step
-(:func:`~contractlearn.study.stages.train_together`), and each is written into its replicate as that
-replicate's own policy stage would write it. Each replicate's study then finds its policies done and
+The seeds are a batch dimension of training. First each replicate's data are made (or found). Then,
+for each system and model of the family, the K seeds' dynamics models fit together
+(:func:`~contractlearn.study.stages.fit_together`); and for each policy method and model, the K seeds'
+policies train together (:func:`~contractlearn.study.stages.train_together`): each batch is vmapped in
+one jitted step, and each result is written into its replicate as that replicate's own stage would
+write it. Each replicate's study then finds its policies done and
 runs the rest: MPC, CQL, the evaluations and its report. With ``force`` every replicate redoes every
 stage on its own, unbatched.
 """
@@ -74,20 +75,25 @@ def _train_policies_together(systems: list, config: StudyConfig, out: Path, seed
                              spec) -> None:
     from ..systems import make_system
     from .folder import RunFolder
-    from .jobs import data_job, planned_policies, policy_inputs
-    from .stages import Context, train_together
+    from .jobs import data_job, dynamics_stages, planned_policies, policy_inputs
+    from .stages import Context, fit_together, train_together
 
     for item in systems:
         system = make_system(item) if isinstance(item, str) else item
         ref = item if isinstance(item, str) and dataset is None else system
-        per_seed = []
+        folders = []
         for s in seeds:
             cfg = config.replace(seed=s)
             folder = RunFolder(out / f"seed_{s}" / system.name)
             written = folder.write_system(spec if spec is not None else (item if isinstance(item, str) else None),
                                           system)
             data_job(ref, cfg.to_json(), str(folder.path), False, written, dataset)
-            per_seed.append((cfg, folder, policy_inputs(system, cfg, Context(folder))))
+            folders.append((cfg, folder))
+        stages = [dynamics_stages(system, cfg, folder) for cfg, folder in folders]
+        for i in range(len(stages[0])):
+            fit_together([per[i] for per in stages], Context(folders[0][1]),
+                         checkpoint_dir=out / "batched" / system.name / f"dynamics_{i}")
+        per_seed = [(cfg, folder, policy_inputs(system, cfg, Context(folder))) for cfg, folder in folders]
         for method, i in planned_policies(config, len(per_seed[0][2].models)):
             stages = [inputs.stage(method, i, cfg, folder) for cfg, folder, inputs in per_seed]
             train_together(stages, Context(per_seed[0][1]),

@@ -183,6 +183,30 @@ class PolicyStage(Stage):
         return TrainedPolicy(pol, met, info["train_time_s"], self.key)
 
 
+def fit_together(stages: list[DynamicsStage], ctx: Context, checkpoint_dir: Path | None = None) -> int:
+    """The dynamics stages not yet done (one per seed: the same settings, each its own seed and data)
+    fitted as one batch of seeds (:func:`~contractlearn.dynamics.fit_dynamics_seeds`), each written as
+    its own stage would write it. Returns how many were fitted."""
+    from ..dynamics import fit_dynamics_seeds
+
+    todo = [s for s in stages if not s.done]
+    if len(todo) < 2:
+        return 0
+    first = todo[0].config
+    if any(s.config.replace(seed=first.seed) != first for s in todo):
+        raise ValueError("a batch of seeds needs one dynamics config, apart from the seed")
+    for s in todo:
+        (s.folder / "stage.json").unlink(missing_ok=True)
+    ctx.say(f"{todo[0].label}: {len(todo)} seeds at once")
+    fitted = fit_dynamics_seeds([s.ds for s in todo], angle_indices=todo[0].system.angle_indices, config=first,
+                                seeds=[s.config.seed for s in todo], checkpoint_dir=checkpoint_dir)
+    for s, (model, rep) in zip(todo, fitted):
+        model.save(s.folder / "model", system=s.system.name)
+        write_json(s.folder / "dynamics.json", rep.to_json())
+        write_json(s.folder / "stage.json", {"key": s.key, "trained_with_seeds": len(todo)})
+    return len(todo)
+
+
 def train_together(stages: list[PolicyStage], ctx: Context, checkpoint_dir: Path | None = None) -> int:
     """Train the stages not yet done (one per seed: the same method and settings, each its own seed,
     model and data) as one batch of seeds (:func:`~contractlearn.contraction.train_policies`), and
