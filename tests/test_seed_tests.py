@@ -126,20 +126,27 @@ def test_replicated_smoke_study_trains_the_seeds_together(tmp_path):
 def test_a_batch_of_dynamics_seeds_fits_each_as_alone_early_stopping_included():
     import jax
 
-    from contractlearn.data.generate import ILQRDataConfig, generate_dataset
+    from contractlearn.data import Dataset
     from contractlearn.dynamics import DynamicsConfig, fit_dynamics, fit_dynamics_seeds
-    from contractlearn.systems import Car
 
-    system = Car()
-    data = [generate_dataset(system, ILQRDataConfig(episodes=6 + 2 * i, max_iter=10, seed=i)) for i in range(2)]
+    rng = np.random.default_rng(0)
+    a, b = np.array([[1.0, 0.1], [-0.1, 0.95]]), np.array([[0.0], [0.1]])
+
+    def episodes(count):  # a linear system under random inputs, datasets of different sizes
+        us = rng.uniform(-1, 1, (count, 30, 1))
+        xs = [rng.uniform(-1, 1, (count, 2))]
+        for t in range(30):
+            xs.append(xs[-1] @ a.T + us[:, t] @ b.T)
+        return Dataset.from_episodes(np.stack(xs, 1), us)
+
+    data = [episodes(10), episodes(14)]
     # patience 1 at every 10 steps: the seeds stop early, at different steps
     cfg = DynamicsConfig(steps=300, eval_every=10, width=16, depth=1, patience=1, learning_rate=3e-2)
-    batch = fit_dynamics_seeds(data, angle_indices=system.angle_indices, config=cfg, seeds=[5, 6])
-    x = np.asarray(system.state_box.sample(jax.random.PRNGKey(0), 32))
-    u = np.asarray(system.control_box.sample(jax.random.PRNGKey(1), 32))
+    batch = fit_dynamics_seeds(data, config=cfg, seeds=[5, 6])
+    x, u = rng.uniform(-1, 1, (32, 2)), rng.uniform(-1, 1, (32, 1))
     steps = []
     for k, seed in enumerate((5, 6)):
-        alone, report = fit_dynamics(data[k], angle_indices=system.angle_indices, config=cfg.replace(seed=seed))
+        alone, report = fit_dynamics(data[k], config=cfg.replace(seed=seed))
         model, rep = batch[k]
         assert (rep.steps_run, rep.best_step) == (report.steps_run, report.best_step)
         np.testing.assert_allclose(jax.vmap(model)(x, u), jax.vmap(alone)(x, u), atol=1e-5)
