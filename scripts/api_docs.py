@@ -28,7 +28,10 @@ SECTIONS = {
                                 "WideStarts", "scenarios_for", "evaluate_scenario"],
     "contractlearn.tube": ["tube_bound", "ultimate_bound", "TubeReport", "predict_tube"],
     "contractlearn.study": ["StudyConfig", "run_study", "StudyProgress", "RunFolder", "LocalExecutor",
-                            "ProcessExecutor", "RayExecutor", "make_executor"],
+                            "ProcessExecutor", "RayExecutor", "make_executor", "run_replicates", "ReplicatedStudy"],
+    "contractlearn.seed_tests": ["PairedTest", "paired_test", "seed_claims"],
+    "contractlearn.contraction": ["train_policies"],
+    "contractlearn.dynamics": ["fit_dynamics_seeds"],
     "contractlearn.results": ["StudyResult", "SystemResult", "MethodResult", "FamilyRow", "Skipped", "Robustness"],
 }
 OUT = Path(__file__).resolve().parents[1] / "docs" / "api.md"
