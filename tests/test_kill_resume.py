@@ -71,6 +71,7 @@ def test_data_generation(tmp_path):
     assert _no_temporaries(run) == []
 
 
+@pytest.mark.slow  # the same resumable loop (training.py) as the policy's, killed in test_policy_training
 def test_dynamics_training(tmp_path, car_data):
     ref, run = tmp_path / "ref", tmp_path / "run"
     args = ["fit-dynamics", "--data", str(car_data), "--steps", "750", "--checkpoint-every", "250", "--out"]
@@ -106,6 +107,7 @@ def test_policy_training(tmp_path, car_data):
     assert _no_temporaries(run) == []
 
 
+@pytest.mark.slow  # three smoke studies; each stage's marker protocol is checked in test_study.py
 def test_reproduce(tmp_path):
     ref, run = tmp_path / "ref", tmp_path / "run"
     args = ["reproduce", "--system", "car", "--smoke", "--no-family", "--baselines", "", "--workers", "2", "--out"]

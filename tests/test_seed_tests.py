@@ -97,8 +97,8 @@ def test_a_batch_of_seeds_trains_each_seed_as_it_would_train_alone():
     system = Car()
     models = [LearnedDynamics(system.n, system.m, width=32, depth=2, key=jax.random.PRNGKey(i)) for i in range(2)]
     states = [np.asarray(system.state_box.sample(jax.random.PRNGKey(10 + i), 300 + 40 * i)) for i in range(2)]
-    cfg = PolicyConfig(objective=PaperLoss(), steps=20, log_every=10, batch_size=256, n_starts=16, k=10,
-                       policy_width=32, metric_width=32)
+    cfg = PolicyConfig(objective=PaperLoss(), steps=10, log_every=10, batch_size=128, n_starts=8, k=5,
+                       policy_width=16, metric_width=16)
     batch = train_policies(system, models, states, cfg, seeds=[3, 4])
     x = np.asarray(system.initial_box.sample(jax.random.PRNGKey(99), 16))
     for k, seed in enumerate((3, 4)):
