@@ -34,7 +34,8 @@ def test_estimate_is_the_least_squares_input_of_an_affine_model():
 def _car_twin():
     """The built-in car as a user-defined system, so that its field and u_r can be poisoned."""
     c = Car()
-    return define_system("car", c.vector_field, state_box=c.state_box, control_box=c.control_box, x_ref=c.x_ref,
+    # a plain function: a bound method of a module would carry the module's arrays into a static field
+    return define_system("car", lambda x, u: c.vector_field(x, u), state_box=c.state_box, control_box=c.control_box, x_ref=c.x_ref,
                          u_ref=c.u_ref, initial_box=c.initial_box, angle_indices=c.angle_indices,
                          position_indices=c.position_indices, state_names=c.state_names)
 
