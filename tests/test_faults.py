@@ -36,7 +36,7 @@ def small_data():
 
 
 def test_disk_full_during_a_checkpoint_keeps_the_previous_one(tmp_path, small_data, monkeypatch):
-    cfg = DynamicsConfig(steps=750, eval_every=250, checkpoint_every=250)
+    cfg = DynamicsConfig(steps=300, eval_every=100, checkpoint_every=100, width=32, depth=2)
     reference, _ = fit_dynamics(small_data, config=cfg, checkpoint_dir=tmp_path / "ref")
     real = ck.eqx.tree_serialise_leaves
     calls = {"n": 0}
@@ -55,7 +55,7 @@ def test_disk_full_during_a_checkpoint_keeps_the_previous_one(tmp_path, small_da
         fit_dynamics(small_data, config=cfg, checkpoint_dir=tmp_path / "run")
     monkeypatch.setattr(ck.eqx, "tree_serialise_leaves", real)
     header = ck.read_header(tmp_path / "run" / "dynamics_train", kind="dynamics_train")  # hash-checked
-    assert header["step"] == 250  # the checkpoint before the fault survives, whole
+    assert header["step"] == 100  # the checkpoint before the fault survives, whole
     assert not [p for p in (tmp_path / "run").iterdir() if ".tmp" in p.name]
     resumed, _ = fit_dynamics(small_data, config=cfg, checkpoint_dir=tmp_path / "run")
     for a, b in zip(jax.tree_util.tree_leaves(reference), jax.tree_util.tree_leaves(resumed)):

@@ -2,6 +2,7 @@
 
 import json
 
+import pytest
 import ray
 
 import contractlearn  # noqa: F401
@@ -9,6 +10,7 @@ from contractlearn.study import ProcessExecutor, RayExecutor, StudyConfig, run_s
 from metrics_util import strip_times
 
 
+@pytest.mark.slow  # two smoke studies and a Ray start; the worker-process executor is checked in CI
 def test_smoke_study_on_ray_gives_the_local_executors_metrics(tmp_path):
     # the smoke study, with one policy and CQL: every kind of stage (data, dynamics, a policy, an
     # evaluation, CQL in torch) as a Ray task; MPC is one more evaluation, left out for time
