@@ -78,7 +78,7 @@ def test_replicates_are_full_studies_and_their_claims_are_written(tmp_path, monk
 
     monkeypatch.setattr(study, "run_study", fake_run_study)
     batched = []  # the batch training of the seeds is test_a_batch_of_* above, and the slow test below
-    monkeypatch.setattr(replicates, "_train_policies_together", lambda *args: batched.append(args[3]))
+    monkeypatch.setattr(replicates, "_train_seeds_together", lambda *args: batched.append(args[3]))
     result = run_replicates(["car"], StudyConfig.smoke(seed=3), tmp_path, 4)
     assert seen == [(3, "seed_3"), (4, "seed_4"), (5, "seed_5"), (6, "seed_6")]
     assert batched == [(3, 4, 5, 6)]

@@ -48,7 +48,7 @@ def run_replicates(systems: list, config: StudyConfig, out: Path, seeds: int, *,
     out = Path(out)
     chosen = tuple(range(config.seed, config.seed + seeds))
     if seeds > 1 and not kwargs.get("force", False):
-        _train_policies_together(systems, config, out, chosen, kwargs.get("dataset"), kwargs.get("spec"))
+        _train_seeds_together(systems, config, out, chosen, kwargs.get("dataset"), kwargs.get("spec"))
     replicates: dict[int, StudyResult] = {}
     for i, s in enumerate(chosen):
         def tagged(p, i=i, s=s):
@@ -71,7 +71,7 @@ def run_replicates(systems: list, config: StudyConfig, out: Path, seeds: int, *,
     return result
 
 
-def _train_policies_together(systems: list, config: StudyConfig, out: Path, seeds: tuple[int, ...], dataset,
+def _train_seeds_together(systems: list, config: StudyConfig, out: Path, seeds: tuple[int, ...], dataset,
                              spec) -> None:
     from ..systems import make_system
     from .folder import RunFolder
