@@ -23,6 +23,7 @@ ROOT = Path(__file__).resolve().parent
 def _step_flops(system, model, states, config, k: int) -> float:
     """XLA's count of the floating-point operations of one (vmapped) optimiser step."""
     import equinox as eqx
+    import jax
     import jax.numpy as jnp
 
     from contractlearn.contraction import _initial_state, _optimiser, _stack, _step_function
@@ -39,7 +40,9 @@ def _step_flops(system, model, states, config, k: int) -> float:
         step = eqx.filter_vmap(_step_function(system, config, opt, batch))
         args = (_stack([s for s, _ in starts]), _stack([model] * k), jnp.stack([data] * k),
                 jnp.full((k,), len(states)), jnp.stack([kl for _, kl in starts]))
-    cost = eqx.filter_jit(step).lower(*args).compile().cost_analysis()
+    dyn, static = eqx.partition(args, eqx.is_array)
+    pure = jax.jit(lambda d: eqx.filter(step(*eqx.combine(d, static)), eqx.is_array))
+    cost = pure.lower(dyn).compile().cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
     return float(cost.get("flops", float("nan")))
 

@@ -315,7 +315,7 @@ def reproduce(
     baselines: str = typer.Option("mpc,cql", help="comma-separated baselines: mpc, cql (empty for none)"),
     scenarios: Optional[str] = typer.Option(None, help="comma-separated perturbation scenarios: noise, shift, gain, "
                                                        "delay, wide, or none (default: all; with --quick, "
-                                                       "noise,delay); see docs/robustness.md"),
+                                                       "delay); see docs/robustness.md"),
     seed: int = typer.Option(0),
     seeds: int = typer.Option(1, min=1, help="full replicates, seeds SEED onwards, each in OUT/seed_S; the claims "
                                              "become paired tests across them (OUT/report.md)"),

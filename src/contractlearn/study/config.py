@@ -80,4 +80,4 @@ class StudyConfig(FrozenConfig):
         """A first look in about three minutes: less data and training, 64 starts, no rate variant."""
         return cls(episodes=24, data_max_iter=40, dynamics_steps=400, policy_steps=200, family_size=2, n_starts=64,
                    cql_steps=150, methods=(registry.CONTRACTION.name, registry.NO_CONTRACTION.name),
-                   scenarios=("noise", "delay"), seed=seed)
+                   scenarios=("delay",), seed=seed)
