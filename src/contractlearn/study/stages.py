@@ -183,23 +183,33 @@ class PolicyStage(Stage):
         return TrainedPolicy(pol, met, info["train_time_s"], self.key)
 
 
+def _batch_to_run(stages: list, ctx: Context, what: str) -> list:
+    """The stages not yet done, their markers removed, when two or more are left to run as one batch
+    of seeds (the same settings apart from the seed); otherwise none (one trains in its own study)."""
+    todo = [s for s in stages if not s.done]
+    if len(todo) < 2:
+        return []
+    first = todo[0].config
+    if any(s.config.replace(seed=first.seed) != first for s in todo):
+        raise ValueError(f"a batch of seeds needs one {what} config, apart from the seed")
+    for s in todo:
+        (s.folder / "stage.json").unlink(missing_ok=True)
+    ctx.say(f"{todo[0].label}: {len(todo)} seeds at once")
+    return todo
+
+
 def fit_together(stages: list[DynamicsStage], ctx: Context, checkpoint_dir: Path | None = None) -> int:
     """The dynamics stages not yet done (one per seed: the same settings, each its own seed and data)
     fitted as one batch of seeds (:func:`~contractlearn.dynamics.fit_dynamics_seeds`), each written as
     its own stage would write it. Returns how many were fitted."""
     from ..dynamics import fit_dynamics_seeds
 
-    todo = [s for s in stages if not s.done]
-    if len(todo) < 2:
+    todo = _batch_to_run(stages, ctx, "dynamics")
+    if not todo:
         return 0
-    first = todo[0].config
-    if any(s.config.replace(seed=first.seed) != first for s in todo):
-        raise ValueError("a batch of seeds needs one dynamics config, apart from the seed")
-    for s in todo:
-        (s.folder / "stage.json").unlink(missing_ok=True)
-    ctx.say(f"{todo[0].label}: {len(todo)} seeds at once")
-    fitted = fit_dynamics_seeds([s.ds for s in todo], angle_indices=todo[0].system.angle_indices, config=first,
-                                seeds=[s.config.seed for s in todo], checkpoint_dir=checkpoint_dir)
+    fitted = fit_dynamics_seeds([s.ds for s in todo], angle_indices=todo[0].system.angle_indices,
+                                config=todo[0].config, seeds=[s.config.seed for s in todo],
+                                checkpoint_dir=checkpoint_dir)
     for s, (model, rep) in zip(todo, fitted):
         model.save(s.folder / "model", system=s.system.name)
         write_json(s.folder / "dynamics.json", rep.to_json())
@@ -212,17 +222,11 @@ def train_together(stages: list[PolicyStage], ctx: Context, checkpoint_dir: Path
     model and data) as one batch of seeds (:func:`~contractlearn.contraction.train_policies`), and
     write each one's files and marker, so that each seed's study then finds its policy done.
     Returns how many were trained."""
-    todo = [s for s in stages if not s.done]
-    if len(todo) < 2:
-        return 0  # a single policy trains in its own study, as usual
-    first = todo[0].config
-    if any(s.config.replace(seed=first.seed) != first for s in todo):
-        raise ValueError("a batch of seeds needs one policy config, apart from the seed")
-    for s in todo:
-        (s.folder / "stage.json").unlink(missing_ok=True)
-    ctx.say(f"{todo[0].label}: {len(todo)} seeds at once")
-    results = train_policies([s.system for s in todo], [s.model for s in todo], [s.states for s in todo], first,
-                             seeds=[s.config.seed for s in todo], checkpoint_dir=checkpoint_dir)
+    todo = _batch_to_run(stages, ctx, "policy")
+    if not todo:
+        return 0
+    results = train_policies([s.system for s in todo], [s.model for s in todo], [s.states for s in todo],
+                             todo[0].config, seeds=[s.config.seed for s in todo], checkpoint_dir=checkpoint_dir)
     for s, res in zip(todo, results):
         save_policy(s.folder / "policy", res.policy, res.metric, s.system, {"config": s.config.to_json()})
         write_json(s.folder / "stage.json", {"key": s.key, "train_time_s": res.train_time_s,
