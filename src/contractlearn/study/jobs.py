@@ -301,7 +301,7 @@ def cql_job(ref, config_json, folder, force) -> CQLOutput | Skipped:
 
         require_extra()
     except MissingExtra as exc:
-        ctx.advance(2)
+        ctx.advance(2 + len(scenarios_of(system, config)))  # its training, evaluation and scenarios
         return Skipped(CQL.name, str(exc))
     run = ctx.folder
     ds, data_key = run.load_dataset(system), run.stage_key(run.data)
