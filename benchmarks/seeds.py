@@ -26,8 +26,9 @@ def _step_flops(system, model, states, config, k: int) -> float:
     import jax
     import jax.numpy as jnp
 
-    from contractlearn.contraction import _initial_state, _optimiser, _stack, _step_function
+    from contractlearn.contraction import _initial_state, _optimiser, _step_function
     from contractlearn.dynamics import DTYPE
+    from contractlearn.training import stack_runs
 
     opt = _optimiser(config)
     batch = min(config.batch_size, len(states))
@@ -38,7 +39,7 @@ def _step_flops(system, model, states, config, k: int) -> float:
     else:
         starts = [_initial_state(system, config.replace(seed=s), opt) for s in range(k)]
         step = eqx.filter_vmap(_step_function(system, config, opt, batch))
-        args = (_stack([s for s, _ in starts]), _stack([model] * k), jnp.stack([data] * k),
+        args = (stack_runs([s for s, _ in starts]), stack_runs([model] * k), jnp.stack([data] * k),
                 jnp.full((k,), len(states)), jnp.stack([kl for _, kl in starts]))
     dyn, static = eqx.partition(args, eqx.is_array)
     pure = jax.jit(lambda d: eqx.filter(step(*eqx.combine(d, static)), eqx.is_array))

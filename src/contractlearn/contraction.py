@@ -34,7 +34,7 @@ from .config import FrozenConfig, Strategy
 from .dynamics import DTYPE, LearnedDynamics
 from .policy import ContractionMetric, Policy
 from .scaling import StateScaling
-from .training import run_training
+from .training import pad_runs, run_training, stack_runs
 
 
 def _norm(v, axis=-1):
@@ -365,11 +365,6 @@ def train_policy(
     return PolicyTrainingResult(state.policy, state.metric, run.log, run.elapsed_s, config)
 
 
-def _stack(trees):
-    """Trees of one structure, their arrays stacked along a new leading (seed) axis."""
-    return jax.tree.map(lambda *leaves: jnp.stack(leaves) if eqx.is_array(leaves[0]) else leaves[0], *trees)
-
-
 def train_policies(
     system,
     dynamics: list[LearnedDynamics],
@@ -396,15 +391,13 @@ def train_policies(
     system = systems[0]  # the boxes and x_r; each seed's own u_r (its data view) is in its policy
     opt = _optimiser(config)
     starts = [_initial_state(sys_k, config.replace(seed=s), opt) for sys_k, s in zip(systems, seeds)]
-    state = _stack([s for s, _ in starts])
+    state = stack_runs([s for s, _ in starts])
     kloops = jnp.stack([k for _, k in starts])
     n_data = np.array([len(x) for x in states])
-    longest = int(n_data.max())
-    data = jnp.stack([jnp.asarray(np.concatenate([x, np.zeros((longest - len(x), x.shape[1]))]), DTYPE)
-                      for x in states])
+    data, _ = pad_runs([np.asarray(x) for x in states], DTYPE)
     step = eqx.filter_vmap(_step_function(system, config, opt, min(config.batch_size, int(n_data.min()))))
-    run_chunk = _chunk_runner(step, (_stack(dynamics), data, jnp.asarray(n_data), kloops))
-    run = run_training(state, lambda st, n: run_chunk(st, n), name="policy_seeds",
+    run_chunk = _chunk_runner(step, (stack_runs(dynamics), data, jnp.asarray(n_data), kloops))
+    run = run_training(state, run_chunk, name="policy_seeds",
                        config_json={**config.to_json(), "seeds": seeds}, total=config.steps, chunk=config.log_every,
                        checkpoint_every=config.checkpoint_every,
                        checkpoint=Path(checkpoint_dir) / "policy_seeds_train" if checkpoint_dir is not None else None,

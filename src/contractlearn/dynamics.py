@@ -27,7 +27,7 @@ from .checkpoint import rebuild, save_checkpoint
 from .config import FrozenConfig
 from .data import Dataset
 from .errors import InputError
-from .training import run_training
+from .training import pad_runs, run_training, stack_runs
 
 ACTIVATIONS = {"silu": jax.nn.silu, "tanh": jnp.tanh, "relu": jax.nn.relu}
 DTYPE = jnp.float32  # networks run in float32: about twice as fast as float64 here
@@ -334,14 +334,6 @@ def fit_dynamics(
                                      run.elapsed_s)
 
 
-def _pad(arrays: list[np.ndarray]) -> tuple[jax.Array, jax.Array]:
-    """Stacked along a new seed axis, padded with zeros to the longest; and the 0/1 weights of real rows."""
-    longest = max(len(a) for a in arrays)
-    padded = [np.concatenate([a, np.zeros((longest - len(a), *a.shape[1:]), a.dtype)]) for a in arrays]
-    weights = [np.concatenate([np.ones(len(a)), np.zeros(longest - len(a))]) for a in arrays]
-    return jnp.asarray(np.stack(padded), DTYPE), jnp.asarray(np.stack(weights), DTYPE)
-
-
 def fit_dynamics_seeds(
     datasets: list[Dataset],
     *,
@@ -356,18 +348,16 @@ def fit_dynamics_seeds(
     on its own (a stopped seed is frozen while the others train), so each model is the one that
     :func:`fit_dynamics` gives for its seed alone, to float32 rounding. The batch stops when every seed
     has; the reported training time is the batch's."""
-    from .contraction import _stack
-
     seeds = list(range(len(datasets))) if seeds is None else list(seeds)
     if len(seeds) != len(datasets) or not seeds:
         raise ValueError(f"need one dataset per seed; got {len(datasets)} datasets and {len(seeds)} seeds")
     setups = [_setup(d, angle_indices, config.replace(seed=s)) for d, s in zip(datasets, seeds)]
     opt = _optimizer(config)
-    state = _stack([_initial_train_state(model, opt) for _, model, _, _, _ in setups])
-    xs, _ = _pad([w[0] for _, _, w, _, _ in setups])
-    us, _ = _pad([w[1] for _, _, w, _, _ in setups])
-    vxs, v_weights = _pad([v[0] for _, _, _, v, _ in setups])
-    vus, _ = _pad([v[1] for _, _, _, v, _ in setups])
+    state = stack_runs([_initial_train_state(model, opt) for _, model, _, _, _ in setups])
+    xs, _ = pad_runs([w[0] for _, _, w, _, _ in setups], DTYPE)
+    us, _ = pad_runs([w[1] for _, _, w, _, _ in setups], DTYPE)
+    vxs, v_weights = pad_runs([v[0] for _, _, _, v, _ in setups], DTYPE)
+    vus, _ = pad_runs([v[1] for _, _, _, v, _ in setups], DTYPE)
     n_windows = jnp.asarray([len(w[0]) for _, _, w, _, _ in setups])
     keys = jnp.stack([k for *_, k in setups])
     run_chunk = eqx.filter_jit(eqx.filter_vmap(_chunk_function(config, opt), in_axes=(eqx.if_array(0),) * 8 + (None,)))

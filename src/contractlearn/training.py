@@ -86,6 +86,26 @@ def run_training(
     return TrainingRun(state, log, elapsed_before + time.perf_counter() - t0)
 
 
+def stack_runs(trees):
+    """Trees of one structure (one per run, a seed say), their arrays stacked along a new leading axis."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves) if eqx.is_array(leaves[0]) else leaves[0], *trees)
+
+
+def pad_runs(arrays: list[np.ndarray], dtype) -> tuple[Any, Any]:
+    """Per-run arrays of different lengths, zero-padded to the longest and stacked along a new leading
+    axis; and the 0/1 weights of the real rows."""
+    import jax.numpy as jnp
+
+    longest = max(len(a) for a in arrays)
+    padded = [np.concatenate([a, np.zeros((longest - len(a), *a.shape[1:]), a.dtype)]) for a in arrays]
+    weights = [np.concatenate([np.ones(len(a)), np.zeros(longest - len(a))]) for a in arrays]
+    return jnp.asarray(np.stack(padded), dtype), jnp.asarray(np.stack(weights), dtype)
+
+
 def _step_of(state) -> int:
     # a batch of runs (seeds) advances in lockstep: its step leaf holds one equal count per run
     return int(np.asarray(state.step).reshape(-1)[0])
