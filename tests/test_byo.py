@@ -17,6 +17,7 @@ import contractlearn  # noqa: F401
 from contractlearn.cli import app
 from contractlearn.data import Dataset
 from contractlearn.errors import InputError
+from contractlearn.reference import infer_reference
 from contractlearn.systems import DataSystem, SystemSpecError, make_system
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -137,8 +138,9 @@ def test_dataset_only_mode_on_an_independent_csv(tmp_path):
     """The whole pipeline from a CSV we did not generate: no true dynamics anywhere."""
     _independent_csv(tmp_path / "pend.csv")
     out = tmp_path / "study"
+    # CQL, the one baseline that needs no model, is run from data by the smoke study (test_study.py)
     result = runner.invoke(app, ["reproduce", "--data", str(tmp_path / "pend.csv"), "--smoke", "--out", str(out),
-                                 "--baselines", "mpc,cql"])
+                                 "--baselines", "mpc"])
     assert result.exit_code == 0, result.output
     doc = json.loads((out / "metrics.json").read_text())
     assert doc["has_true_dynamics"] is False
@@ -149,11 +151,14 @@ def test_dataset_only_mode_on_an_independent_csv(tmp_path):
     assert doc["methods"]["contraction"]["n_starts"] == n_held
     report = (out / "report.md").read_text()
     assert "What this study cannot check" in report and "on the learned model, not on the robot" in report
-    # the inferred boxes hold the data, and x_r is the mean final state
+    # the inferred boxes hold the data, and x_r is where the episodes end, checked against them
     card = json.loads((out / "pend" / "system.json").read_text())["card"]
     ds = Dataset.load(tmp_path / "pend.csv")
     assert np.all(ds.states >= np.asarray(card["state_box"]["low"])) and np.all(ds.states <= np.asarray(card["state_box"]["high"]))
-    np.testing.assert_allclose(card["x_ref"], np.mean([x[-1] for x, _ in ds.episodes()], axis=0), atol=1e-12)
+    check = infer_reference(ds)
+    assert check.passed
+    np.testing.assert_allclose(card["x_ref"], check.x_ref, atol=1e-12)
+    assert "Reference inferred from the data" in report and f"{check.episodes_near} of 24 episodes" in report
     cert = runner.invoke(app, ["certify", "--run", str(out / "pend"), "--quick", "--policy", "contraction_rate"])
     assert cert.exit_code == 0, cert.output
     c = json.loads((out / "pend" / "certificate.json").read_text())["contraction_rate"]

@@ -253,7 +253,7 @@ def certify(system, model: LearnedDynamics, policy: Policy, metric: ContractionM
 
     def expected_c(x, k):
         dz = sample_ball(k, (config.displacements,), n, lam)
-        after, before = jax.vmap(lambda d: contraction_terms(metric, g, scaling, x, d))(dz)
+        after, before = jax.vmap(lambda d: contraction_terms(metric, g, scaling, x, d, model.angle_indices))(dz)
         return jnp.mean(after - before)
 
     ec_b = jax.jit(jax.vmap(expected_c))

@@ -22,6 +22,11 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
 SYSTEM_HELP = "car, drone, pendulum, an import path pkg.module:name, a file robots.py:name, or a system card .json"
 
 
+#: With --data and no card: run on an inferred reference that fails its check (contractlearn.reference).
+ACCEPT_REFERENCE = typer.Option(False, "--accept-reference", help="with --data and no system card: run on the "
+                                "inferred reference even where its check against the data fails")
+
+
 def _system(spec: str):
     from .systems import make_system
     try:
@@ -30,11 +35,13 @@ def _system(spec: str):
         raise typer.BadParameter(str(exc), param_hint="--system") from None
 
 
-def _load_dataset(data: Path, system: Optional[str], *, required: bool = True, data_only: bool = False):
+def _load_dataset(data: Path, system: Optional[str], *, required: bool = True, data_only: bool = False,
+                  accept_reference: bool = False):
     """The data set and its system (:func:`contractlearn.data.resolve.open_dataset`), its notes printed."""
     from .data.resolve import open_dataset
 
-    checked = open_dataset(data, system, _system, required=required, data_only=data_only)
+    checked = open_dataset(data, system, _system, required=required, data_only=data_only,
+                           accept_reference=accept_reference)
     for note in checked.notes:
         console.print(f"[yellow]note:[/yellow] {escape(note)}")
     for warning in checked.warnings:
@@ -82,7 +89,7 @@ def convert(
 
     if to not in ("minari", "npz"):
         raise typer.BadParameter(f"expected minari or npz, got {to!r}", param_hint="--to")
-    ds, sys_ = _load_dataset(data, system, required=False)
+    ds, sys_ = _load_dataset(data, system, required=False, accept_reference=True)  # x_r unused here
     if to == "minari":
         ds.to_minari(out, dataset_id=dataset_id, system=sys_)
     else:
@@ -104,7 +111,7 @@ def fit_dynamics_cmd(
     from ._io import write_json
     from .dynamics import DynamicsConfig, family_configs, fit_dynamics
 
-    ds, sys_ = _load_dataset(data, system)
+    ds, sys_ = _load_dataset(data, system, accept_reference=True)  # the model does not depend on x_r
     base = DynamicsConfig(seed=seed, checkpoint_every=checkpoint_every)
     if steps is not None:
         base = base.replace(steps=steps)
@@ -139,6 +146,7 @@ def train(
     steps: Optional[int] = typer.Option(None, min=1),
     checkpoint_every: int = typer.Option(500, min=1, help="steps between checkpoints (a rerun resumes from the last)"),
     seed: int = typer.Option(0),
+    accept_reference: bool = ACCEPT_REFERENCE,
 ):
     """Train a policy: Algorithm 1, the contraction-free ablation (both on a frozen learned model), or CQL."""
     from ._io import write_json
@@ -153,7 +161,7 @@ def train(
         from .cql import CQLConfig, require_extra, save_cql, train_cql
 
         require_extra()  # a missing extra is reported before any work
-        ds, sys_ = _load_dataset(data, system)
+        ds, sys_ = _load_dataset(data, system, accept_reference=accept_reference)
         cfg = CQLConfig(seed=seed, checkpoint_every=checkpoint_every)
         if steps is not None:
             cfg = cfg.replace(steps=steps)
@@ -176,7 +184,7 @@ def train(
     if dynamics is None:
         raise typer.BadParameter(f"--method {chosen.name} trains on a learned model; pass its folder",
                                  param_hint="--dynamics")
-    ds, sys_ = _load_dataset(data, system)
+    ds, sys_ = _load_dataset(data, system, accept_reference=accept_reference)
     model = LearnedDynamics.load(Path(dynamics) / "model", n=sys_.n, m=sys_.m)
     cfg = PolicyConfig(objective=chosen.objective, seed=seed, checkpoint_every=checkpoint_every)
     if steps is not None:
@@ -213,7 +221,7 @@ def certify(
     folder = RunFolder(run)
     run_sys = folder.load_system()
     if run_sys is None:
-        ds, sys_ = _load_dataset(folder.dataset_file, None)
+        ds, sys_ = _load_dataset(folder.dataset_file, None, accept_reference=True)  # the run's own choice
     else:
         ds, sys_ = folder.load_dataset(run_sys), run_sys
     model = folder.load_dynamics(sys_)
@@ -307,6 +315,7 @@ def reproduce(
                                                    "instead of generating iLQR data"),
     data_only: bool = typer.Option(False, "--data-only", help="with --data: ignore any true dynamics; evaluate on "
                                                               "the learned model and held-out episodes"),
+    accept_reference: bool = ACCEPT_REFERENCE,
     quick: bool = typer.Option(False, help="a small, fast variant for a first look"),
     smoke: bool = typer.Option(False, hidden=True, help="a tiny study whose numbers mean nothing (for tests)"),
     out: Path = typer.Option(Path("study"), help="output folder"),
@@ -336,7 +345,7 @@ def reproduce(
         if system == "all":
             raise typer.BadParameter("a data set belongs to one system; pass its spec or leave --system out",
                                      param_hint="--system")
-        given, sys_ = _load_dataset(data, system, data_only=data_only)
+        given, sys_ = _load_dataset(data, system, data_only=data_only, accept_reference=accept_reference)
         names = [sys_]
         spec = None if data_only or not sys_.has_true_dynamics else (system or given.system_name)
     else:

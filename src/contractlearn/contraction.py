@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .angles import difference, wrap_angles
 from .config import FrozenConfig, Strategy
 from .dynamics import DTYPE, LearnedDynamics
 from .policy import ContractionMetric, Policy
@@ -56,11 +57,23 @@ def closed_loop(dynamics: LearnedDynamics, policy: Policy):
     return lambda x: dynamics(x, policy(x))
 
 
-def contraction_terms(metric: ContractionMetric, g, scaling: StateScaling, x, dz):
+def ball_point(scaling: StateScaling, x, dz, angle_indices=()):
+    """x + Delta x for a displacement ``dz`` in scaled units: a point of D', its angles wrapped."""
+    return wrap_angles(x + dz * scaling.half_width, angle_indices)
+
+
+def scaled_error(scaling: StateScaling, x, z_ref, angle_indices=()):
+    """||x - x_r|| in scaled units, the short way round for angles."""
+    if not angle_indices:
+        return _norm(scaling.to_scaled(x) - z_ref)
+    return _norm(scaling.displacement_to_scaled(difference(x, scaling.from_scaled(z_ref), angle_indices)))
+
+
+def contraction_terms(metric: ContractionMetric, g, scaling: StateScaling, x, dz, angle_indices=()):
     """C(x, Delta) pieces for one sample: (||Theta(x'_{t+1}) delta'||, ||Theta(x_t) delta||) in scaled units."""
     x_next = g(x)
-    x_tilde_next = g(x + dz * scaling.half_width)
-    dz_next = scaling.displacement_to_scaled(x_tilde_next - x_next)
+    x_tilde_next = g(ball_point(scaling, x, dz, angle_indices))
+    dz_next = scaling.displacement_to_scaled(difference(x_tilde_next, x_next, angle_indices))
     after = _norm(metric(x_next) @ dz_next)
     before = _norm(metric(x) @ dz)
     return after, before
@@ -126,8 +139,9 @@ class ContractionObjective(PolicyObjective):
     def loss(self, policy, metric, dynamics, scaling, z_ref, x_data, x0s, dz, config):
         g = closed_loop(dynamics, policy)
         final = jax.vmap(lambda x: tracking_rollout(dynamics, policy, x, config.k)[-1])(x0s)
-        l_tr = jnp.mean(_norm(scaling.to_scaled(final) - z_ref))
-        after, before = jax.vmap(lambda x, d: contraction_terms(metric, g, scaling, x, d))(x_data, dz)
+        angles = dynamics.angle_indices
+        l_tr = jnp.mean(scaled_error(scaling, final, z_ref, angles))
+        after, before = jax.vmap(lambda x, d: contraction_terms(metric, g, scaling, x, d, angles))(x_data, dz)
         l_u = jnp.mean(after - before)
         info = {"L_u": l_u, "L_tr": l_tr, "frac_C_neg": jnp.mean(after < before)}
         rates = lambda xs, chunk: contraction_rates(metric, g, scaling, xs, chunk)  # noqa: E731
@@ -190,7 +204,7 @@ class TrackingOnly(PolicyObjective):
     def loss(self, policy, metric, dynamics, scaling, z_ref, x_data, x0s, dz, config):
         h = self.horizon
         traj = jax.vmap(lambda x: tracking_rollout(dynamics, policy, x, h))(x0s)
-        err = _norm(scaling.to_scaled(traj) - z_ref)
+        err = scaled_error(scaling, traj, z_ref, dynamics.angle_indices)
         w = self.discount ** jnp.arange(h, dtype=DTYPE)
         loss = jnp.mean(err @ w) / jnp.sum(w)
         return loss, {"L_tr": loss}

@@ -29,6 +29,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from .angles import difference
 from ._io import file_sha256, read_json_object
 from .checkpoint import read_hashed, write_hashed
 from .config import FrozenConfig
@@ -96,7 +97,7 @@ def to_mdp_dataset(data: Dataset, system):
     """d3rlpy's MDPDataset of ``data``: rewards -||x_{t+1} - x_r||, a timeout at each episode's end."""
     d3rlpy, _ = _import()
     x_ref = np.asarray(system.x_ref, np.float64)
-    rewards = -np.linalg.norm(data.next_states - x_ref, axis=1)
+    rewards = -np.linalg.norm(difference(data.next_states, x_ref, system.angle_indices), axis=1)
     ends = np.zeros(len(data), bool)
     for s in data.episode_slices:
         ends[s.stop - 1] = True

@@ -23,6 +23,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float
 
+from .angles import difference, wrap_angles
 from .checkpoint import rebuild, save_checkpoint
 from .config import FrozenConfig
 from .data import Dataset
@@ -78,8 +79,9 @@ class LearnedDynamics(eqx.Module):
         return self.mlp(z) * self.delta_std + self.delta_mean
 
     def __call__(self, x: Float[Array, " n"], u: Float[Array, " m"]) -> Float[Array, " n"]:
-        """One step of the learned model, ``x_{t+1} = x_t + delta(x_t, u_t)`` (single sample; vmap it)."""
-        return x + self.delta(x, u).astype(x.dtype)
+        """One step of the learned model, ``x_{t+1} = x_t + delta(x_t, u_t)`` (single sample; vmap it), its
+        angles wrapped into [-pi, pi) (:mod:`contractlearn.angles`)."""
+        return wrap_angles(x + self.delta(x, u).astype(x.dtype), self.angle_indices)
 
     def architecture(self) -> dict[str, Any]:
         return {"n": self.n, "m": self.m, "width": self.width, "depth": self.depth,
@@ -160,7 +162,7 @@ def _windows(data: Dataset, horizon: int) -> tuple[np.ndarray, np.ndarray]:
 def compute_stats(data: Dataset, angle_indices) -> dict[str, np.ndarray]:
     feats = np.asarray(jnp.concatenate([embed_state(jnp.asarray(data.states), tuple(angle_indices)),
                                         jnp.asarray(data.controls)], axis=-1))
-    delta = data.next_states - data.states
+    delta = difference(data.next_states, data.states, tuple(angle_indices))  # an angle's step across +-pi is small
     return {"feature_mean": feats.mean(0), "feature_std": feats.std(0) + 1e-6,
             "delta_mean": delta.mean(0), "delta_std": delta.std(0) + 1e-8}
 
@@ -178,7 +180,7 @@ def multistep_loss(model: LearnedDynamics, xs: Float[Array, "b h1 n"], us: Float
         return jax.lax.scan(body, x0, u_seq)[1]
 
     pred = jax.vmap(rollout)(xs[:, 0].astype(DTYPE), us.astype(DTYPE))
-    err = (pred - xs[:, 1:].astype(DTYPE)) / model.delta_std
+    err = difference(pred, xs[:, 1:].astype(DTYPE), model.angle_indices) / model.delta_std
     sq = jnp.sum(err**2, axis=-1)
     per_h = jnp.mean(sq, axis=0) if weights is None else (weights @ sq) / jnp.sum(weights)
     w = discount ** jnp.arange(horizon, dtype=DTYPE)
@@ -188,7 +190,7 @@ def multistep_loss(model: LearnedDynamics, xs: Float[Array, "b h1 n"], us: Float
 def one_step_mse(model: LearnedDynamics, data: Dataset) -> float:
     """Mean over transitions and states of (x_{t+1} - f'(x_t, u_t))^2, unnormalised (the paper's test loss)."""
     pred = jax.jit(jax.vmap(model))(jnp.asarray(data.states, DTYPE), jnp.asarray(data.controls, DTYPE))
-    return float(np.mean((np.asarray(pred, np.float64) - data.next_states) ** 2))
+    return float(np.mean(difference(np.asarray(pred, np.float64), data.next_states, model.angle_indices) ** 2))
 
 
 def rollout_error(model: LearnedDynamics, data: Dataset, horizons=(10, 50, 100)) -> dict[str, float]:
@@ -205,7 +207,7 @@ def rollout_error(model: LearnedDynamics, data: Dataset, horizons=(10, 50, 100))
         us = jnp.asarray(np.stack([u[:h] for _, u in sel]), DTYPE)
         pred = np.asarray(roll(x0, us), np.float64)[:, -1]
         truth = np.stack([x[h] for x, _ in sel])
-        out[str(h)] = float(np.mean(np.linalg.norm(pred - truth, axis=-1)))
+        out[str(h)] = float(np.mean(np.linalg.norm(difference(pred, truth, model.angle_indices), axis=-1)))
     return out
 
 

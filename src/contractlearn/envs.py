@@ -21,6 +21,7 @@ import equinox as eqx
 import jax
 import numpy as np
 
+from .angles import difference
 from .errors import MissingExtra
 
 try:
@@ -71,7 +72,7 @@ class ContractLearnEnv(gymnasium.Env if gymnasium is not None else object):  # t
         x = np.asarray(self._step(self._x, u), dtype=np.float64)
         self._t += 1
         finite = bool(np.all(np.isfinite(x)))
-        reward = -float(np.linalg.norm(x - self._x_ref)) if finite else -np.inf
+        reward = -float(np.linalg.norm(difference(x, self._x_ref, self.system.angle_indices))) if finite else -np.inf
         self._x = x if finite else self._x
         return self._x.copy(), reward, not finite, self._t >= self.system.horizon, {"t": self._t * self.system.dt}
 

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .angles import difference
 from .config import FrozenConfig
 from .controllers import AbstractController
 
@@ -122,10 +123,12 @@ def _scan(step, controller, x0s, horizon, w):
 
 
 def evaluate_trajectories(traj: Trajectories, x_ref, position_indices=(), criterion: Criterion = Criterion(),
-                          state_box=None) -> Evaluation:
-    """Per-start figures of ``traj`` (module docstring); divergence is judged against ``state_box`` (X)."""
+                          state_box=None, angle_indices=()) -> Evaluation:
+    """Per-start figures of ``traj`` (module docstring); divergence is judged against ``state_box`` (X).
+    Errors in the ``angle_indices`` coordinates go the short way round the circle (:mod:`.angles`)."""
     states = np.asarray(traj.states, np.float64)
-    err_vec = states - np.asarray(x_ref)[None, None]
+    with np.errstate(invalid="ignore"):
+        err_vec = difference(states, np.asarray(x_ref, np.float64)[None, None], angle_indices)
     pos_idx = list(position_indices)
     with np.errstate(over="ignore", invalid="ignore"):
         error = np.linalg.norm(err_vec, axis=-1)
@@ -133,7 +136,7 @@ def evaluate_trajectories(traj: Trajectories, x_ref, position_indices=(), criter
         outside = ~np.isfinite(error)
         if state_box is not None:
             c, h = np.asarray(state_box.center), np.asarray(state_box.half_width) * (1.0 + criterion.divergence_margin)
-            outside |= np.any(~(np.abs(states - c) <= h), axis=-1)
+            outside |= np.any(~(np.abs(difference(states, c, angle_indices)) <= h), axis=-1)
             cap, pos_cap = float(np.linalg.norm(2 * h)), float(np.linalg.norm(2 * h[pos_idx])) if pos_idx else 0.0
         else:  # no box to judge by: only non-finite states diverge, at the largest finite error seen
             finite = error[np.isfinite(error)]
@@ -157,4 +160,5 @@ def evaluate(system, controller, *, n_starts: int = 256, seed: int = 0, step: Ca
     if x0s is None:
         x0s = system.sample_initial(jax.random.PRNGKey(seed), n_starts)
     traj = rollout(step or system.step, controller, x0s, system.horizon)
-    return evaluate_trajectories(traj, system.x_ref, system.position_indices, criterion, system.state_box), traj
+    return evaluate_trajectories(traj, system.x_ref, system.position_indices, criterion, system.state_box,
+                                 system.angle_indices), traj

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 from diffilqrax.batch import batched_ilqr_solver
 from diffilqrax.typs import iLQRParams, ModelDims, System
 
+from .angles import difference
 from .config import FrozenConfig, Strategy
 from .controllers import AbstractController
 from .systems.base import Box
@@ -153,12 +154,14 @@ class MPCController(AbstractController):
         v_ref = self.v_ref
         p_final = self.terminal_matrix
 
+        angles = getattr(self.model, "angle_indices", ())
+
         def cost(t, x, v, theta):
-            e, w = x - self.x_ref, v - v_ref
+            e, w = difference(x, self.x_ref, angles), v - v_ref
             return e @ (q_diag * e) + w @ (r_diag * w)
 
         def costf(x, theta):
-            e = x - self.x_ref
+            e = difference(x, self.x_ref, angles)
             return e @ p_final @ e
 
         def dynamics(t, x, v, theta):

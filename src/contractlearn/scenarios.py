@@ -216,4 +216,5 @@ def evaluate_scenario(system, controller, scenario: Scenario, *, n_starts: int =
     disturbance = disturbance_of(system, scenario, n_starts=n_starts, seed=seed)
     step = lambda x, u: robot.step(x, scenario.input_map(u))  # noqa: E731
     traj = rollout(step, scenario.controller(controller), x0s, system.horizon, disturbance=disturbance)
-    return evaluate_trajectories(traj, system.x_ref, system.position_indices, criterion, system.state_box), traj
+    return evaluate_trajectories(traj, system.x_ref, system.position_indices, criterion, system.state_box,
+                                 system.angle_indices), traj

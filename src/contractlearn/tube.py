@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .angles import difference
 from .contraction import contraction_rates
 from .policy import cast_floats
 from .scaling import StateScaling
@@ -87,7 +88,8 @@ def predict_tube(system, policy, metric, states: np.ndarray, disturbance: np.nda
     w_z = np.asarray(disturbance, np.float64) / np.asarray(system.state_box.half_width)
     delta = float(np.max(np.linalg.norm(w_z, axis=-1)))
     bound = ultimate_bound(beta, delta, hi, lo)
-    e_z = (np.asarray(states, np.float64) - np.asarray(system.x_ref)) / np.asarray(system.state_box.half_width)
+    e_z = difference(np.asarray(states, np.float64), np.asarray(system.x_ref, np.float64),
+                     system.angle_indices) / np.asarray(system.state_box.half_width)
     converged = np.linalg.norm(e_z, axis=-1)[:, -window:].mean(axis=1)
     converged = np.where(np.isfinite(converged), converged, np.inf)
     return TubeReport(beta, "sampled: the largest exact rho of the true closed loop on the visited states", hi, lo,

@@ -6,6 +6,7 @@ import dataclasses
 from pathlib import Path
 from typing import Callable
 
+from ..errors import InputError
 from .dataset import Dataset, check_dimensions
 
 
@@ -21,9 +22,14 @@ class CheckedDataset:
 
 
 def system_for_data(ds: Dataset, spec: str | None, data: Path, make_system: Callable, *,
-                    data_only: bool = False) -> tuple[object, tuple[str, ...]]:
+                    data_only: bool = False, accept_reference: bool = False) -> tuple[object, tuple[str, ...]]:
     """The system of a data set: ``spec``, else the one its card names, else a card it carries, else
-    boxes and reference inferred from the data (dataset-only mode). Returns it and any note."""
+    boxes and reference inferred from the data (dataset-only mode). Returns it and any note.
+
+    An inferred reference is checked against the data (:mod:`contractlearn.reference`); one that fails
+    raises :class:`InputError` unless ``accept_reference``.
+    """
+    from ..reference import infer_reference
     from ..systems import DataSystem
 
     notes: tuple[str, ...] = ()
@@ -34,9 +40,18 @@ def system_for_data(ds: Dataset, spec: str | None, data: Path, make_system: Call
     elif isinstance(ds.info.get("system_card"), dict):
         system = DataSystem.from_card(ds.info["system_card"], f"{data}: system_card")
     else:
+        check = infer_reference(ds)
+        verdict = "" if check.passed else " The check FAILED; the reference was accepted as asked."
+        if not check.passed and not accept_reference:
+            raise InputError(data, "x_ref", f"no system card, and the reference inferred from the data fails its "
+                             f"check: {check.text()}. Give a system card (--system card.json) with the fields "
+                             "state_box, control_box, x_ref and u_ref (initial_box, dt and angle_indices optional), "
+                             "or pass --accept-reference to run on this x_r anyway")
         system = DataSystem.infer(ds, name=Path(data).stem if Path(data).suffix else Path(data).name,
+                                  x_ref=list(check.x_ref), u_ref=list(check.u_ref),
+                                  reference_note=f"Reference inferred from the data: {check.text()}.{verdict}",
                                   **({"dt": ds.info["dt"]} if isinstance(ds.info.get("dt"), float) else {}))
-        notes = (f"{data}: no system given; boxes and reference inferred from the data (x_r = mean final state). "
+        notes = (f"{data}: no system given; boxes inferred from the data ranges, and {check.text()}.{verdict} "
                  "Pass --system card.json to set them.",)
     if data_only and system.has_true_dynamics:
         system = DataSystem.from_card(system.describe(), "system card")
@@ -44,16 +59,18 @@ def system_for_data(ds: Dataset, spec: str | None, data: Path, make_system: Call
 
 
 def open_dataset(data: Path, spec: str | None, make_system: Callable, *, required: bool = True,
-                 data_only: bool = False) -> CheckedDataset:
+                 data_only: bool = False, accept_reference: bool = False) -> CheckedDataset:
     """Load and validate a data set against its system, and report states and inputs outside the boxes.
 
     ``make_system(spec)`` builds a named system (the CLI passes one that turns errors into its own).
-    With ``required=False`` a data set that names no system comes back without one.
+    With ``required=False`` a data set that names no system comes back without one. ``accept_reference``
+    runs on an inferred reference that fails its check (:func:`system_for_data`).
     """
     ds = Dataset.load(data)  # loaded once; the system, named by the card or the spec, is checked after
     if not required and not spec and not ds.system_name:
         return CheckedDataset(ds, None)
-    system, notes = system_for_data(ds, spec, data, make_system, data_only=data_only)
+    system, notes = system_for_data(ds, spec, data, make_system, data_only=data_only,
+                                    accept_reference=accept_reference)
     check_dimensions(ds.states, ds.controls, system, str(data))
     warnings = tuple(
         f"{data}: {entry['outside']} of {entry['total']} {label} lie outside the {system.name} box "

@@ -88,7 +88,17 @@ class DataSystem(AbstractSystem):
     control_names: tuple[str, ...] = eqx.field(static=True)
     angle_indices: tuple[int, ...] = eqx.field(static=True)
     position_indices: tuple[int, ...] = eqx.field(static=True)
+    #: How an inferred reference was found and checked (dataset-only mode), for the report.
+    reference_note: str = eqx.field(static=True, default="")
     has_true_dynamics: ClassVar[bool] = False
+
+    @property
+    def report_note(self) -> str:
+        return self.reference_note
+
+    def describe(self) -> dict:
+        card = super().describe()
+        return {**card, "reference_note": self.reference_note} if self.reference_note else card
 
     def vector_field(self, x, u):
         raise NoTrueDynamics(f"system {self.name!r} is known only from data: it has no true dynamics")
@@ -125,12 +135,14 @@ class DataSystem(AbstractSystem):
                    name=str(card.get("name", "data")), state_names=tuple(card.get("state_names", ())),
                    control_names=tuple(card.get("control_names", ())),
                    angle_indices=_indices(card.get("angle_indices", ()), X.dim, source, "angle_indices"),
-                   position_indices=_indices(card.get("position_indices", ()), X.dim, source, "position_indices"))
+                   position_indices=_indices(card.get("position_indices", ()), X.dim, source, "position_indices"),
+                   reference_note=str(card.get("reference_note", "")))
 
     @classmethod
     def infer(cls, dataset, name: str = "data", margin: float = 0.1, **overrides) -> "DataSystem":
         """Boxes from the data's ranges (widened by ``margin`` of each width; U exactly the inputs'
-        range), X0 the box of the episodes' first states, x_r and u_r the mean final state and input."""
+        range), X0 the box of the episodes' first states, x_r and u_r the mean final state and input unless
+        given (dataset-only mode gives them: :func:`contractlearn.reference.infer_reference`)."""
         lo, hi = dataset.states.min(0), dataset.states.max(0)
         lo, hi = np.minimum(lo, dataset.next_states.min(0)), np.maximum(hi, dataset.next_states.max(0))
         w = np.maximum(hi - lo, 1e-6)

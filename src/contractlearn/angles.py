@@ -1,0 +1,47 @@
+"""Angles: state coordinates on a circle, named by a system's ``angle_indices``.
+
+An angle of pi - 0.01 and one of -pi + 0.01 are 0.02 apart, not 2 pi - 0.02. Every difference of
+states the library forms (the model's increment target, its multi-step error, the tracking error
+||x - x_r||, a displacement in the ball D', the certificate's distances) goes through
+:func:`difference`, which wraps the angle coordinates of x - y into [-pi, pi). The learned model's
+next state is wrapped the same way (:func:`wrap_angles`), so its angles stay in [-pi, pi).
+
+Values already in [-pi, pi) pass through unchanged, bit for bit: wrapping changes nothing for data
+whose angles never cross +-pi.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import jax.numpy as jnp
+import numpy as np
+
+
+def _xp(a):
+    return np if isinstance(a, (np.ndarray, np.generic, float, int)) else jnp
+
+
+def wrap(a):
+    """``a`` wrapped into [-pi, pi); values already there are returned as they are."""
+    xp = _xp(a)
+    inside = (a >= -math.pi) & (a < math.pi)
+    return xp.where(inside, a, xp.mod(a + math.pi, 2 * math.pi) - math.pi)
+
+
+def wrap_angles(x, angle_indices: Sequence[int]):
+    """``x`` (``[..., n]``) with its angle coordinates wrapped into [-pi, pi)."""
+    if not angle_indices:
+        return x
+    idx = list(angle_indices)
+    if _xp(x) is np:
+        out = np.array(x, dtype=np.result_type(x, np.float64), copy=True)
+        out[..., idx] = wrap(out[..., idx])
+        return out
+    return x.at[..., jnp.asarray(idx)].set(wrap(x[..., jnp.asarray(idx)]))
+
+
+def difference(x, y, angle_indices: Sequence[int]):
+    """x - y, with the angle coordinates wrapped into [-pi, pi) (the shortest way round the circle)."""
+    return wrap_angles(x - y, angle_indices)
