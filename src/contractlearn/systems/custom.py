@@ -90,6 +90,13 @@ class DataSystem(AbstractSystem):
     position_indices: tuple[int, ...] = eqx.field(static=True)
     #: How an inferred reference was found and checked (dataset-only mode), for the report.
     reference_note: str = eqx.field(static=True, default="")
+    #: Observation columns (cos, sin) that are one angle each: the card asks for angle coordinates
+    #: (:mod:`contractlearn.circles`); this system's states are still the observations.
+    circle_pairs: tuple[tuple[int, int], ...] = eqx.field(static=True, default=())
+    #: Set once converted: this system's states are angle coordinates of observations of this many
+    #: columns with these pairs (how a deployed policy reads the robot's observation).
+    observation_dim: int = eqx.field(static=True, default=0)
+    observation_pairs: tuple[tuple[int, int], ...] = eqx.field(static=True, default=())
     has_true_dynamics: ClassVar[bool] = False
 
     @property
@@ -98,7 +105,18 @@ class DataSystem(AbstractSystem):
 
     def describe(self) -> dict:
         card = super().describe()
-        return {**card, "reference_note": self.reference_note} if self.reference_note else card
+        extra = {"reference_note": self.reference_note, "circle_pairs": [list(p) for p in self.circle_pairs],
+                 "observation_dim": self.observation_dim,
+                 "observation_pairs": [list(p) for p in self.observation_pairs]}
+        return {**card, **{k: v for k, v in extra.items() if v}}
+
+    @property
+    def observation(self):
+        """The :class:`~contractlearn.circles.CircleCoordinates` from the robot's observations to these
+        states, or ``None`` where the states are the observations."""
+        from ..circles import CircleCoordinates
+
+        return CircleCoordinates(self.observation_dim, self.observation_pairs) if self.observation_pairs else None
 
     def vector_field(self, x, u):
         raise NoTrueDynamics(f"system {self.name!r} is known only from data: it has no true dynamics")
@@ -136,7 +154,11 @@ class DataSystem(AbstractSystem):
                    control_names=tuple(card.get("control_names", ())),
                    angle_indices=_indices(card.get("angle_indices", ()), X.dim, source, "angle_indices"),
                    position_indices=_indices(card.get("position_indices", ()), X.dim, source, "position_indices"),
-                   reference_note=str(card.get("reference_note", "")))
+                   reference_note=str(card.get("reference_note", "")),
+                   circle_pairs=_pairs(card.get("circle_pairs", ()), X.dim, source, "circle_pairs"),
+                   observation_dim=int(card.get("observation_dim", 0)),
+                   observation_pairs=_pairs(card.get("observation_pairs", ()), int(card.get("observation_dim", 0)),
+                                            source, "observation_pairs"))
 
     @classmethod
     def infer(cls, dataset, name: str = "data", margin: float = 0.1, **overrides) -> "DataSystem":
@@ -175,6 +197,16 @@ def _indices(v, dim, source, field) -> tuple[int, ...]:
     if not isinstance(v, (list, tuple)) or not all(isinstance(i, int) and 0 <= i < dim for i in v):
         raise InputError(source, field, f"expected a list of state indices in [0, {dim}), got {v!r}")
     return tuple(v)
+
+
+def _pairs(v, dim, source, field) -> tuple[tuple[int, int], ...]:
+    ok = isinstance(v, (list, tuple)) and all(
+        isinstance(p, (list, tuple)) and len(p) == 2 and all(isinstance(i, int) and 0 <= i < dim for i in p) for p in v)
+    cols = [i for p in v for i in p] if ok else []
+    if not ok or len(set(cols)) != len(cols):
+        raise InputError(source, field, f"expected a list of [cos_index, sin_index] pairs of distinct state indices "
+                                        f"in [0, {dim}), got {v!r}")
+    return tuple((int(c), int(s)) for c, s in v)
 
 
 def define_system(name: str, f: Callable, *, state_box, control_box, x_ref, u_ref=None, initial_box=None,

@@ -1,0 +1,66 @@
+"""(cos, sin) observations: found, turned into angles, and read back by the deployed policy."""
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from contractlearn.circles import CircleCoordinates, ObservationPolicy, detect_circle_pairs
+from contractlearn.data.resolve import open_dataset
+from contractlearn.errors import InputError
+from contractlearn.systems import DataSystem
+from independent_sims import torque_limited_pendulum, write_pendulum_csv
+
+
+def test_detects_only_true_circle_pairs():
+    rng = np.random.default_rng(0)
+    th = rng.uniform(-math.pi, math.pi, 500)
+    v = rng.uniform(-1, 1, 500)
+    obs = np.stack([v, np.cos(th), rng.normal(size=500), np.sin(th)], axis=1)
+    assert detect_circle_pairs(obs) == ((1, 3),)
+    # a constant pair (1, 0) on the circle is no angle the data show; noise of 1e-2 breaks the identity
+    assert detect_circle_pairs(np.stack([np.ones(50), np.zeros(50)], axis=1)) == ()
+    assert detect_circle_pairs(np.stack([np.cos(th), np.sin(th) + 1e-2], axis=1)) == ()
+
+
+def test_round_trip_and_wrapped_angles():
+    c = CircleCoordinates(4, ((1, 3),))
+    assert (c.n, c.kept, c.angle_indices) == (3, (0, 1, 2), (1,))
+    x = np.array([[0.5, math.pi - 0.01, -2.0], [0.1, -math.pi + 0.01, 3.0]])
+    o = c.to_observation(x)
+    np.testing.assert_allclose(o[:, 1] ** 2 + o[:, 3] ** 2, 1.0)
+    np.testing.assert_allclose(c.to_state(o), x, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(c.to_state(jnp.asarray(o))), x, atol=1e-6)
+    assert CircleCoordinates.from_json(c.to_json()) == c
+    with pytest.raises(ValueError):
+        CircleCoordinates(3, ((0, 1), (1, 2)))
+
+
+def test_dataset_only_mode_trains_in_the_angle_and_the_policy_reads_observations(tmp_path):
+    path = write_pendulum_csv(tmp_path / "cs.csv", torque_limited_pendulum(episodes=12, steps=60))
+    checked = open_dataset(path, None, None, data_only=True)
+    system, ds = checked.system, checked.dataset
+    assert any("cos^2 + sin^2 = 1 is conserved" in n for n in checked.notes)
+    assert (system.n, system.angle_indices, ds.n) == (2, (0,), 2)
+    np.testing.assert_allclose(np.asarray(system.state_box.low)[0], -math.pi)
+    # the states are the angle and the velocity of the simulation, wrapped
+    th, om, _ = torque_limited_pendulum(episodes=12, steps=60)[0]
+    np.testing.assert_allclose(ds.states[:5, 0], (th[:5] + math.pi) % (2 * math.pi) - math.pi, atol=1e-9)
+    np.testing.assert_allclose(ds.states[:5, 1], om[:5], atol=1e-9)
+    # the card keeps how to read the observation, and loads as the same system
+    again = DataSystem.from_card(system.describe())
+    assert again.observation == system.observation and again.angle_indices == (0,)
+    # a policy of (theta, omega) deployed on (cos, sin, omega)
+    policy = ObservationPolicy(lambda x: x[:1] * 2.0, system.observation)
+    assert float(policy(jnp.asarray([math.cos(0.3), math.sin(0.3), 0.0]))[0]) == pytest.approx(0.6, rel=1e-6)
+
+
+def test_a_card_can_declare_pairs_and_bad_pairs_name_the_field(tmp_path):
+    card = {"state_box": {"low": [-1, -1, -8], "high": [1, 1, 8]}, "control_box": {"low": [-2], "high": [2]},
+            "x_ref": [1, 0, 0], "circle_pairs": [[0, 1]]}
+    assert DataSystem.from_card(card).circle_pairs == ((0, 1),)
+    with pytest.raises(InputError, match="circle_pairs"):
+        DataSystem.from_card({**card, "circle_pairs": [[0, 0]]})
+    with pytest.raises(InputError, match="circle_pairs"):
+        DataSystem.from_card({**card, "circle_pairs": [[0, 5]]})
