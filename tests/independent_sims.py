@@ -8,17 +8,17 @@ from pathlib import Path
 
 import numpy as np
 
-G, MASS, LENGTH, DT, MAX_TORQUE, MAX_SPEED = 10.0, 1.0, 1.0, 0.05, 2.0, 8.0
+G, MASS, LENGTH, DT, MAX_TORQUE, MAX_SPEED = 10.0, 1.0, 1.0, 0.05, 4.5, 8.0
 
 
 def _wrap(a):
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
-def torque_limited_pendulum(episodes=40, steps=200, seed=0, start_angle=1.6, noise=0.3):
+def torque_limited_pendulum(episodes=40, steps=200, seed=0, start_angle=2.5, noise=0.3):
     """A torque-limited pendulum (theta = 0 upright; the equations of the common Pendulum benchmark) under a
-    PD-plus-noise law. The torque holds the arm only within about 23 degrees of upright, so the episodes
-    that start far from it end hanging near the bottom, and those that start near it end upright.
+    PD-plus-noise law. The torque limit (4.5) holds the arm still only within 64 degrees of upright: about
+    half of the episodes end upright, and the rest swing and spin through +-pi for good.
     Returns a list of (angles, angular velocities, torques) per episode."""
     rng = np.random.default_rng(seed)
     out = []

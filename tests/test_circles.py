@@ -39,7 +39,7 @@ def test_round_trip_and_wrapped_angles():
 
 def test_dataset_only_mode_trains_in_the_angle_and_the_policy_reads_observations(tmp_path):
     path = write_pendulum_csv(tmp_path / "cs.csv", torque_limited_pendulum(episodes=12, steps=60))
-    checked = open_dataset(path, None, None, data_only=True)
+    checked = open_dataset(path, None, None, data_only=True, accept_reference=True)  # short episodes: few settle
     system, ds = checked.system, checked.dataset
     assert any("cos^2 + sin^2 = 1 is conserved" in n for n in checked.notes)
     assert (system.n, system.angle_indices, ds.n) == (2, (0,), 2)
