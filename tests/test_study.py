@@ -13,8 +13,8 @@ from metrics_util import strip_times
 def test_smoke_study_writes_valid_metrics_caches_and_is_deterministic(tmp_path):
     """A smoke study (every stage: iLQR data, the family, three policies, MPC, CQL): its metrics.json is
     the typed result's document; a rerun with nothing changed comes from the cache; and a second run
-    from scratch gives identical metrics apart from wall times. (Two runs on worker processes are
-    compared the same way by test_kill_resume.py::test_reproduce, through the CLI.)"""
+    from scratch, as Ray tasks, gives identical metrics apart from wall times. (Two runs on worker
+    processes are compared the same way by test_kill_resume.py::test_reproduce, through the CLI.)"""
     first_run = tmp_path / "a"
     t0 = time.perf_counter()
     # the car: a drone study once stopped making progress inside XLA on this CPU (see the notes)
@@ -51,9 +51,18 @@ def test_smoke_study_writes_valid_metrics_caches_and_is_deterministic(tmp_path):
     again = json.loads((first_run / "metrics.json").read_text())
     assert again["methods"] == doc["methods"] and again["model_family"] == doc["model_family"]
     assert evaluation_markers() == evaluations
-    # from scratch in another folder: the same numbers
-    run_study(["car"], config, tmp_path / "b")
+    # from scratch in another folder, every stage a Ray task on a local Ray instance: the same numbers
+    ray = pytest.importorskip("ray")
+    from contractlearn.study import RayExecutor
+
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        seen = []
+        run_study(["car"], config, tmp_path / "b", executor=RayExecutor(), progress_fn=lambda p: seen.append((p.done, p.total)))
+    finally:
+        ray.shutdown()
     assert strip_times(json.loads((tmp_path / "b" / "metrics.json").read_text())) == strip_times(doc)
+    assert seen[-1][0] == seen[-1][1] > 10  # the stage counts came back from the tasks: every stage, once
 
 
 def test_schema_rejects_missing_keys_and_unknown_methods():
