@@ -59,6 +59,12 @@ def test_float32_graph_is_within_a_few_ulp_of_the_float32_policy(tmp_path):
     # the two runtimes' float32 tanh differ by a few ulp; one ulp of the largest |u| (5) is 4.8e-7
     assert check["u_max_abs_diff"] < 8 * np.spacing(np.float32(5.0))
     assert check["theta_max_abs_diff"] < 8 * np.spacing(np.float32(1.0))
+    # and the graph is as accurate as the JAX float32 policy: against the exact (float64) network, its
+    # error is that of float32 arithmetic, whichever runtime does it
+    (u32,) = _run(export_onnx(policy, tmp_path / "u.onnx", dtype=np.float32), xs)
+    exact = np.asarray(jax.vmap(cast_floats(policy, jnp.float64))(xs.astype(np.float64)))
+    jax_error = np.abs(np.asarray(jax.vmap(policy)(xs)) - exact).max()
+    assert 0 < jax_error < 1e-5 and np.abs(u32 - exact).max() < 2 * jax_error
 
 
 def test_export_command_writes_onnx_without_the_metric(tmp_path):
