@@ -19,7 +19,9 @@ def test_smoke_study_writes_valid_metrics_caches_and_is_deterministic(tmp_path):
     t0 = time.perf_counter()
     # the car: a drone study once stopped making progress inside XLA on this CPU (see the notes)
     config = StudyConfig.smoke().replace(family_systems=("car",), scenarios=("noise", "delay"))
-    run_study(["car"], config, first_run)
+    # on two worker processes, whose one-thread XLA a Ray task shares (the in-process run's threaded
+    # XLA sums float32 in another order: metrics equal to about 1e-8, not bit for bit)
+    run_study(["car"], config, first_run, workers=2)
     first = time.perf_counter() - t0
     doc = json.loads((first_run / "metrics.json").read_text())
     result = StudyResult.from_json(doc)  # the schema
@@ -46,7 +48,7 @@ def test_smoke_study_writes_valid_metrics_caches_and_is_deterministic(tmp_path):
     assert "cql" in doc["methods"] or any("CQL skipped" in n for n in doc["notes"])
     # nothing changed: every stage and every evaluation comes from the cache
     t0 = time.perf_counter()
-    run_study(["car"], config, first_run)
+    run_study(["car"], config, first_run, workers=2)
     assert time.perf_counter() - t0 < first
     again = json.loads((first_run / "metrics.json").read_text())
     assert again["methods"] == doc["methods"] and again["model_family"] == doc["model_family"]

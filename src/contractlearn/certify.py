@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import FrozenConfig
-from .contraction import LAPACK_CHUNK, closed_loop, contraction_rates, contraction_terms, sample_ball
+from .contraction import LAPACK_CHUNK, angles_of, closed_loop, contraction_rates, contraction_terms, sample_ball
 from .dynamics import DTYPE, LearnedDynamics
 from .lipschitz import CHOICES, LipschitzEstimate, NaiveBound, mlp_bound, pair_slopes, reverse_weibull, spectral_norms
 from .policy import ContractionMetric, Policy
@@ -253,7 +253,7 @@ def certify(system, model: LearnedDynamics, policy: Policy, metric: ContractionM
 
     def expected_c(x, k):
         dz = sample_ball(k, (config.displacements,), n, lam)
-        after, before = jax.vmap(lambda d: contraction_terms(metric, g, scaling, x, d, model.angle_indices))(dz)
+        after, before = jax.vmap(lambda d: contraction_terms(metric, g, scaling, x, d, angles_of(model)))(dz)
         return jnp.mean(after - before)
 
     ec_b = jax.jit(jax.vmap(expected_c))

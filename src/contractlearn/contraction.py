@@ -57,6 +57,11 @@ def closed_loop(dynamics: LearnedDynamics, policy: Policy):
     return lambda x: dynamics(x, policy(x))
 
 
+def angles_of(dynamics) -> tuple[int, ...]:
+    """The angle coordinates of a model (none for a map that declares none)."""
+    return tuple(getattr(dynamics, "angle_indices", ()))
+
+
 def ball_point(scaling: StateScaling, x, dz, angle_indices=()):
     """x + Delta x for a displacement ``dz`` in scaled units: a point of D', its angles wrapped."""
     return wrap_angles(x + dz * scaling.half_width, angle_indices)
@@ -139,7 +144,7 @@ class ContractionObjective(PolicyObjective):
     def loss(self, policy, metric, dynamics, scaling, z_ref, x_data, x0s, dz, config):
         g = closed_loop(dynamics, policy)
         final = jax.vmap(lambda x: tracking_rollout(dynamics, policy, x, config.k)[-1])(x0s)
-        angles = dynamics.angle_indices
+        angles = angles_of(dynamics)
         l_tr = jnp.mean(scaled_error(scaling, final, z_ref, angles))
         after, before = jax.vmap(lambda x, d: contraction_terms(metric, g, scaling, x, d, angles))(x_data, dz)
         l_u = jnp.mean(after - before)
@@ -204,7 +209,7 @@ class TrackingOnly(PolicyObjective):
     def loss(self, policy, metric, dynamics, scaling, z_ref, x_data, x0s, dz, config):
         h = self.horizon
         traj = jax.vmap(lambda x: tracking_rollout(dynamics, policy, x, h))(x0s)
-        err = scaled_error(scaling, traj, z_ref, dynamics.angle_indices)
+        err = scaled_error(scaling, traj, z_ref, angles_of(dynamics))
         w = self.discount ** jnp.arange(h, dtype=DTYPE)
         loss = jnp.mean(err @ w) / jnp.sum(w)
         return loss, {"L_tr": loss}
