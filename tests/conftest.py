@@ -24,7 +24,7 @@ if os.environ.get("CONTRACTLEARN_TEST_JAX_CACHE", "1") != "0":
 LONGEST = (
     "test_byo.py::test_dataset_only_mode_on_an_independent_csv",
     "test_study.py::test_smoke_study_writes_valid_metrics_caches_and_is_deterministic",
-    "test_kill_resume.py::test_policy_training",
+    "test_ray.py::test_a_study_on_ray_gives_the_local_executors_metrics",
     "test_byo.py::test_tutorial_runs_at_smoke_size_and_its_system_fits_in_30_lines",
     "test_data_view.py::test_poisoned_true_system_changes_no_policy_and_no_mpc_plan",
     "test_certify.py::test_certificate_says_not_contracting_where_the_averaged_criterion_passes",

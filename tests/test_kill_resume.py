@@ -86,6 +86,7 @@ def test_dynamics_training(tmp_path, car_data):
     assert _no_temporaries(run) == []
 
 
+@pytest.mark.slow  # the same loop resumes bit for bit in test_contraction.py; SIGKILL is test_data_generation's
 def test_policy_training(tmp_path, car_data):
     dyn = tmp_path / "dyn"
     _run(["fit-dynamics", "--data", str(car_data), "--steps", "100", "--out", str(dyn)])

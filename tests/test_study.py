@@ -13,15 +13,13 @@ from metrics_util import strip_times
 def test_smoke_study_writes_valid_metrics_caches_and_is_deterministic(tmp_path):
     """A smoke study (every stage: iLQR data, the family, three policies, MPC, CQL): its metrics.json is
     the typed result's document; a rerun with nothing changed comes from the cache; and a second run
-    from scratch, as Ray tasks, gives identical metrics apart from wall times. (Two runs on worker
-    processes are compared the same way by test_kill_resume.py::test_reproduce, through the CLI.)"""
+    from scratch gives identical metrics apart from wall times. (Worker processes and Ray tasks are
+    compared the same way by test_ray.py.)"""
     first_run = tmp_path / "a"
     t0 = time.perf_counter()
     # the car: a drone study once stopped making progress inside XLA on this CPU (see the notes)
     config = StudyConfig.smoke().replace(family_systems=("car",), scenarios=("noise", "delay"))
-    # on two worker processes, whose one-thread XLA a Ray task shares (the in-process run's threaded
-    # XLA sums float32 in another order: metrics equal to about 1e-8, not bit for bit)
-    run_study(["car"], config, first_run, workers=2)
+    run_study(["car"], config, first_run)
     first = time.perf_counter() - t0
     doc = json.loads((first_run / "metrics.json").read_text())
     result = StudyResult.from_json(doc)  # the schema
@@ -48,23 +46,14 @@ def test_smoke_study_writes_valid_metrics_caches_and_is_deterministic(tmp_path):
     assert "cql" in doc["methods"] or any("CQL skipped" in n for n in doc["notes"])
     # nothing changed: every stage and every evaluation comes from the cache
     t0 = time.perf_counter()
-    run_study(["car"], config, first_run, workers=2)
+    run_study(["car"], config, first_run)
     assert time.perf_counter() - t0 < first
     again = json.loads((first_run / "metrics.json").read_text())
     assert again["methods"] == doc["methods"] and again["model_family"] == doc["model_family"]
     assert evaluation_markers() == evaluations
-    # from scratch in another folder, every stage a Ray task on a local Ray instance: the same numbers
-    ray = pytest.importorskip("ray")
-    from contractlearn.study import RayExecutor
-
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    try:
-        seen = []
-        run_study(["car"], config, tmp_path / "b", executor=RayExecutor(), progress_fn=lambda p: seen.append((p.done, p.total)))
-    finally:
-        ray.shutdown()
+    # from scratch in another folder: the same numbers
+    run_study(["car"], config, tmp_path / "b")
     assert strip_times(json.loads((tmp_path / "b" / "metrics.json").read_text())) == strip_times(doc)
-    assert seen[-1][0] == seen[-1][1] > 10  # the stage counts came back from the tasks: every stage, once
 
 
 def test_schema_rejects_missing_keys_and_unknown_methods():
