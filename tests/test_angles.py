@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from contractlearn.angles import difference, wrap, wrap_angles
-from contractlearn.contraction import ball_point, sample_ball, scaled_error
+from contractlearn.contraction import sample_ball
 from contractlearn.data import Dataset
 from contractlearn.dynamics import LearnedDynamics, compute_stats
 from contractlearn.evaluation import Trajectories, evaluate_trajectories
-from contractlearn.scaling import StateScaling
+from contractlearn.scaling import StateScaling, ball_point, scaled_error
 from contractlearn.systems import Box
 
 PI = math.pi

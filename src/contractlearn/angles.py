@@ -45,3 +45,8 @@ def wrap_angles(x, angle_indices: Sequence[int]):
 def difference(x, y, angle_indices: Sequence[int]):
     """x - y, with the angle coordinates wrapped into [-pi, pi) (the shortest way round the circle)."""
     return wrap_angles(x - y, angle_indices)
+
+
+def angles_of(model) -> tuple[int, ...]:
+    """The angle coordinates of a model (none for a map that declares none)."""
+    return tuple(getattr(model, "angle_indices", ()))

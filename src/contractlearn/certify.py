@@ -34,7 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import FrozenConfig
-from .contraction import LAPACK_CHUNK, angles_of, closed_loop, contraction_rates, contraction_terms, sample_ball
+from .angles import angles_of
+from .contraction import LAPACK_CHUNK, closed_loop, contraction_rates, contraction_terms, sample_ball
 from .dynamics import DTYPE, LearnedDynamics
 from .lipschitz import CHOICES, LipschitzEstimate, NaiveBound, mlp_bound, pair_slopes, reverse_weibull, spectral_norms
 from .policy import ContractionMetric, Policy

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 from typing import Optional
 
@@ -11,8 +10,7 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from .console import console, print_certificate, progress_bar as _progress, results_table
-from .errors import ContractLearnError
+from .console import console, print_certificate, progress_bar as _progress, results_table, run_app
 from .methods import CONTRACTION, CONTRACTION_RATE, CQL, LOSSES, POLICIES
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
@@ -22,7 +20,6 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
 SYSTEM_HELP = "car, drone, pendulum, an import path pkg.module:name, a file robots.py:name, or a system card .json"
 
 
-#: With --data and no card: run on an inferred reference that fails its check (contractlearn.reference).
 ACCEPT_REFERENCE = typer.Option(False, "--accept-reference", help="with --data and no system card: run on the "
                                 "inferred reference even where its check against the data fails")
 
@@ -263,7 +260,6 @@ def export(
     import numpy as np
     import jax
 
-    from .errors import InputError
     from .export import export_numpy, verify_numpy
     from .policy import load_policy
     from .checkpoint import read_header
@@ -274,13 +270,7 @@ def export(
     if precision not in ("float32", "float64"):
         raise typer.BadParameter(f"expected float32 or float64, got {precision!r}", param_hint="--precision")
     folder = RunFolder(run)
-    if (run / "policy.json").exists():
-        path, label = run / "policy", run.name
-    else:
-        path, label = folder.policy(policy) / "policy", policy
-        if not path.with_suffix(".json").exists():
-            raise InputError(run, None, f"holds neither policy.json (a `train` folder) nor {folder.policy(policy).name}/ "
-                                        "(a `reproduce` system folder)")
+    path, label = folder.policy_file(policy)
     sys_ = _system(system) if system else folder.load_system()
     if sys_ is None:
         name = read_header(path, kind="policy").get("system")
@@ -398,21 +388,7 @@ def reproduce(
 
 
 def main() -> None:
-    try:
-        app()
-    except ContractLearnError as exc:
-        # escape: rich would read "[cql]" in "pip install 'contractlearn[cql]'" as markup and drop it
-        console.print(f"[red]error:[/red] {escape(str(exc))}", soft_wrap=True)
-        sys.exit(2)
-    except KeyboardInterrupt:
-        console.print("interrupted; completed stages and checkpoints are kept")
-        sys.exit(130)
-    except OSError as exc:  # an unwritable folder, a full disk: the environment's fault, not a bug
-        where = f" {exc.filename}" if exc.filename else ""
-        console.print(f"[red]error:[/red] cannot write or read{escape(where)}: {escape(exc.strerror or str(exc))}. "
-                      "Files written before this point are complete and kept; nothing half-written was left.",
-                      soft_wrap=True)
-        sys.exit(3)
+    run_app(app)
 
 
 if __name__ == "__main__":

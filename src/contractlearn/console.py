@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import sys
+
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -57,3 +60,24 @@ def print_certificate(name, cert, choices) -> None:
                     f"(max {u['rho_max']:.3g}); min sigma(Theta) {min(d['sigma_min_theta'], u['sigma_min_theta']):.3g}")
     for k, v in cert.verdict.items():
         Console().print(f"{k}: {v}")
+
+
+def run_app(app) -> None:
+    """Run the CLI: a user error prints one line and exits 2, an interrupt 130, an OS error 3."""
+    from .errors import ContractLearnError
+
+    try:
+        app()
+    except ContractLearnError as exc:
+        # escape: rich would read "[cql]" in "pip install 'contractlearn[cql]'" as markup and drop it
+        console.print(f"[red]error:[/red] {escape(str(exc))}", soft_wrap=True)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        console.print("interrupted; completed stages and checkpoints are kept")
+        sys.exit(130)
+    except OSError as exc:  # an unwritable folder, a full disk: the environment's fault, not a bug
+        where = f" {exc.filename}" if exc.filename else ""
+        console.print(f"[red]error:[/red] cannot write or read{escape(where)}: {escape(exc.strerror or str(exc))}. "
+                      "Files written before this point are complete and kept; nothing half-written was left.",
+                      soft_wrap=True)
+        sys.exit(3)

@@ -30,17 +30,13 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .angles import difference, wrap_angles
+from .angles import angles_of, difference
 from .config import FrozenConfig, Strategy
 from .dynamics import DTYPE, LearnedDynamics
 from .policy import ContractionMetric, Policy
-from .scaling import StateScaling
+from .scaling import StateScaling, ball_point, scaled_error
+from .scaling import safe_norm as _norm
 from .training import pad_runs, run_training, stack_runs
-
-
-def _norm(v, axis=-1):
-    # the gradient of a plain norm is NaN at 0; the tiny floor changes no reported value
-    return jnp.sqrt(jnp.sum(v * v, axis=axis) + 1e-20)
 
 
 def sample_ball(key, shape: tuple[int, ...], n: int, radius: float) -> jax.Array:
@@ -55,23 +51,6 @@ def sample_ball(key, shape: tuple[int, ...], n: int, radius: float) -> jax.Array
 def closed_loop(dynamics: LearnedDynamics, policy: Policy):
     """g(x) = f'(x, u(x)), the closed-loop learned model."""
     return lambda x: dynamics(x, policy(x))
-
-
-def angles_of(dynamics) -> tuple[int, ...]:
-    """The angle coordinates of a model (none for a map that declares none)."""
-    return tuple(getattr(dynamics, "angle_indices", ()))
-
-
-def ball_point(scaling: StateScaling, x, dz, angle_indices=()):
-    """x + Delta x for a displacement ``dz`` in scaled units: a point of D', its angles wrapped."""
-    return wrap_angles(x + dz * scaling.half_width, angle_indices)
-
-
-def scaled_error(scaling: StateScaling, x, z_ref, angle_indices=()):
-    """||x - x_r|| in scaled units, the short way round for angles."""
-    if not angle_indices:
-        return _norm(scaling.to_scaled(x) - z_ref)
-    return _norm(scaling.displacement_to_scaled(difference(x, scaling.from_scaled(z_ref), angle_indices)))
 
 
 def contraction_terms(metric: ContractionMetric, g, scaling: StateScaling, x, dz, angle_indices=()):

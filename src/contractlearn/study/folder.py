@@ -62,6 +62,16 @@ class RunFolder:
         slug = scenario.replace(":", "_").replace("%", "pct").replace("+", "plus").replace("/", "_")
         return Path(method_folder) / "scenarios" / slug
 
+    def policy_file(self, method: str) -> tuple[Path, str]:
+        """A policy's checkpoint and its label: this folder's own (a ``train`` folder), else method's."""
+        if (self.path / "policy.json").exists():
+            return self.path / "policy", self.path.name
+        path = self.policy(method) / "policy"
+        if not path.with_suffix(".json").exists():
+            raise InputError(self.path, None, f"holds neither policy.json (a `train` folder) nor "
+                                              f"{self.policy(method).name}/ (a `reproduce` system folder)")
+        return path, method
+
     def export(self, label: str) -> Path:
         return self.path / "export" / label
 
