@@ -138,14 +138,14 @@ def test_dataset_only_mode_on_an_independent_csv(tmp_path):
     """The whole pipeline from a CSV we did not generate: no true dynamics anywhere."""
     _independent_csv(tmp_path / "pend.csv")
     out = tmp_path / "study"
-    # CQL, the one baseline that needs no model, is run from data by the smoke study (test_study.py)
+    # the baselines on a data view are run by test_study.py (CQL) and test_data_view.py (MPC)
     result = runner.invoke(app, ["reproduce", "--data", str(tmp_path / "pend.csv"), "--smoke", "--out", str(out),
-                                 "--baselines", "mpc"])
+                                 "--baselines", ""])
     assert result.exit_code == 0, result.output
     doc = json.loads((out / "metrics.json").read_text())
     assert doc["has_true_dynamics"] is False
     assert doc["evaluated_on"].startswith("learned model 0")
-    assert set(doc["methods"]) >= {"contraction", "contraction_rate", "no_contraction", "mpc"}
+    assert set(doc["methods"]) >= {"contraction", "contraction_rate", "no_contraction"}
     n_held = sum(1 for _ in Dataset.load(out / "pend" / "data" / "dataset.npz").split()[1].episodes()) + \
         sum(1 for _ in Dataset.load(out / "pend" / "data" / "dataset.npz").split()[2].episodes())
     assert doc["methods"]["contraction"]["n_starts"] == n_held

@@ -48,7 +48,8 @@ def test_poisoned_true_system_changes_no_policy_and_no_mpc_plan(tmp_path):
     assert not np.isfinite(np.asarray(poisoned.step(clean.x_ref, clean.u_ref))).any()
 
     # the policies of the study; MPC, which needs no training, is checked below on the study's data view
-    config = StudyConfig.smoke().replace(baselines=(), family_systems=(), methods=("contraction", "no_contraction"))
+    # one policy: the data view both policy methods train on is the same (jobs.policy_inputs)
+    config = StudyConfig.smoke().replace(baselines=(), family_systems=(), methods=("contraction",))
     mpc_config = MPCConfig(horizon=5, max_iter=2)
     runs = {}
     for label, system in (("clean", clean), ("poisoned", poisoned)):
