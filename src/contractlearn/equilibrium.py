@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.optimize
 
-from .angles import difference
+from .angles import angles_of, difference
 
 #: The card fields a data view keeps: what a user who has only trajectories and a card knows.
 VIEW_FIELDS = ("name", "n", "m", "dt", "horizon", "state_names", "control_names", "state_box", "control_box",
@@ -58,7 +58,7 @@ def estimate_u_ref(model, x_ref, control_box, *, starts: int = 8, seed: int = 0)
 
     @jax.jit
     def drift2(u):
-        d = difference(model(x_ref, u).astype(jnp.float64), x_ref, getattr(model, "angle_indices", ()))
+        d = difference(model(x_ref, u).astype(jnp.float64), x_ref, angles_of(model))
         return jnp.sum(d * d)
 
     value_and_grad = jax.jit(jax.value_and_grad(drift2))

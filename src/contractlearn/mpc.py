@@ -27,7 +27,7 @@ import jax.numpy as jnp
 from diffilqrax.batch import batched_ilqr_solver
 from diffilqrax.typs import iLQRParams, ModelDims, System
 
-from .angles import difference
+from .angles import angles_of, difference
 from .config import FrozenConfig, Strategy
 from .controllers import AbstractController
 from .systems.base import Box
@@ -154,7 +154,7 @@ class MPCController(AbstractController):
         v_ref = self.v_ref
         p_final = self.terminal_matrix
 
-        angles = getattr(self.model, "angle_indices", ())
+        angles = angles_of(self.model)
 
         def cost(t, x, v, theta):
             e, w = difference(x, self.x_ref, angles), v - v_ref

@@ -64,36 +64,45 @@ class ReferenceCheck:
                 "passed": self.passed}
 
 
-def _scaler(dataset):
-    states = np.concatenate([dataset.states, dataset.next_states])
-    lo, hi = states.min(0), states.max(0)
-    center, half = 0.5 * (lo + hi), np.maximum(0.5 * (hi - lo), 1e-9)
-    return states, lambda x: (np.asarray(x, np.float64) - center) / half
+@dataclasses.dataclass(frozen=True)
+class _Ends:
+    """What both checks read of a data set: its box scaling, a tree of its states, and where episodes end."""
+
+    center: np.ndarray
+    half: np.ndarray
+    states: cKDTree
+    finals: np.ndarray
+    last_u: np.ndarray
+
+    @classmethod
+    def of(cls, dataset) -> "_Ends":
+        states = np.concatenate([dataset.states, dataset.next_states])
+        lo, hi = states.min(0), states.max(0)
+        center, half = 0.5 * (lo + hi), np.maximum(0.5 * (hi - lo), 1e-9)
+        episodes = list(dataset.episodes())
+        return cls(center, half, cKDTree((states - center) / half), np.stack([x[-1] for x, _ in episodes]),
+                   np.stack([u[-1] for _, u in episodes]))
+
+    def scale(self, x):
+        return (np.asarray(x, np.float64) - self.center) / self.half
 
 
-def _finals(dataset):
-    episodes = list(dataset.episodes())
-    return np.stack([x[-1] for x, _ in episodes]), np.stack([u[-1] for _, u in episodes])
-
-
-def check_reference(dataset, x_ref, u_ref, radius: float = RADIUS) -> ReferenceCheck:
+def check_reference(dataset, x_ref, u_ref, radius: float = RADIUS, *, _ends: _Ends | None = None) -> ReferenceCheck:
     """What the data say of the reference ``x_ref`` (see the module docstring)."""
-    states, scale = _scaler(dataset)
-    finals, _ = _finals(dataset)
-    z_ref = scale(x_ref)
-    nearest = float(cKDTree(scale(states)).query(z_ref)[0])
-    near = int(np.sum(np.linalg.norm(scale(finals) - z_ref, axis=1) <= radius))
+    ends = _ends or _Ends.of(dataset)
+    z_ref = ends.scale(x_ref)
+    nearest = float(ends.states.query(z_ref)[0])
+    near = int(np.sum(np.linalg.norm(ends.scale(ends.finals) - z_ref, axis=1) <= radius))
     return ReferenceCheck(tuple(float(v) for v in np.asarray(x_ref)), tuple(float(v) for v in np.asarray(u_ref)),
-                          float(radius), nearest, near, len(finals))
+                          float(radius), nearest, near, len(ends.finals))
 
 
 def infer_reference(dataset, radius: float = RADIUS) -> ReferenceCheck:
     """x_r as the mean of the densest cluster of final states, u_r as the mean final input there, checked."""
-    _, scale = _scaler(dataset)
-    finals, last_u = _finals(dataset)
-    z = scale(finals)
+    ends = _Ends.of(dataset)
+    z = ends.scale(ends.finals)
     tree = cKDTree(z)
     counts = np.array([len(c) for c in tree.query_ball_point(z, radius)])
     best = int(np.argmax(counts))  # the first of equals: deterministic
     members = np.asarray(tree.query_ball_point(z[best], radius), dtype=int)
-    return check_reference(dataset, finals[members].mean(0), last_u[members].mean(0), radius)
+    return check_reference(dataset, ends.finals[members].mean(0), ends.last_u[members].mean(0), radius, _ends=ends)

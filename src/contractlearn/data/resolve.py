@@ -71,9 +71,9 @@ def open_dataset(data: Path, spec: str | None, make_system: Callable, *, require
         return CheckedDataset(ds, None)
     system, notes = system_for_data(ds, spec, data, make_system, data_only=data_only,
                                     accept_reference=accept_reference)
+    check_dimensions(ds.states, ds.controls, system, str(data))
     if not system.has_true_dynamics:
         ds, system, notes = _on_circles(ds, system, data, notes)
-    check_dimensions(ds.states, ds.controls, system, str(data))
     warnings = tuple(
         f"{data}: {entry['outside']} of {entry['total']} {label} lie outside the {system.name} box "
         f"(worst excess {entry['worst_excess']:.3g} at row {entry['worst_index']})"
@@ -87,7 +87,6 @@ def _on_circles(ds: Dataset, system, data: Path, notes: tuple[str, ...]):
 
     if system.observation_pairs:  # already in angle coordinates
         return ds, system, notes
-    check_dimensions(ds.states, ds.controls, system, str(data))
     pairs = system.circle_pairs or detect_circle_pairs(ds.states)
     if not pairs:
         return ds, system, notes
