@@ -220,7 +220,7 @@ def test_gymnasium_environments_pass_check_env(robots):
 
 def test_trained_policy_runs_in_its_environment_and_exports_to_numpy(tmp_path):
     gym = pytest.importorskip("gymnasium")
-    from contractlearn import PolicyConfig, RateLoss, train_policy
+    from contractlearn import PaperLoss, PolicyConfig, train_policy
     from contractlearn.envs import policy_actor
     from contractlearn.export import as_float64, export_numpy, runtime
     from contractlearn.dynamics import DynamicsConfig, fit_dynamics
@@ -229,7 +229,8 @@ def test_trained_policy_runs_in_its_environment_and_exports_to_numpy(tmp_path):
     system = make_system("car")
     ds = generate_dataset(system, ILQRDataConfig(episodes=6))
     model, _ = fit_dynamics(ds, angle_indices=system.angle_indices, config=DynamicsConfig(steps=50))
-    res = train_policy(system, model, ds.states, PolicyConfig(objective=RateLoss(), steps=10))
+    # any objective with a metric: the paper's compiles fastest
+    res = train_policy(system, model, ds.states, PolicyConfig(objective=PaperLoss(), steps=10))
     env = gym.make("contractlearn/Car-v0")
     act = policy_actor(res.policy)
     obs, _ = env.reset(seed=0)

@@ -104,7 +104,8 @@ def test_certificate_says_not_contracting_where_the_averaged_criterion_passes():
     keep = np.abs(x).max(axis=(1, 2)) < 1.0
     ds = Dataset.from_episodes(x[keep], u[keep])
     train, val, test = ds.split()
-    cert = certify(system, model, policy, metric, train, val, CertifyConfig(coverage_samples=2000, state_samples=500,
+    # 1600 state samples: 32 batch maxima per Jacobian-norm fit, enough for the fast bootstrap (FEW_MAXIMA)
+    cert = certify(system, model, policy, metric, train, val, CertifyConfig(coverage_samples=2000, state_samples=1600,
                                                                           data_points=500, refine_steps=5))
     data = cert.contraction["data"]
     assert data["C_neg_fraction"] > 0.9  # the paper's criterion is met

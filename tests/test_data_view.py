@@ -1,18 +1,17 @@
 """The learned methods see only the data: u_r estimated from the model, and a poisoned true system that
-changes nothing they train or plan."""
+changes nothing they train or plan with."""
 
 import dataclasses
 
-import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import contractlearn  # noqa: F401
 from contractlearn.data.generate import ILQRDataConfig, generate_dataset
 from contractlearn.equilibrium import data_view, estimate_u_ref
-from contractlearn.mpc import MPCConfig, MPCController
 from contractlearn.study import RunFolder, StudyConfig, run_study
-from contractlearn.systems import Box, Car, define_system
+from contractlearn.systems import Box, Car, NoTrueDynamics, define_system
 
 
 def test_estimate_is_the_least_squares_input_of_an_affine_model():
@@ -50,7 +49,6 @@ def test_poisoned_true_system_changes_no_policy_and_no_mpc_plan(tmp_path):
     # the policies of the study; MPC, which needs no training, is checked below on the study's data view
     # one policy: the data view both policy methods train on is the same (jobs.policy_inputs)
     config = StudyConfig.smoke().replace(baselines=(), family_systems=(), methods=("contraction",))
-    mpc_config = MPCConfig(horizon=5, max_iter=2)
     runs = {}
     for label, system in (("clean", clean), ("poisoned", poisoned)):
         run_study([system], config, tmp_path / label, dataset=data)
@@ -59,14 +57,15 @@ def test_poisoned_true_system_changes_no_policy_and_no_mpc_plan(tmp_path):
         a = (runs["clean"].policy(method) / "policy.eqx").read_bytes()
         b = (runs["poisoned"].policy(method) / "policy.eqx").read_bytes()
         assert a == b, method
-    # MPC: the controller the study builds, from the data view of each, plans bit-identically
-    x0s = clean.initial_box.sample(jax.random.PRNGKey(3), 4)
-    plans = []
+    # MPC plans from (data view, model, settings) alone (MPCController.for_system): the models are the
+    # same bytes, and so are the views, which have no dynamics to call
+    models = [(runs[label].dynamics() / "model.eqx").read_bytes() for label in runs]
+    assert models[0] == models[1]
+    views = []
     for label, system in (("clean", clean), ("poisoned", poisoned)):
-        model = runs[label].load_dynamics(system)
-        view, estimate = data_view(system, model)
-        mpc = MPCController.for_system(view, model, mpc_config)
-        plans.append(np.asarray(mpc.act(mpc.reset(x0s), x0s)[0]))
+        view, estimate = data_view(system, runs[label].load_dynamics(system))
         assert np.all(np.isfinite(estimate.u_ref))
-    np.testing.assert_array_equal(plans[0], plans[1])
-    assert np.isfinite(plans[0]).all()
+        views.append(view)
+    assert views[0].describe() == views[1].describe()
+    with pytest.raises(NoTrueDynamics):
+        views[1].step(clean.x_ref, views[1].u_ref)

@@ -10,11 +10,12 @@ from contractlearn.study import StudyConfig, run_study
 from metrics_util import strip_times
 
 
-def test_smoke_study_writes_valid_metrics_caches_and_is_deterministic(tmp_path):
+def test_smoke_study_writes_valid_metrics_and_caches(tmp_path):
     """A smoke study (every stage: iLQR data, the family, three policies, MPC, CQL): its metrics.json is
-    the typed result's document; a rerun with nothing changed comes from the cache; and a second run
-    from scratch gives identical metrics apart from wall times. (Worker processes and Ray tasks are
-    compared the same way by test_ray.py.)"""
+    the typed result's document, and a rerun with nothing changed comes from the cache. That a run
+    from scratch gives the same metrics apart from wall times is checked with `-m slow` (the quick study
+    twice, below, and test_ray.py), a whole study more than CI's time allows; each stage's own rerun
+    is bit for bit in the suite (the data, dynamics, policy and CQL resume tests)."""
     first_run = tmp_path / "a"
     t0 = time.perf_counter()
     # the car: a drone study once stopped making progress inside XLA on this CPU (see the notes)
@@ -51,9 +52,6 @@ def test_smoke_study_writes_valid_metrics_caches_and_is_deterministic(tmp_path):
     again = json.loads((first_run / "metrics.json").read_text())
     assert again["methods"] == doc["methods"] and again["model_family"] == doc["model_family"]
     assert evaluation_markers() == evaluations
-    # from scratch in another folder: the same numbers
-    run_study(["car"], config, tmp_path / "b")
-    assert strip_times(json.loads((tmp_path / "b" / "metrics.json").read_text())) == strip_times(doc)
 
 
 def test_schema_rejects_missing_keys_and_unknown_methods():

@@ -225,7 +225,7 @@ def certify(
     train, held = folder.dynamics_split(ds)
     cfg = CertifyConfig(seed=seed)
     if quick:
-        cfg = cfg.replace(coverage_samples=10000, state_samples=1024, data_points=1024, displacements=8)
+        cfg = cfg.replace(coverage_samples=10000, state_samples=2048, data_points=1024, displacements=8)
     doc = json.loads(folder.certificate.read_text()) if folder.certificate.exists() else {}
     for name in policy:
         pol, met, header = folder.load_policy(name, sys_)

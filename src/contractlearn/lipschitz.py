@@ -105,6 +105,10 @@ def spectral_norms(jacobians: np.ndarray) -> np.ndarray:
     return np.sqrt(np.maximum(np.linalg.eigvalsh(gram)[:, -1], 0.0))
 
 
+#: Below this many batch maxima, bootstrap refits start from the spread of locations too (see the body).
+FEW_MAXIMA = 30
+
+
 def reverse_weibull(values: np.ndarray, *, batch: int = 50, bootstrap: int = 50, seed: int = 0,
                     naive_bound: float | None = None) -> LipschitzEstimate:
     """Fit the batch maxima of ``values`` (slopes or Jacobian norms) with a reverse Weibull."""
@@ -126,8 +130,13 @@ def reverse_weibull(values: np.ndarray, *, batch: int = 50, bootstrap: int = 50,
     c, loc, scale = fit
     p = float(scipy.stats.kstest(maxima, "weibull_max", args=(c, loc, scale)).pvalue)
     locs = []
+    # A resample's optimum lies near the full sample's, so it starts there alone (the four starts of a
+    # first fit were most of certify's time) unless the maxima are few: their likelihood can be flat
+    # far out, and only the spread of starts finds that the location is unidentified.
+    alone = maxima.size >= FEW_MAXIMA
     for _ in range(bootstrap):
-        refit = _fit(rng.choice(maxima, maxima.size, replace=True), start=(c, loc, scale))
+        resample = rng.choice(maxima, maxima.size, replace=True)
+        refit = (alone and _fit(resample, start=(c, loc, scale), alone=True)) or _fit(resample, start=(c, loc, scale))
         if refit is not None:
             locs.append(refit[1])
     se = float(np.std(locs)) if len(locs) > 1 else float("inf")
@@ -146,12 +155,14 @@ def reverse_weibull(values: np.ndarray, *, batch: int = 50, bootstrap: int = 50,
     return LipschitzEstimate(sampled, float(loc), float(c), p, float(upper), naive_bound, int(values.size), note)
 
 
-def _fit(maxima: np.ndarray, start=None):
-    """Maximum-likelihood fit of weibull_max, from several starting locations; the best one wins."""
+def _fit(maxima: np.ndarray, start=None, alone: bool = False):
+    """Maximum-likelihood fit of weibull_max from several starting locations, or from ``start``
+    ``alone``; the best one wins."""
     top = float(maxima.max())
     spread = float(np.std(maxima)) or abs(top) * 1e-3 or 1e-6
     starts = [start] if start is not None else []
-    starts += [(2.0, top + f * spread, spread) for f in (0.01, 0.5, 2.0)]
+    if not alone:
+        starts += [(2.0, top + f * spread, spread) for f in (0.01, 0.5, 2.0)]
     best, best_ll = None, -np.inf
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
