@@ -138,14 +138,15 @@ def test_dataset_only_mode_on_an_independent_csv(tmp_path):
     """The whole pipeline from a CSV we did not generate: no true dynamics anywhere."""
     _independent_csv(tmp_path / "pend.csv")
     out = tmp_path / "study"
-    # the baselines on a data view are run by test_study.py (CQL) and test_data_view.py (MPC)
+    # one policy: the baselines on a data view are run by test_study.py (CQL) and test_data_view.py
+    # (MPC), and the other policies differ from this one in their objective only
     result = runner.invoke(app, ["reproduce", "--data", str(tmp_path / "pend.csv"), "--smoke", "--out", str(out),
-                                 "--baselines", ""])
+                                 "--methods", "contraction", "--baselines", ""])
     assert result.exit_code == 0, result.output
     doc = json.loads((out / "metrics.json").read_text())
     assert doc["has_true_dynamics"] is False
     assert doc["evaluated_on"].startswith("learned model 0")
-    assert set(doc["methods"]) >= {"contraction", "contraction_rate", "no_contraction"}
+    assert set(doc["methods"]) == {"contraction"}
     n_held = sum(1 for _ in Dataset.load(out / "pend" / "data" / "dataset.npz").split()[1].episodes()) + \
         sum(1 for _ in Dataset.load(out / "pend" / "data" / "dataset.npz").split()[2].episodes())
     assert doc["methods"]["contraction"]["n_starts"] == n_held
@@ -159,9 +160,9 @@ def test_dataset_only_mode_on_an_independent_csv(tmp_path):
     assert check.passed
     np.testing.assert_allclose(card["x_ref"], check.x_ref, atol=1e-12)
     assert "Reference inferred from the data" in report and f"{check.episodes_near} of 24 episodes" in report
-    cert = runner.invoke(app, ["certify", "--run", str(out / "pend"), "--quick", "--policy", "contraction_rate"])
+    cert = runner.invoke(app, ["certify", "--run", str(out / "pend"), "--quick", "--policy", "contraction"])
     assert cert.exit_code == 0, cert.output
-    c = json.loads((out / "pend" / "certificate.json").read_text())["contraction_rate"]
+    c = json.loads((out / "pend" / "certificate.json").read_text())["contraction"]
     _check_verdict_matches_its_numbers(c)
     # no true dynamics: u_r is the learned model's, with nothing true to compare it with
     assert np.isfinite(doc["equilibrium"]["residual"]) and doc["equilibrium"]["u_ref_true"] is None

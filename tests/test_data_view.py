@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 import contractlearn  # noqa: F401
-from contractlearn.data.generate import ILQRDataConfig, generate_dataset
 from contractlearn.equilibrium import data_view, estimate_u_ref
 from contractlearn.study import RunFolder, StudyConfig, run_study
 from contractlearn.systems import Box, Car, NoTrueDynamics, define_system
+from random_episodes import random_input_episodes
 
 
 def test_estimate_is_the_least_squares_input_of_an_affine_model():
@@ -41,7 +41,7 @@ def _car_twin():
 
 def test_poisoned_true_system_changes_no_policy_and_no_mpc_plan(tmp_path):
     clean = _car_twin()
-    data = generate_dataset(clean, ILQRDataConfig(episodes=6, max_iter=20, seed=0))
+    data = random_input_episodes(clean, episodes=8)
     nan_field = lambda x, u: jnp.full_like(x, jnp.nan)  # noqa: E731
     poisoned = dataclasses.replace(clean, fn=nan_field, u_ref=jnp.full_like(clean.u_ref, jnp.nan))
     assert not np.isfinite(np.asarray(poisoned.step(clean.x_ref, clean.u_ref))).any()

@@ -50,25 +50,12 @@ def _no_temporaries(folder: Path):
 
 @pytest.fixture(scope="module")
 def car_data(tmp_path_factory):
-    """Car episodes under random inputs: the training stages need data, not iLQR's (whose own kill is
-    test_data_generation's), and a subprocess of iLQR cost half a minute."""
-    import jax
-    import jax.numpy as jnp
-
-    from contractlearn.data import Dataset
+    """The training stages need data, not iLQR's (whose own kill is test_data_generation's)."""
     from contractlearn.systems import Car
+    from random_episodes import random_input_episodes
 
-    car = Car()
-    k0, k1 = jax.random.split(jax.random.PRNGKey(0))
-    x0 = car.initial_box.sample(k0, 12)
-    us = jax.random.uniform(k1, (40, 12, car.m), jnp.float64, car.control_box.low, car.control_box.high)
-    step = jax.jit(jax.vmap(car.step))
-    xs = [x0]
-    for u in us:
-        xs.append(step(xs[-1], u))
-    states = np.asarray(jnp.stack(xs, 1))
     out = tmp_path_factory.mktemp("data")
-    Dataset.from_episodes(states, np.asarray(jnp.swapaxes(us, 0, 1)), system_name="car").save(out)
+    random_input_episodes(Car()).save(out)
     return out
 
 

@@ -11,15 +11,16 @@ from metrics_util import strip_times
 
 
 def test_smoke_study_writes_valid_metrics_and_caches(tmp_path):
-    """A smoke study (every stage: iLQR data, the family, three policies, MPC, CQL): its metrics.json is
-    the typed result's document, and a rerun with nothing changed comes from the cache. That a run
+    """A smoke study (every stage: iLQR data, the family, three policies, MPC, CQL, a scenario): its
+    metrics.json is the typed result's document, and a rerun with nothing changed comes from the cache. That a run
     from scratch gives the same metrics apart from wall times is checked with `-m slow` (the quick study
     twice, below, and test_ray.py), a whole study more than CI's time allows; each stage's own rerun
     is bit for bit in the suite (the data, dynamics, policy and CQL resume tests)."""
     first_run = tmp_path / "a"
     t0 = time.perf_counter()
     # the car: a drone study once stopped making progress inside XLA on this CPU (see the notes)
-    config = StudyConfig.smoke().replace(family_systems=("car",), scenarios=("noise", "delay"))
+    # one scenario (noise, which has the tube): each scenario's effect is test_robustness.py's
+    config = StudyConfig.smoke().replace(family_systems=("car",), scenarios=("noise",))
     run_study(["car"], config, first_run)
     first = time.perf_counter() - t0
     doc = json.loads((first_run / "metrics.json").read_text())
@@ -30,9 +31,9 @@ def test_smoke_study_writes_valid_metrics_and_caches(tmp_path):
     figures = sorted(p.name for p in (first_run / "figures").iterdir())
     assert "car_error_vs_time.png" in figures and "car_rmse_vs_model_error.png" in figures
     assert "car_robustness.png" in figures
-    # every method under both scenarios, and the tube of the two policies with a metric
+    # every method under the scenario, and the tube of the two policies with a metric
     rb = result.systems["car"].robustness
-    assert list(rb.results) == ["noise", "delay"] and all(set(r) == set(doc["methods"]) for r in rb.results.values())
+    assert list(rb.results) == ["noise"] and all(set(r) == set(doc["methods"]) for r in rb.results.values())
     assert set(rb.tubes) == {"contraction", "contraction_rate"}
     assert "### Robustness" in (first_run / "report.md").read_text()
 
@@ -43,7 +44,7 @@ def test_smoke_study_writes_valid_metrics_and_caches(tmp_path):
     evaluations = evaluation_markers()
     # every policy, both MPC models and CQL (when installed) were evaluated once
     assert len(evaluations) == 3 + 2 + 2 + ("cql" in doc["methods"])
-    assert len(list(first_run.glob("car/*/scenarios/*/stage.json"))) == 2 * len(doc["methods"])
+    assert len(list(first_run.glob("car/*/scenarios/*/stage.json"))) == len(doc["methods"])
     assert "cql" in doc["methods"] or any("CQL skipped" in n for n in doc["notes"])
     # nothing changed: every stage and every evaluation comes from the cache
     t0 = time.perf_counter()
