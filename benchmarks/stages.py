@@ -111,7 +111,8 @@ def policy(work: Path, quick: bool, loss: str = "paper") -> dict:
     clock = _Clock()
     train_policy(Drone(), model, ds.states, cfg, progress=clock)
     r = clock.rates()
-    return {"system": "drone", "loss": loss, "batch": cfg.batch_size, "k": cfg.k, "steps_per_s": r["median_rate"],
+    k = cfg.resolved(Drone().dt).k
+    return {"system": "drone", "loss": loss, "batch": cfg.batch_size, "k": k, "steps_per_s": r["median_rate"],
             "ms_per_step": 1e3 / r["median_rate"], "compile_s": r["compile_s"], "peak_mib": _peak_mib()}
 
 

@@ -190,3 +190,17 @@ def test_policy_training_resumes_from_its_checkpoint(tmp_path):
     for a, b in zip(jax.tree.leaves(eqx.filter(whole.policy, eqx.is_array)), jax.tree.leaves(eqx.filter(resumed.policy, eqx.is_array))):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert [e["step"] for e in resumed.log] == [20, 40, 60, 80, 100, 120]
+
+
+def test_tracking_horizons_are_times_of_the_system():
+    """k and the ablation's horizon default to 4 s and 6 s of the system's time: 40 and 60 steps at dt
+    0.1 s (the built-in systems), 80 and 120 at 0.05 s; a count given in steps stays as given."""
+    from contractlearn.contraction import PolicyConfig, TrackingOnly
+
+    assert PolicyConfig().resolved(0.1).k == 40 and PolicyConfig().resolved(0.05).k == 80
+    ablation = PolicyConfig(objective=TrackingOnly())
+    assert ablation.resolved(0.1).objective.horizon == 60 and ablation.resolved(0.05).objective.horizon == 120
+    given = PolicyConfig(k=7, objective=TrackingOnly(horizon=9)).resolved(0.05)
+    assert (given.k, given.objective.horizon) == (7, 9)
+    # the resolved settings survive the config's JSON (what policy.json records)
+    assert PolicyConfig.from_json(PolicyConfig().resolved(0.05).to_json()).k == 80

@@ -197,7 +197,7 @@ def train(
         task = bar.add_task(f"{chosen.name} policy", total=cfg.steps, info="")
         res = train_policy(view, model, ds.states, cfg, checkpoint_dir=out,
                            progress=lambda s, t, i: bar.update(task, completed=s, info=_fmt(i)))
-    save_policy(out / "policy", res.policy, res.metric, sys_, {"config": cfg.to_json(), "dynamics": str(dynamics)})
+    save_policy(out / "policy", res.policy, res.metric, sys_, {"config": res.config.to_json(), "dynamics": str(dynamics)})
     console.print(f"wrote {out / 'policy.eqx'} ({res.train_time_s:.1f} s)")
 
 

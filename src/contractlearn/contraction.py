@@ -96,6 +96,19 @@ def rate_from_parts(theta, theta_next, jac):
     return jnp.sqrt(jnp.maximum(jnp.linalg.eigvalsh(0.5 * (s + s.T))[-1], 0.0))
 
 
+#: L_tr's horizon k and the ablation's rollout horizon, in the system's own time: 40 and 60 steps at
+#: dt = 0.1 s, the built-in systems' (docs/tuning.md). A system sampled at dt = 0.05 s gets 80 and 120
+#: steps, the same transient in seconds; a fixed count would ask it to arrive in half the time (on the
+#: torque-limited pendulum of docs/results.md, k = 40 steps left the paper loss at 0% stabilised).
+TRACKING_TIME_S = 4.0
+ABLATION_TIME_S = 6.0
+
+
+def steps_in(seconds: float, dt: float) -> int:
+    """The number of steps of ``dt`` closest to ``seconds`` (at least one)."""
+    return max(1, round(seconds / dt))
+
+
 def tracking_rollout(dynamics, policy, x0, k: int):
     def body(x, _):
         x = dynamics(x, policy(x))
@@ -110,6 +123,10 @@ class PolicyObjective(Strategy):
     """
 
     uses_metric: ClassVar[bool] = True
+
+    def resolved(self, dt: float) -> "PolicyObjective":
+        """This objective with its horizons in steps of ``dt`` (those left to the system's time)."""
+        return self
 
     @abc.abstractmethod
     def loss(self, policy, metric, dynamics, scaling: StateScaling, z_ref, x_data, x0s, dz,
@@ -182,8 +199,12 @@ class TrackingOnly(PolicyObjective):
 
     kind: ClassVar[str] = "tracking"
     uses_metric: ClassVar[bool] = False
-    horizon: int = 60
+    #: Steps per rollout; ``None``: :data:`ABLATION_TIME_S` of the system's time (60 steps at dt 0.1 s).
+    horizon: int | None = None
     discount: float = 1.0
+
+    def resolved(self, dt: float) -> "TrackingOnly":
+        return self if self.horizon is not None else dataclasses.replace(self, horizon=steps_in(ABLATION_TIME_S, dt))
 
     def loss(self, policy, metric, dynamics, scaling, z_ref, x_data, x0s, dz, config):
         h = self.horizon
@@ -200,14 +221,15 @@ class PolicyConfig(FrozenConfig):
 
     ``objective`` is the loss (:class:`PaperLoss`, :class:`RateLoss`, :class:`RatioLoss` or
     :class:`TrackingOnly`). ``lambda_`` is the radius of the displacement ball in scaled units,
-    ``alpha`` the tracking weight, ``k`` the tracking horizon, ``n_starts`` the size of the fresh set Y
-    drawn from X0 at every step.
+    ``alpha`` the tracking weight, ``k`` the tracking horizon in steps (``None``:
+    :data:`TRACKING_TIME_S` of the system's time, 40 steps at dt 0.1 s), ``n_starts`` the size of the
+    fresh set Y drawn from X0 at every step.
     """
 
     objective: PolicyObjective = PaperLoss()
     lambda_: float = 0.1
     alpha: float = 1.0
-    k: int = 40
+    k: int | None = None
     n_starts: int = 64
     batch_size: int = 1024
     steps: int = 2000
@@ -222,6 +244,11 @@ class PolicyConfig(FrozenConfig):
     log_every: int = 100
     checkpoint_every: int = 500
     seed: int = 0
+
+    def resolved(self, dt: float) -> "PolicyConfig":
+        """These settings with every horizon in steps of ``dt``: what a training run records."""
+        k = self.k if self.k is not None else steps_in(TRACKING_TIME_S, dt)
+        return self.replace(k=k, objective=self.objective.resolved(dt))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -338,6 +365,7 @@ def train_policy(
     ``checkpoint_dir`` the run writes ``train.jsonl`` and a checkpoint every ``checkpoint_every``
     steps, and a rerun with the same config resumes from it.
     """
+    config = config.resolved(system.dt)
     opt = _optimiser(config)
     state, kloop = _initial_state(system, config, opt)
     scaling = StateScaling.from_box(system.state_box)
@@ -387,6 +415,7 @@ def train_policies(
         raise ValueError(f"need one model and one state array per seed; got {len(seeds)} seeds, {len(dynamics)} "
                          f"models and {len(states)} state arrays")
     system = systems[0]  # the boxes and x_r; each seed's own u_r (its data view) is in its policy
+    config = config.resolved(system.dt)
     opt = _optimiser(config)
     starts = [_initial_state(sys_k, config.replace(seed=s), opt) for sys_k, s in zip(systems, seeds)]
     state = stack_runs([s for s, _ in starts])

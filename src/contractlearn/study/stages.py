@@ -175,7 +175,7 @@ class PolicyStage(Stage):
 
     def run(self):
         res = train_policy(self.system, self.model, self.states, self.config, checkpoint_dir=self.folder)
-        save_policy(self.folder / "policy", res.policy, res.metric, self.system, {"config": self.config.to_json()})
+        save_policy(self.folder / "policy", res.policy, res.metric, self.system, {"config": res.config.to_json()})
         return TrainedPolicy(res.policy, res.metric, res.train_time_s, self.key), {"train_time_s": res.train_time_s}
 
     def load(self, info):
@@ -228,7 +228,7 @@ def train_together(stages: list[PolicyStage], ctx: Context, checkpoint_dir: Path
     results = train_policies([s.system for s in todo], [s.model for s in todo], [s.states for s in todo],
                              todo[0].config, seeds=[s.config.seed for s in todo], checkpoint_dir=checkpoint_dir)
     for s, res in zip(todo, results):
-        save_policy(s.folder / "policy", res.policy, res.metric, s.system, {"config": s.config.to_json()})
+        save_policy(s.folder / "policy", res.policy, res.metric, s.system, {"config": res.config.to_json()})
         write_json(s.folder / "stage.json", {"key": s.key, "train_time_s": res.train_time_s,
                                              "trained_with_seeds": len(todo)})
     return len(todo)
