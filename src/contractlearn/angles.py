@@ -50,3 +50,24 @@ def difference(x, y, angle_indices: Sequence[int]):
 def angles_of(model) -> tuple[int, ...]:
     """The angle coordinates of a model (none for a map that declares none)."""
     return tuple(getattr(model, "angle_indices", ()))
+
+
+def periods_in_scaled_units(angle_indices: Sequence[int], half_widths, extra: int = 0) -> np.ndarray:
+    """Per coordinate of a box-scaled vector ``z = (x - c) / h`` (plus ``extra`` non-angle columns, the
+    inputs say): 2 pi / h_i for an angle, 0 for the rest."""
+    h = np.asarray(half_widths, np.float64)
+    period = np.zeros(h.size + extra)
+    for i in angle_indices:
+        period[i] = 2 * math.pi / h[i]
+    return period
+
+
+def periodic(diff, period):
+    """``diff`` with each coordinate of positive ``period`` taken the short way round its circle."""
+    xp = _xp(diff)
+    period = np.asarray(period, np.float64)
+    if not np.any(period > 0):
+        return diff
+    p = np.where(period > 0, period, 1.0)
+    return xp.where(period > 0, diff - p * xp.round(diff / p), diff)
+

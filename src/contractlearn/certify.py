@@ -34,10 +34,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import FrozenConfig
-from .angles import angles_of
+from .angles import angles_of, difference, periodic, periods_in_scaled_units
 from .contraction import LAPACK_CHUNK, closed_loop, contraction_rates, contraction_terms, sample_ball
 from .dynamics import DTYPE, LearnedDynamics
-from .lipschitz import CHOICES, LipschitzEstimate, NaiveBound, mlp_bound, pair_slopes, reverse_weibull, spectral_norms
+from .lipschitz import (CHOICES, LipschitzEstimate, NaiveBound, mlp_bound, on_torus, pair_slopes, periodic_tree, reverse_weibull,
+                        spectral_norms)
 from .policy import ContractionMetric, Policy
 from .scaling import StateScaling
 
@@ -170,7 +171,7 @@ def certify(system, model: LearnedDynamics, policy: Policy, metric: ContractionM
     residuals = {}
     for label, ds in (("train", train), ("held_out", held_out)):
         pred = np.asarray(f_b(jnp.asarray(ds.states, DTYPE), jnp.asarray(ds.controls, DTYPE)), np.float64)
-        r = (ds.next_states - pred) / hx
+        r = difference(ds.next_states, pred, angles_of(system)) / hx
         residuals[label] = r
         fit[f"e_max_{label}"] = float(np.linalg.norm(r, axis=1).max())
     e_max = max(fit["e_max_train"], fit["e_max_held_out"])
@@ -179,7 +180,9 @@ def certify(system, model: LearnedDynamics, policy: Policy, metric: ContractionM
     say("coverage")
     data_zw = np.concatenate([(np.concatenate([train.states, held_out.states]) - cx) / hx,
                               (np.concatenate([train.controls, held_out.controls]) - cu) / hu], axis=1)
-    nearest = _nearest_distance(data_zw)
+    # angles are on a circle: distances in X x U go the short way round (no period for the inputs)
+    period_zw = periods_in_scaled_units(angles_of(system), hx, extra=m)
+    nearest = _nearest_distance(data_zw, period=period_zw)
     samples = rng.uniform(-1, 1, (config.coverage_samples, n + m))
     dist = nearest(samples)
     sampled_d = float(dist.max())
@@ -202,7 +205,7 @@ def certify(system, model: LearnedDynamics, policy: Policy, metric: ContractionM
     us_u = cu + hu * rng.uniform(-1, 1, (config.state_samples, m))
     lips: dict[str, LipschitzEstimate] = {}
     lips["f_minus_fprime"] = reverse_weibull(rng.permutation(pair_slopes(
-        data_zw[: len(train.states)], residuals["train"], seed=config.seed)), seed=config.seed)
+        data_zw[: len(train.states)], residuals["train"], seed=config.seed, period=period_zw)), seed=config.seed)
 
     def f_scaled(zw):
         x = jnp.asarray(cx, DTYPE) + jnp.asarray(hx, DTYPE) * zw[:n]
@@ -306,7 +309,7 @@ def certify(system, model: LearnedDynamics, policy: Policy, metric: ContractionM
         if l_c is None:
             zeta[which], epsilon[which], prop2[which] = None, None, {"holds": None}
             continue
-        zeta[which] = _zeta(zs_check, zs_data, c_data[1], l_c)
+        zeta[which] = _zeta(zs_check, zs_data, c_data[1], l_c, period_zw[:n])
         epsilon[which] = e_max + l_ffp * d_cov
         l_g, l_u = choice.of(lips["g"]), choice.of(lips["u"])
         if l_g is None:
@@ -340,34 +343,39 @@ def certify(system, model: LearnedDynamics, policy: Policy, metric: ContractionM
         time_s=time.perf_counter() - t0)
 
 
-def _nearest_distance(data: np.ndarray, low_dim: int = 8):
-    """Exact distance from query points to their nearest data point.
+def _nearest_distance(data: np.ndarray, low_dim: int = 8, period: np.ndarray | None = None):
+    """Exact distance from query points to their nearest data point, the short way round in the
+    coordinates of positive ``period`` (angles).
 
-    scipy's KD-tree below ``low_dim`` dimensions. Above that (the drone's X x U has 14), queries far
-    from the data visit nearly every node, and a 50000-point query ran for minutes. There, a chunked
-    brute-force pass is used instead.
+    scipy's KD-tree below ``low_dim`` dimensions (toroidal in the angles). Above that (the drone's X x U
+    has 14), queries far from the data visit nearly every node, and a 50000-point query ran for
+    minutes. There, a chunked brute-force pass is used instead.
     """
     if data.shape[1] <= low_dim:
-        from scipy.spatial import cKDTree
-
-        tree = cKDTree(data)
-        return lambda q: tree.query(q)[0]
+        tree = periodic_tree(data, period)
+        return lambda q: tree.query(on_torus(q, period))[0]
     d = jnp.asarray(data, jnp.float64)
-    chunk = jax.jit(lambda q: jnp.min(_distances(q, d), axis=1))
+    chunk = jax.jit(lambda q: jnp.min(_distances(q, d, period), axis=1))
     return lambda q: _rowwise(chunk, q)
 
 
-def _zeta(zs_check: np.ndarray, zs_data: np.ndarray, c_values: np.ndarray, l_c: float) -> float:
+def _zeta(zs_check: np.ndarray, zs_data: np.ndarray, c_values: np.ndarray, l_c: float,
+          period: np.ndarray | None = None) -> float:
     """max over checked x of min over data x_t of (C(x_t) + L_C ||x_t - x||), exactly (chunked brute force)."""
     d = jnp.asarray(zs_data, jnp.float64)
     c = jnp.asarray(c_values, jnp.float64)
-    chunk = jax.jit(lambda q: jnp.min(c[None] + l_c * _distances(q, d), axis=1))
+    chunk = jax.jit(lambda q: jnp.min(c[None] + l_c * _distances(q, d, period), axis=1))
     return float(_rowwise(chunk, zs_check).max())
 
 
-def _distances(q, d):
-    """All pairwise Euclidean distances [len(q), len(d)], as |a|^2 + |b|^2 - 2 a.b."""
-    sq = jnp.sum(q * q, axis=1, keepdims=True) + jnp.sum(d * d, axis=1)[None] - 2.0 * q @ d.T
+def _distances(q, d, period: np.ndarray | None = None):
+    """All pairwise Euclidean distances [len(q), len(d)]: |a|^2 + |b|^2 - 2 a.b over the open
+    coordinates, and each coordinate of positive ``period`` the short way round its circle."""
+    open_ = np.ones(q.shape[1], bool) if period is None else np.asarray(period) <= 0
+    qo, do = q[:, open_], d[:, open_]
+    sq = jnp.sum(qo * qo, axis=1, keepdims=True) + jnp.sum(do * do, axis=1)[None] - 2.0 * qo @ do.T
+    for i in np.flatnonzero(~open_):
+        sq = sq + periodic(q[:, i, None] - d[None, :, i], period[i]) ** 2
     return jnp.sqrt(jnp.maximum(sq, 0.0))
 
 
