@@ -219,7 +219,10 @@ def on_torus(points: np.ndarray, period: np.ndarray | None) -> np.ndarray:
     if period is None or not np.any(np.asarray(period) > 0):
         return points
     period = np.asarray(period, np.float64)
-    return np.where(period > 0, np.mod(points, np.where(period > 0, period, 1.0)), points)
+    p = np.where(period > 0, period, 1.0)
+    wrapped = np.mod(points, p)
+    wrapped = np.where(wrapped >= p, 0.0, wrapped)  # mod of a tiny negative rounds up to the period itself
+    return np.where(period > 0, wrapped, points)
 
 
 def periodic_tree(points: np.ndarray, period: np.ndarray | None):
