@@ -49,7 +49,8 @@ def _step_flops(system, model, states, config, k: int) -> float:
 
 
 def run(seeds: int, steps: int, loss: str, work: Path, folder: Path | None = None) -> dict:
-    from contractlearn.contraction import PolicyConfig, train_policies, train_policy
+    from contractlearn.contraction import PolicyConfig, train_policy
+    from contractlearn.policy_seeds import train_policies
     from contractlearn.methods import LOSSES
     from contractlearn.systems import Drone
 

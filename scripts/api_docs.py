@@ -30,7 +30,7 @@ SECTIONS = {
     "contractlearn.study": ["StudyConfig", "run_study", "StudyProgress", "RunFolder", "LocalExecutor",
                             "ProcessExecutor", "RayExecutor", "make_executor", "run_replicates", "ReplicatedStudy"],
     "contractlearn.seed_tests": ["PairedTest", "paired_test", "seed_claims"],
-    "contractlearn.contraction": ["train_policies"],
+    "contractlearn.policy_seeds": ["train_policies"],
     "contractlearn.dynamics": ["fit_dynamics_seeds"],
     "contractlearn.results": ["StudyResult", "SystemResult", "MethodResult", "FamilyRow", "Skipped", "Robustness"],
 }

@@ -204,3 +204,22 @@ def test_tracking_horizons_are_times_of_the_system():
     assert (given.k, given.objective.horizon) == (7, 9)
     # the resolved settings survive the config's JSON (what policy.json records)
     assert PolicyConfig.from_json(PolicyConfig().resolved(0.05).to_json()).k == 80
+
+
+def test_a_checkpoint_of_other_data_is_not_resumed(tmp_path):
+    """The same settings on other data start again: a finished checkpoint of the first data must not
+    come back as the second data's policy (a changed X0 once did, through the stage's rerun)."""
+    from contractlearn.contraction import PaperLoss, PolicyConfig, train_policy
+
+    system = _DoubleIntegrator()
+    model = _LinearModel(jnp.asarray(A_DI, DTYPE), jnp.asarray(B_DI, DTYPE))
+    cfg = PolicyConfig(objective=PaperLoss(), steps=40, batch_size=64, k=5, n_starts=8, policy_width=16,
+                       metric_width=16, log_every=20, checkpoint_every=20)
+    xs = np.asarray(jax.random.uniform(jax.random.PRNGKey(0), (256, 2), DTYPE, -1.5, 1.5))
+    train_policy(system, model, xs, cfg, checkpoint_dir=tmp_path)
+    seen = []
+    train_policy(system, model, xs * 0.5, cfg, checkpoint_dir=tmp_path, progress=lambda s, t, i: seen.append(s))
+    assert seen == [20, 40]  # trained from step 0
+    seen.clear()
+    train_policy(system, model, xs * 0.5, cfg, checkpoint_dir=tmp_path, progress=lambda s, t, i: seen.append(s))
+    assert seen == []  # the same inputs again: the finished checkpoint is this run's

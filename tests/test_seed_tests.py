@@ -95,7 +95,8 @@ def test_a_batch_of_seeds_trains_each_seed_as_it_would_train_alone():
     train_policy gives for seed k on its own model and data, to float32 rounding."""
     import jax
 
-    from contractlearn.contraction import PaperLoss, PolicyConfig, train_policies, train_policy
+    from contractlearn.contraction import PaperLoss, PolicyConfig, train_policy
+    from contractlearn.policy_seeds import train_policies
     from contractlearn.dynamics import LearnedDynamics
     from contractlearn.systems import Car
 

@@ -31,6 +31,22 @@ class TrainingRun:
     elapsed_s: float
 
 
+def inputs_digest(*trees) -> str:
+    """A hash of every array in ``trees`` (the initial networks, the model, the data): a training
+    checkpoint resumes only the run of the same inputs, not of the same settings on other data."""
+    import hashlib
+
+    import equinox as eqx
+    import jax
+
+    h = hashlib.sha256()
+    for leaf in jax.tree.leaves(eqx.filter(trees, eqx.is_array_like)):
+        a = np.ascontiguousarray(np.asarray(leaf))
+        h.update(str((a.dtype, a.shape)).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()[:16]
+
+
 def run_training(
     state: Any,
     run_chunk: Callable[[Any, int], tuple[Any, dict[str, Any]]],

@@ -18,13 +18,14 @@ import jax
 import numpy as np
 
 from .._io import write_json, write_npz
-from ..contraction import (PolicyConfig, closed_loop, contraction_rates, contraction_terms, sample_ball, train_policies,
+from ..contraction import (PolicyConfig, closed_loop, contraction_rates, contraction_terms, sample_ball,
                            train_policy)
 from ..data import Dataset
 from ..data.generate import ILQRDataConfig, generate_dataset
 from ..dynamics import DTYPE, DynamicsConfig, LearnedDynamics, fit_dynamics
 from ..methods import PolicyMethod
 from ..policy import load_policy, save_policy
+from ..policy_seeds import train_policies
 from ..scaling import StateScaling
 
 
@@ -219,7 +220,7 @@ def fit_together(stages: list[DynamicsStage], ctx: Context, checkpoint_dir: Path
 
 def train_together(stages: list[PolicyStage], ctx: Context, checkpoint_dir: Path | None = None) -> int:
     """Train the stages not yet done (one per seed: the same method and settings, each its own seed,
-    model and data) as one batch of seeds (:func:`~contractlearn.contraction.train_policies`), and
+    model and data) as one batch of seeds (:func:`~contractlearn.policy_seeds.train_policies`), and
     write each one's files and marker, so that each seed's study then finds its policy done.
     Returns how many were trained."""
     todo = _batch_to_run(stages, ctx, "policy")
