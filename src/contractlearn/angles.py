@@ -62,12 +62,39 @@ def periods_in_scaled_units(angle_indices: Sequence[int], half_widths, extra: in
     return period
 
 
+def _has_period(period) -> bool:
+    return period is not None and bool(np.any(np.asarray(period) > 0))
+
+
 def periodic(diff, period):
-    """``diff`` with each coordinate of positive ``period`` taken the short way round its circle."""
+    """``diff`` with each coordinate of positive ``period`` taken the short way round its circle
+    (``period`` ``None``: no coordinate)."""
+    if not _has_period(period):
+        return diff
     xp = _xp(diff)
     period = np.asarray(period, np.float64)
-    if not np.any(period > 0):
-        return diff
     p = np.where(period > 0, period, 1.0)
     return xp.where(period > 0, diff - p * xp.round(diff / p), diff)
+
+
+def on_torus(points: np.ndarray, period: np.ndarray | None) -> np.ndarray:
+    """``points`` with each coordinate of positive ``period`` taken into [0, period), as scipy's
+    periodic KD-tree wants them."""
+    if not _has_period(period):
+        return points
+    period = np.asarray(period, np.float64)
+    p = np.where(period > 0, period, 1.0)
+    wrapped = np.mod(points, p)
+    wrapped = np.where(wrapped >= p, 0.0, wrapped)  # mod of a tiny negative rounds up to the period itself
+    return np.where(period > 0, wrapped, points)
+
+
+def periodic_tree(points: np.ndarray, period: np.ndarray | None):
+    """scipy's KD-tree of ``points``, toroidal in the coordinates of positive ``period`` (its
+    ``boxsize``; 0 leaves a coordinate open). Query it with :func:`on_torus` points."""
+    from scipy.spatial import cKDTree
+
+    if not _has_period(period):
+        return cKDTree(points)
+    return cKDTree(on_torus(points, period), boxsize=np.asarray(period, np.float64))
 

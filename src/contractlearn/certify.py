@@ -34,11 +34,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import FrozenConfig
-from .angles import angles_of, difference, periodic, periods_in_scaled_units
+from .angles import angles_of, difference, on_torus, periodic, periodic_tree, periods_in_scaled_units
 from .contraction import LAPACK_CHUNK, closed_loop, contraction_rates, contraction_terms, sample_ball
 from .dynamics import DTYPE, LearnedDynamics
-from .lipschitz import (CHOICES, LipschitzEstimate, NaiveBound, mlp_bound, on_torus, pair_slopes, periodic_tree, reverse_weibull,
-                        spectral_norms)
+from .lipschitz import CHOICES, LipschitzEstimate, NaiveBound, mlp_bound, pair_slopes, reverse_weibull, spectral_norms
 from .policy import ContractionMetric, Policy
 from .scaling import StateScaling
 

@@ -311,9 +311,8 @@ def reproduce(
     out: Path = typer.Option(Path("study"), help="output folder"),
     force: bool = typer.Option(False, help="redo every stage, ignoring the cache"),
     family: bool = typer.Option(True, help="train the graded model family (the drone's model-mismatch study)"),
-    methods: Optional[str] = typer.Option(None, help="comma-separated policies to train, contraction among them "
-                                                     "(default: contraction, contraction_rate, no_contraction; with "
-                                                     "--quick, no rate variant)"),
+    methods: Optional[str] = typer.Option(None, help="comma-separated policies, contraction among them (default: "
+                                                     "all three; with --quick, no contraction_rate)"),
     baselines: str = typer.Option("mpc,cql", help="comma-separated baselines: mpc, cql (empty for none)"),
     scenarios: Optional[str] = typer.Option(None, help="comma-separated perturbation scenarios: noise, shift, gain, "
                                                        "delay, wide, or none (default: all; with --quick, "
@@ -356,17 +355,13 @@ def reproduce(
     except InputError as exc:
         raise typer.BadParameter(exc.problem, param_hint="--executor") from None
     cfg = StudyConfig.smoke(seed=seed) if smoke else StudyConfig.quick(seed=seed) if quick else StudyConfig(seed=seed)
-    chosen = tuple(b for b in (x.strip() for x in baselines.split(",")) if b)
-    unknown = sorted(set(chosen) - set(registry.BASELINES))
-    if unknown:
-        raise typer.BadParameter(f"unknown baseline {unknown[0]!r}; expected {' or '.join(registry.BASELINES)}",
-                                 param_hint="--baselines")
-    cfg = cfg.replace(baselines=chosen, **({} if family else {"family_systems": ()}))
-    if methods is not None:
-        try:
+    try:  # StudyConfig checks the names (the registry's)
+        cfg = cfg.replace(baselines=tuple(b for b in (x.strip() for x in baselines.split(",")) if b),
+                          **({} if family else {"family_systems": ()}))
+        if methods is not None:
             cfg = cfg.replace(methods=tuple(registry.from_cli(x).name for x in methods.split(",") if x.strip()))
-        except InputError as exc:
-            raise typer.BadParameter(exc.problem, param_hint="--methods") from None
+    except InputError as exc:
+        raise typer.BadParameter(exc.problem, param_hint="--baselines" if exc.field == "baselines" else "--methods") from None
     if scenarios is not None:
         from .scenarios import SCENARIOS
 

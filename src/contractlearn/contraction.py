@@ -36,7 +36,7 @@ from .dynamics import DTYPE, LearnedDynamics
 from .policy import ContractionMetric, Policy
 from .scaling import StateScaling, ball_point, scaled_error
 from .scaling import safe_norm as _norm
-from .training import inputs_digest, run_training
+from .training import run_training
 
 
 def sample_ball(key, shape: tuple[int, ...], n: int, radius: float) -> jax.Array:
@@ -381,9 +381,8 @@ def train_policy(
 
     metric = state.metric
     rate_points = data[jax.random.choice(jax.random.PRNGKey(config.seed + 1), n_data, (min(256, n_data),), replace=False)]
-    x0_box = (system.initial_box.low, system.initial_box.high)
-    run = run_training(state, run_chunk, name="policy", total=config.steps,
-                       config_json={**config.to_json(), "inputs": inputs_digest(state, dynamics, data, x0_box)},
+    run = run_training(state, run_chunk, name="policy", config_json=config.to_json(), total=config.steps,
+                       inputs=(dynamics, data, system.initial_box.low, system.initial_box.high),
                        chunk=config.log_every, checkpoint_every=config.checkpoint_every,
                        checkpoint=Path(checkpoint_dir) / "policy_train" if checkpoint_dir is not None else None,
                        progress=progress,

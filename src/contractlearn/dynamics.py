@@ -28,7 +28,7 @@ from .checkpoint import rebuild, save_checkpoint
 from .config import FrozenConfig
 from .data import Dataset
 from .errors import InputError
-from .training import inputs_digest, pad_runs, run_training, stack_runs
+from .training import pad_runs, run_training, stack_runs
 
 ACTIVATIONS = {"silu": jax.nn.silu, "tanh": jnp.tanh, "relu": jax.nn.relu}
 DTYPE = jnp.float32  # networks run in float32: about twice as fast as float64 here
@@ -327,9 +327,8 @@ def fit_dynamics(
         state, train_loss, val_loss = run_chunk(state, xs, us, xs.shape[0], vxs, vus, None, data_key, n)
         return state, {"train": train_loss, "val": val_loss}
 
-    digest = inputs_digest(model, xs, us, vxs, vus)
-    run = run_training(_initial_train_state(model, opt), chunk, name="dynamics",
-                       config_json={**config.to_json(), "inputs": digest},
+    run = run_training(_initial_train_state(model, opt), chunk, name="dynamics", config_json=config.to_json(),
+                       inputs=(xs, us, vxs, vus),
                        total=config.steps, chunk=config.eval_every, checkpoint_every=config.checkpoint_every,
                        checkpoint=Path(checkpoint_dir) / "dynamics_train" if checkpoint_dir is not None else None,
                        progress=progress, stop=lambda st: int(st.stale) >= config.patience)
@@ -370,8 +369,8 @@ def fit_dynamics_seeds(
         st, train_loss, val_loss = run_chunk(st, xs, us, n_windows, vxs, vus, v_weights, keys, n)
         return st, {"train": jnp.mean(train_loss), "val": jnp.mean(val_loss)}
 
-    run = run_training(state, chunk, name="dynamics_seeds",
-                       config_json={**config.to_json(), "seeds": seeds, "inputs": inputs_digest(state, xs, us, vxs, vus)},
+    run = run_training(state, chunk, name="dynamics_seeds", config_json={**config.to_json(), "seeds": seeds},
+                       inputs=(xs, us, vxs, vus),
                        total=config.steps, chunk=config.eval_every, checkpoint_every=config.checkpoint_every,
                        checkpoint=Path(checkpoint_dir) / "dynamics_seeds_train" if checkpoint_dir is not None else None,
                        progress=progress, stop=lambda st: bool(np.all(np.asarray(st.stale) >= config.patience)))

@@ -197,7 +197,7 @@ def pair_slopes(inputs: np.ndarray, outputs: np.ndarray, *, neighbours: int = 8,
     neighbours (scipy KD-tree) and uniformly random pairs. For a function known only at data points.
     Input coordinates with a positive ``period`` (angles, :func:`~contractlearn.angles.periodic`) are
     on a circle: their distances go the short way round."""
-    from .angles import periodic
+    from .angles import on_torus, periodic, periodic_tree
 
     a = np.asarray(inputs, np.float64)
     f = np.asarray(outputs, np.float64)
@@ -208,29 +208,6 @@ def pair_slopes(inputs: np.ndarray, outputs: np.ndarray, *, neighbours: int = 8,
     j = idx[:, 1:].ravel()
     ri, rj = rng.integers(0, len(a), random_pairs), rng.integers(0, len(a), random_pairs)
     i, j = np.concatenate([i, ri]), np.concatenate([j, rj])
-    dist = np.linalg.norm(a[i] - a[j] if period is None else periodic(a[i] - a[j], period), axis=1)
+    dist = np.linalg.norm(periodic(a[i] - a[j], period), axis=1)
     keep = dist > 1e-12
     return np.linalg.norm(f[i[keep]] - f[j[keep]], axis=1) / dist[keep]
-
-
-def on_torus(points: np.ndarray, period: np.ndarray | None) -> np.ndarray:
-    """``points`` with each coordinate of positive ``period`` taken into [0, period), as scipy's
-    periodic KD-tree wants them."""
-    if period is None or not np.any(np.asarray(period) > 0):
-        return points
-    period = np.asarray(period, np.float64)
-    p = np.where(period > 0, period, 1.0)
-    wrapped = np.mod(points, p)
-    wrapped = np.where(wrapped >= p, 0.0, wrapped)  # mod of a tiny negative rounds up to the period itself
-    return np.where(period > 0, wrapped, points)
-
-
-def periodic_tree(points: np.ndarray, period: np.ndarray | None):
-    """scipy's KD-tree of ``points``, toroidal in the coordinates of positive ``period`` (its
-    ``boxsize``; 0 leaves a coordinate open). Query it with :func:`on_torus` points."""
-    from scipy.spatial import cKDTree
-
-    if period is None or not np.any(np.asarray(period) > 0):
-        return cKDTree(points)
-    return cKDTree(on_torus(points, period), boxsize=np.asarray(period, np.float64))
-

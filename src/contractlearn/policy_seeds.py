@@ -14,7 +14,7 @@ import numpy as np
 from .contraction import (PolicyConfig, PolicyTrainingResult, _chunk_runner, _initial_state, _optimiser,
                           _step_function)
 from .dynamics import DTYPE, LearnedDynamics
-from .training import inputs_digest, pad_runs, run_training, stack_runs
+from .training import pad_runs, run_training, stack_runs
 
 
 def train_policies(
@@ -51,8 +51,8 @@ def train_policies(
     step = eqx.filter_vmap(_step_function(system, config, opt, min(config.batch_size, int(n_data.min()))))
     run_chunk = _chunk_runner(step, (stack_runs(dynamics), data, jnp.asarray(n_data), kloops))
     run = run_training(state, run_chunk, name="policy_seeds",
-                       config_json={**config.to_json(), "seeds": seeds, "inputs": inputs_digest(
-                           state, stack_runs(dynamics), data, n_data, (system.initial_box.low, system.initial_box.high))},
+                       config_json={**config.to_json(), "seeds": seeds},
+                       inputs=(stack_runs(dynamics), data, n_data, system.initial_box.low, system.initial_box.high),
                        total=config.steps, chunk=config.log_every,
                        checkpoint_every=config.checkpoint_every,
                        checkpoint=Path(checkpoint_dir) / "policy_seeds_train" if checkpoint_dir is not None else None,

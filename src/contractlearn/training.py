@@ -60,14 +60,17 @@ def run_training(
     progress: Callable[[int, int, dict[str, float]], None] | None = None,
     stop: Callable[[Any], bool] | None = None,
     diagnostics: Callable[[Any], dict[str, float]] | None = None,
+    inputs: tuple = (),
 ) -> TrainingRun:
     """Run ``run_chunk(state, n) -> (state, losses)`` until ``total`` steps, or until ``stop(state)``.
 
     ``diagnostics(state)`` adds figures to each log entry after the finiteness check (they may be
     anything, a rate fraction for example). ``progress(step, total, entry)`` follows every chunk.
-    The checkpoint's kind is ``f"{name}_train"``.
+    The checkpoint's kind is ``f"{name}_train"``. It resumes only a run of the same ``config_json``,
+    initial ``state`` and ``inputs`` (the model, the data: :func:`inputs_digest`).
     """
     kind = f"{name}_train"
+    config_json = {**config_json, "inputs": inputs_digest(state, *inputs)}
     log: list[dict[str, float]] = []
     elapsed_before = 0.0
     if checkpoint is not None:
