@@ -12,6 +12,7 @@ from rich.markup import escape
 
 from .console import console, print_certificate, progress_bar as _progress, results_table, run_app
 from .methods import CONTRACTION, CONTRACTION_RATE, CQL, LOSSES, POLICIES
+from .verify.command import verify as verify_command
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Learn contraction policies, with honest certificates, from offline robot data.")
@@ -388,6 +389,9 @@ def reproduce(
                                executor=runner)
     Console().print(results_table(result))
     console.print(f"report: {out / 'report.md'}")
+
+
+app.command("verify")(verify_command)
 
 
 def main() -> None:

@@ -2,7 +2,8 @@
 
 ```
 STUDY/                      metrics.json, report.md, figures/
-STUDY/SYSTEM/               system.json (how to rebuild the system), certificate.json, export/
+STUDY/SYSTEM/               system.json (how to rebuild the system), certificate.json, export/,
+                            verification.json, verification_POLICY_DYNAMICS.png
     data/                   dataset.npz, dataset.json, stage.json
     dynamics_I/             model.eqx/.json, dynamics.json, stage.json   (I: the model of the family)
     policy_METHOD_I/        policy.eqx/.json, stage.json, evaluation/{stage.json, curves.npz}
@@ -34,12 +35,14 @@ class RunFolder:
     cql: Path = dataclasses.field(init=False)
     system_file: Path = dataclasses.field(init=False)
     certificate: Path = dataclasses.field(init=False)
+    verification: Path = dataclasses.field(init=False)
     figures: Path = dataclasses.field(init=False)
 
     def __post_init__(self):
         root = Path(self.path)
         where = {"path": root, "data": root / "data", "dataset_file": root / "data" / "dataset.npz",
                  "cql": root / "cql", "system_file": root / "system.json", "certificate": root / "certificate.json",
+                 "verification": root / "verification.json",
                  "figures": root.parent / "figures"}
         for name, value in where.items():
             object.__setattr__(self, name, value)

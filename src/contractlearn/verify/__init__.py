@@ -1,0 +1,15 @@
+"""Verified contraction: a sound upper bound on rho over regions of the state space (``contractlearn verify``).
+
+* :mod:`.enclosure`: enclosures of a JAX function and its Jacobian over a box (the mean-value form);
+* :mod:`.rate`: the bound on rho over one box;
+* :mod:`.branch`: branch and bound over a region;
+* :mod:`.verify`: the command's driver and its typed result.
+"""
+
+from .branch import Partition, SearchSettings, bounder, search
+from .enclosure import Enclosure, UnsupportedOperation, enclose
+from .rate import BoxBound, ClosedLoop, rate_bound
+from .verify import Verification, VerifyConfig, verify_policy
+
+__all__ = ["BoxBound", "ClosedLoop", "Enclosure", "Partition", "SearchSettings", "UnsupportedOperation",
+           "Verification", "VerifyConfig", "bounder", "enclose", "rate_bound", "search", "verify_policy"]

@@ -1,0 +1,190 @@
+"""Branch and bound over a region: split boxes until each is verified, falsified or out of budget.
+
+A box is *verified* when the sound bound of :mod:`.rate` is below ``beta`` (< 1): rho <= beta at every
+state in it. It is *falsified* when rho >= 1 at its centre (computed exactly, a counterexample). Every
+other box is bisected along the axis where the bound's spread comes from, until the time or box budget
+runs out; what is left is *undecided*. The boxes of one round are bounded together, vmapped, in batches
+of fixed size (one compilation), so the same code fills a GPU.
+
+The partition is kept as a bisection tree, so a state's box is found by descending it
+(:meth:`Partition.locate`), and the largest verified box centred at a point follows from the boxes that
+are not verified (:meth:`Partition.largest_centred`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .enclosure import F64
+from .rate import ClosedLoop, rate_bound
+
+VERIFIED, FALSIFIED, UNDECIDED = 1, -1, 0
+
+
+@dataclasses.dataclass
+class Partition:
+    """A bisection tree of boxes over the region ``[lo, hi]`` (scaled coordinates)."""
+
+    lo: np.ndarray            # [nodes, n]
+    hi: np.ndarray            # [nodes, n]
+    split_dim: np.ndarray     # [nodes], -1 for a leaf
+    left: np.ndarray          # [nodes] child index (right is left + 1), -1 for a leaf
+    verdict: np.ndarray       # [nodes] VERIFIED / FALSIFIED / UNDECIDED (leaves)
+    bound: np.ndarray         # [nodes] the bound on rho (inf where not computed)
+    g_lo: np.ndarray          # [nodes, n] enclosure of g(box)
+    g_hi: np.ndarray
+    rho_center: np.ndarray    # [nodes] exact rho at the centre (nan where not computed)
+    sensitivity: np.ndarray   # [nodes, n] where the bound's spread comes from, per axis
+
+    @classmethod
+    def root(cls, lo, hi) -> "Partition":
+        n = len(lo)
+        return cls(np.asarray(lo, float)[None], np.asarray(hi, float)[None], np.array([-1]), np.array([-1]),
+                   np.array([UNDECIDED]), np.array([np.inf]), np.full((1, n), -np.inf), np.full((1, n), np.inf),
+                   np.array([np.nan]), np.ones((1, n)))
+
+    @property
+    def leaves(self) -> np.ndarray:
+        return np.flatnonzero(self.split_dim < 0)
+
+    def split(self, nodes: np.ndarray, dims: np.ndarray) -> np.ndarray:
+        """Bisect ``nodes`` along ``dims``; returns the new children (left, right interleaved)."""
+        k, n = len(nodes), self.lo.shape[1]
+        mid = 0.5 * (self.lo[nodes, dims] + self.hi[nodes, dims])
+        lo = np.repeat(self.lo[nodes], 2, axis=0)
+        hi = np.repeat(self.hi[nodes], 2, axis=0)
+        rows = np.arange(k)
+        hi[2 * rows, dims] = mid
+        lo[2 * rows + 1, dims] = mid
+        first = len(self.split_dim)
+        self.split_dim[nodes] = dims
+        self.left[nodes] = first + 2 * rows
+        self.lo, self.hi = np.concatenate([self.lo, lo]), np.concatenate([self.hi, hi])
+        self.split_dim = np.concatenate([self.split_dim, np.full(2 * k, -1)])
+        self.left = np.concatenate([self.left, np.full(2 * k, -1)])
+        self.verdict = np.concatenate([self.verdict, np.full(2 * k, UNDECIDED)])
+        self.bound = np.concatenate([self.bound, np.full(2 * k, np.inf)])
+        self.g_lo = np.concatenate([self.g_lo, np.full((2 * k, n), -np.inf)])
+        self.g_hi = np.concatenate([self.g_hi, np.full((2 * k, n), np.inf)])
+        self.rho_center = np.concatenate([self.rho_center, np.full(2 * k, np.nan)])
+        self.sensitivity = np.concatenate([self.sensitivity, np.ones((2 * k, n))])
+        return np.arange(first, first + 2 * k)
+
+    def locate(self, z: np.ndarray) -> np.ndarray:
+        """The leaf holding each row of ``z`` (scaled), or -1 outside the region."""
+        z = np.atleast_2d(z)
+        inside = np.all((z >= self.lo[0]) & (z <= self.hi[0]), axis=1)
+        node = np.where(inside, 0, -1)
+        while True:
+            active = (node >= 0) & (self.split_dim[np.maximum(node, 0)] >= 0)
+            if not active.any():
+                return node
+            nd = node[active]
+            d = self.split_dim[nd]
+            mid = 0.5 * (self.lo[nd, d] + self.hi[nd, d])
+            node[active] = self.left[nd] + (z[active, d] > mid)
+
+    def volumes(self, nodes) -> np.ndarray:
+        return np.prod(self.hi[nodes] - self.lo[nodes], axis=1)
+
+    def fraction(self, verdict: int) -> float:
+        """The share of the region's volume in leaves of ``verdict``."""
+        leaves = self.leaves
+        chosen = leaves[self.verdict[leaves] == verdict]
+        return float(self.volumes(chosen).sum() / self.volumes([0])[0])
+
+    def largest_centred(self, z0: np.ndarray) -> float:
+        """The largest s such that the box z0 +- s h (h: the region's half-widths) lies in the region
+        and in verified leaves: the smallest scaled Chebyshev distance from z0 to a leaf that is not
+        verified, and to the region's edge."""
+        h = 0.5 * (self.hi[0] - self.lo[0])
+        edge = np.min(np.minimum(z0 - self.lo[0], self.hi[0] - z0) / h)
+        if edge <= 0:
+            return 0.0
+        leaves = self.leaves
+        bad = leaves[self.verdict[leaves] != VERIFIED]
+        if bad.size == 0:
+            return float(edge)
+        gap = np.maximum(np.maximum(self.lo[bad] - z0, z0 - self.hi[bad]), 0.0) / h
+        return float(min(edge, np.min(np.max(gap, axis=1))))
+
+
+@dataclasses.dataclass(frozen=True)
+class SearchSettings:
+    beta: float = 0.999          # verified means rho <= beta at every state of the box
+    budget_s: float = 600.0      # wall-clock budget of the search (not counting compilation)
+    max_boxes: int = 2_000_000   # leaves at most
+    batch: int = 256             # boxes bounded per compiled call
+    min_width: float = 1e-7      # boxes narrower than this (scaled) are not split further
+
+
+def bounder(loop: ClosedLoop, exact_rate: Callable) -> Callable:
+    """The compiled batch step: bounds on rho over boxes (centres, radii), and rho at their centres.
+    ``exact_rate(z)`` is rho at a state (scaled), for the falsification check. Build it once and pass
+    it to every :func:`search` on the same closed loop: each build compiles anew."""
+    @jax.jit
+    def bound_batch(c, r):
+        out = jax.vmap(lambda cc, rr: rate_bound(loop, cc, rr))(c, r)
+        return out, jax.vmap(exact_rate)(c)
+    return bound_batch
+
+
+def search(bound_batch: Callable, lo, hi, settings: SearchSettings,
+           progress: Callable[[dict], None] | None = None) -> tuple[Partition, dict]:
+    """Branch and bound over the box ``[lo, hi]`` (scaled), with the batch step of :func:`bounder`.
+    Returns the partition and timing counts."""
+    part = Partition.root(lo, hi)
+    batch = int(settings.batch)
+
+    t0 = time.perf_counter()
+    todo = np.array([0])
+    rounds = compile_s = 0.0
+    while todo.size:
+        c_all = 0.5 * (part.lo[todo] + part.hi[todo])
+        r_all = 0.5 * (part.hi[todo] - part.lo[todo])
+        bounds, rho_c, sens, g_lo, g_hi = [], [], [], [], []
+        for s in range(0, len(todo), batch):
+            c, r = c_all[s:s + batch], r_all[s:s + batch]
+            pad = batch - len(c)
+            cp = np.concatenate([c, np.repeat(c[:1], pad, 0)]) if pad else c
+            rp = np.concatenate([r, np.repeat(r[:1], pad, 0)]) if pad else r
+            t_call = time.perf_counter()
+            out, rho = bound_batch(jnp.asarray(cp, F64), jnp.asarray(rp, F64))
+            out, rho = jax.device_get((out, rho))
+            if rounds == 0 and s == 0:
+                compile_s = time.perf_counter() - t_call
+            k = len(c)
+            bounds.append(out.bound[:k])
+            rho_c.append(rho[:k])
+            sens.append(out.sensitivity[:k])
+            g_lo.append(out.g_lo[:k])
+            g_hi.append(out.g_hi[:k])
+        bound, rho_c, sens = np.concatenate(bounds), np.concatenate(rho_c), np.concatenate(sens)
+        part.bound[todo], part.g_lo[todo], part.g_hi[todo] = bound, np.concatenate(g_lo), np.concatenate(g_hi)
+        part.sensitivity[todo] = sens
+        part.verdict[todo] = np.where(bound <= settings.beta, VERIFIED, np.where(rho_c >= 1.0, FALSIFIED, UNDECIDED))
+        rounds += 1
+        elapsed = time.perf_counter() - t0 - compile_s
+        if progress:
+            progress({"round": rounds, "boxes": int(part.leaves.size), "verified": part.fraction(VERIFIED),
+                      "elapsed_s": elapsed})
+        part.rho_center[todo] = rho_c
+        leaves = part.leaves
+        open_ = leaves[part.verdict[leaves] != VERIFIED]
+        open_ = open_[np.max(part.hi[open_] - part.lo[open_], axis=1) > settings.min_width]
+        room = (settings.max_boxes - part.leaves.size)
+        if elapsed >= settings.budget_s or room <= 0 or open_.size == 0:
+            break
+        # undecided boxes before falsified ones (whose counterexample is already known: splitting them
+        # only finds the verified parts inside), and the largest first where the budget cannot split all
+        key = np.lexsort((-part.volumes(open_), part.verdict[open_] == FALSIFIED))
+        chosen = open_[key[:max(1, room)]]
+        todo = part.split(chosen, np.argmax(part.sensitivity[chosen], axis=1))
+    return part, {"rounds": int(rounds), "compile_s": float(compile_s),
+                  "search_s": float(time.perf_counter() - t0 - compile_s)}

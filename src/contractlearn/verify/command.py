@@ -1,0 +1,88 @@
+"""The ``contractlearn verify`` command (registered by :mod:`contractlearn.cli`)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+from ..console import console, progress_bar
+from ..methods import CONTRACTION_RATE
+
+
+def _region(spec: str, system):
+    """X0 (``x0``), or a box from a JSON file ``{"low": [...], "high": [...]}`` in the system's units."""
+    from ..errors import InputError
+    from ..systems import Box
+
+    if spec == "x0":
+        return system.initial_box
+    path = Path(spec)
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise InputError(path, None, f"expected x0 or a JSON file {{\"low\": [...], \"high\": [...]}} ({exc})") from None
+    for key in ("low", "high"):
+        value = doc.get(key) if isinstance(doc, dict) else None
+        if not isinstance(value, list) or len(value) != system.n or not all(isinstance(v, (int, float)) for v in value):
+            raise InputError(path, key, f"expected a list of {system.n} numbers (the system's state size)")
+    if any(a >= b for a, b in zip(doc["low"], doc["high"])):
+        raise InputError(path, "high", "expected every entry above its low")
+    box_lo, box_hi = system.state_box.low, system.state_box.high
+    if any(a < float(lo) or b > float(hi) for a, b, lo, hi in zip(doc["low"], doc["high"], box_lo, box_hi)):
+        raise InputError(path, "low", "expected a box inside the state box X")
+    return Box(doc["low"], doc["high"])
+
+
+def verify(
+    run: Path = typer.Option(..., help="a system folder of `reproduce` (holding dynamics_0/, policy_*_0/)"),
+    policy: str = typer.Option(CONTRACTION_RATE.name, help="which contraction policy"),
+    dynamics: str = typer.Option("learned", help="learned (the model's closed loop f'(x, u(x))) or true "
+                                                  "(the system's own step, where the run has one)"),
+    region: str = typer.Option("x0", help="x0, or BOX.json: {\"low\": [...], \"high\": [...]} in the system's units"),
+    budget_s: float = typer.Option(600.0, min=1.0, help="seconds of branch and bound (compilation not counted)"),
+    beta: float = typer.Option(0.999, min=0.0, max=1.0, help="verified means rho <= beta on the whole box"),
+    batch: int = typer.Option(256, min=1, help="boxes bounded per compiled call"),
+):
+    """Verify contraction soundly: bound rho over boxes of a region, split until verified or falsified."""
+    from .._io import write_json
+    from ..errors import InputError
+    from ..study import RunFolder
+    from .figure import plot_slices
+    from .verify import VerifyConfig, verify_policy
+
+    if dynamics not in ("learned", "true"):
+        raise typer.BadParameter(f"expected learned or true, got {dynamics!r}", param_hint="--dynamics")
+    folder = RunFolder(run)
+    system = folder.load_system()
+    if system is None:
+        raise InputError(folder.system_file, None, "verify needs the run's system.json (a folder of `reproduce`)")
+    box = _region(region, system)
+    model = folder.load_dynamics(system)
+    pol, met, _ = folder.load_policy(policy, system)
+    if met is None:
+        raise InputError(folder.policy(policy) / "policy.json", "metric", "this policy has no contraction metric")
+    cfg = VerifyConfig(beta=beta, budget_s=budget_s, batch=batch)
+    with progress_bar() as bar:
+        task = bar.add_task(f"verify {policy} ({dynamics})", total=budget_s, info="compiling")
+        result, part = verify_policy(
+            system, model, pol, met, dynamics=dynamics, region=box, config=cfg,
+            progress=lambda d: bar.update(task, completed=min(d["elapsed_s"], budget_s),
+                                          info=f"{d['boxes']} boxes, {d['verified']:.1%} verified"))
+    doc = json.loads(folder.verification.read_text()) if folder.verification.exists() else {}
+    doc[f"{policy}/{dynamics}"] = result.to_json()
+    write_json(folder.verification, doc)
+    z_ref = met.scaling.to_scaled(system.x_ref)
+    fig = plot_slices(part, z_ref, met.scaling, system.state_names, folder.path / f"verification_{policy}_{dynamics}.png",
+                      f"{system.name}, {policy}, {dynamics} closed loop: rho <= {beta} verified")
+    console.print(f"{policy} on the {dynamics} closed loop over {'X0' if region == 'x0' else region}: "
+                  f"verified {result.verified_fraction:.2%} of the volume, falsified {result.falsified_fraction:.2%}, "
+                  f"undecided {result.undecided_fraction:.2%} ({sum(result.boxes.values())} boxes)")
+    console.print(f"largest verified box centred at x_r: {result.largest_centred_box:.3g} of the region's half-widths")
+    if result.visited_in_verified is not None:
+        console.print(f"true closed-loop states (starts in X0, every step) in verified boxes: "
+                      f"{result.visited_in_verified:.1%}")
+    console.print(f"guarantee: {result.guarantee}" if result.guarantee else
+                  "no guarantee: the region is not all verified and mapped into itself")
+    console.print(f"wrote {folder.verification} and {fig}")

@@ -1,0 +1,180 @@
+"""``verify``: a sound bound on the contraction rate over a region, and what it guarantees.
+
+:func:`verify_policy` runs the branch and bound of :mod:`.branch` on a closed loop (the learned model
+f'(x, u(x)), or the true system's step where it has one) over a region (X0 by default), and returns a
+:class:`Verification`: the verified, falsified and undecided shares of the region's volume, the
+largest verified box centred at x_r, the counterexamples, and where the true closed loop goes.
+
+The guarantee is printed only when it holds: every box of the region verified (rho <= beta) and the
+region mapped into itself by the closed loop (checked soundly, with the same enclosures of g). Then,
+for the box S = region: any curve in S maps into S, its length in the metric shrinks by beta each step,
+so all trajectories from S converge to one fixed point in S, exponentially at rate beta
+(docs/certificate.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..config import FrozenConfig
+from ..contraction import contraction_rate
+from .branch import FALSIFIED, UNDECIDED, VERIFIED, Partition, SearchSettings, bounder, search
+from .enclosure import UnsupportedOperation
+from .rate import ClosedLoop
+
+
+@dataclasses.dataclass(frozen=True)
+class VerifyConfig(FrozenConfig):
+    """Settings of :func:`verify_policy`."""
+
+    beta: float = 0.999
+    budget_s: float = 600.0
+    max_boxes: int = 2_000_000
+    batch: int = 256
+    counterexamples: int = 20   # the worst ones kept (largest rho at a falsified box's centre)
+    starts: int = 256           # closed-loop starts in X0 for "where the robot goes" (true dynamics)
+    centred_budget_s: float = 60.0  # the search for the largest verified box centred at x_r
+    seed: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class Verification:
+    """What :func:`verify_policy` found (``verification.json`` is :meth:`to_json`)."""
+
+    dynamics: str
+    region_low: list[float]
+    region_high: list[float]
+    verified_fraction: float
+    falsified_fraction: float
+    undecided_fraction: float
+    largest_centred_box: float          # as a fraction of the region's half-widths, centred at x_r
+    boxes: dict[str, int]
+    counterexamples: list[dict[str, Any]]
+    forward_invariant: bool | None      # None: not checked (some box not verified)
+    guarantee: str | None
+    visited_in_verified: float | None   # true closed loop from X0, every step; None without true dynamics
+    time_s: dict[str, float]
+    config: dict[str, Any]
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def closed_loop_of(system, model, policy, metric, dynamics: str) -> tuple[ClosedLoop, Callable]:
+    """The closed loop to verify, and rho at a scaled state (exact, for falsification)."""
+    scaling = metric.scaling
+    if dynamics == "learned":
+        step = lambda x: model(x, policy(x))  # noqa: E731
+    elif dynamics == "true":
+        if not getattr(system, "has_true_dynamics", True):
+            raise ValueError("this run has no true dynamics (a data set without a simulator): use --dynamics learned")
+        step = lambda x: system.step(x, policy(x).astype(x.dtype))  # noqa: E731
+    else:
+        raise ValueError(f"dynamics must be 'learned' or 'true', got {dynamics!r}")
+    loop = ClosedLoop.of(scaling, step, metric, system.n)
+
+    def exact(z):
+        return contraction_rate(metric, step, scaling, scaling.from_scaled(z).astype(jnp.float32))
+    return loop, exact
+
+
+def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", region=None,
+                  config: VerifyConfig = VerifyConfig(), progress: Callable[[dict], None] | None = None):
+    """Verify ``policy`` with ``metric`` on the closed loop ``dynamics`` over ``region`` (a Box in the
+    system's units; default X0). Returns ``(Verification, Partition)``."""
+    t0 = time.perf_counter()
+    region = region or system.initial_box
+    scaling = metric.scaling
+    lo = np.asarray(scaling.to_scaled(jnp.asarray(region.low, jnp.float64)), np.float64)
+    hi = np.asarray(scaling.to_scaled(jnp.asarray(region.high, jnp.float64)), np.float64)
+    loop, exact = closed_loop_of(system, model, policy, metric, dynamics)
+    settings = SearchSettings(beta=config.beta, budget_s=config.budget_s, max_boxes=config.max_boxes, batch=config.batch)
+    step = bounder(loop, exact)
+    try:
+        part, timing = search(step, lo, hi, settings, progress)
+    except UnsupportedOperation as exc:
+        raise ValueError(f"cannot enclose the {dynamics} closed loop: {exc}") from None
+    leaves = part.leaves
+    verdicts = part.verdict[leaves]
+    z_ref = np.asarray(scaling.to_scaled(jnp.asarray(system.x_ref, jnp.float64)), np.float64)
+    centred = max(part.largest_centred(z_ref),
+                  largest_centred_box(step, z_ref, lo, hi, settings, config.centred_budget_s))
+
+    all_verified = bool(np.all(verdicts == VERIFIED))
+    invariant = None
+    if all_verified:
+        invariant = bool(np.all(part.g_lo[leaves] >= lo) and np.all(part.g_hi[leaves] <= hi))
+    guarantee = None
+    if all_verified and invariant:
+        worst = float(np.max(part.bound[leaves]))
+        guarantee = (f"every start in the region converges, on the {dynamics} closed loop, to its one fixed point "
+                     f"in the region, exponentially: distances in the metric shrink by at least {worst:.4f} each step")
+
+    bad = leaves[verdicts == FALSIFIED]
+    worst_bad = bad[np.argsort(-part.rho_center[bad])][: config.counterexamples]
+    centres = 0.5 * (part.lo[worst_bad] + part.hi[worst_bad])
+    counter = [{"x": np.asarray(scaling.from_scaled(jnp.asarray(c))).tolist(), "rho": float(r)}
+               for c, r in zip(centres, part.rho_center[worst_bad])]
+
+    visited = None
+    if getattr(system, "has_true_dynamics", True) and hasattr(system, "step"):
+        visited = _visited_in_verified(system, policy, part, scaling, config)
+
+    result = Verification(
+        dynamics=dynamics, region_low=[float(v) for v in region.low], region_high=[float(v) for v in region.high],
+        verified_fraction=part.fraction(VERIFIED), falsified_fraction=part.fraction(FALSIFIED),
+        undecided_fraction=part.fraction(UNDECIDED), largest_centred_box=centred,
+        boxes={"verified": int(np.sum(verdicts == VERIFIED)), "falsified": int(np.sum(verdicts == FALSIFIED)),
+               "undecided": int(np.sum(verdicts == UNDECIDED))},
+        counterexamples=counter, forward_invariant=invariant, guarantee=guarantee, visited_in_verified=visited,
+        time_s={**timing, "total_s": time.perf_counter() - t0}, config=config.to_json())
+    return result, part
+
+
+def largest_centred_box(step, z_ref, lo, hi, settings: SearchSettings, budget_s: float,
+                        steps: int = 12) -> float:
+    """The largest s (found by bisection on s) such that the box z_ref +- s h, h the region's half-widths,
+    is verified whole by its own branch and bound within a share of ``budget_s``."""
+    h = 0.5 * (hi - lo)
+    edge = float(np.min(np.minimum(z_ref - lo, hi - z_ref) / h))
+    if edge <= 0:
+        return 0.0
+    each = dataclasses.replace(settings, budget_s=budget_s / steps, max_boxes=4096)
+    good, s = 0.0, edge
+    for _ in range(steps):
+        part, _ = search(step, z_ref - s * h, z_ref + s * h, each)
+        if np.all(part.verdict[part.leaves] == VERIFIED):
+            good = s
+            break
+        s *= 0.25
+    if good == 0.0:
+        return 0.0
+    top = min(edge, 4 * good)
+    for _ in range(4):  # refine between what held and what did not
+        mid = 0.5 * (good + top)
+        part, _ = search(step, z_ref - mid * h, z_ref + mid * h, each)
+        if np.all(part.verdict[part.leaves] == VERIFIED):
+            good = mid
+        else:
+            top = mid
+    return float(good)
+
+
+def _visited_in_verified(system, policy, part: Partition, scaling, config: VerifyConfig) -> float:
+    """The share of true closed-loop states (starts in X0, every step) that lie in verified boxes."""
+    from ..controllers import PolicyController
+    from ..evaluation import rollout
+
+    x0s = system.sample_initial(jax.random.PRNGKey(config.seed), config.starts)
+    traj = rollout(system.step, PolicyController(policy), x0s, system.horizon)
+    xs = traj.states.reshape(-1, system.n)
+    z = np.asarray(scaling.to_scaled(jnp.asarray(xs, jnp.float64)), np.float64)
+    leaf = part.locate(z)
+    ok = leaf >= 0
+    return float(np.mean(np.where(ok, part.verdict[np.maximum(leaf, 0)] == VERIFIED, False)))
