@@ -554,7 +554,7 @@ class _Interpreter:
 STRUCTURAL = frozenset({
     "reshape", "broadcast_in_dim", "concatenate", "slice", "squeeze", "transpose", "expand_dims", "gather",
     "scatter", "dynamic_slice", "dynamic_update_slice", "convert_element_type", "copy", "copy_p", "rev",
-    "reduce_sum", "select_n", "pad", "scatter-add", "scatter_add", "cumsum", "split",
+    "reduce_sum", "select_n", "pad", "scatter-add", "scatter_add", "cumsum", "split", "stack",
 })
 
 

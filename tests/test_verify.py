@@ -1,0 +1,168 @@
+"""Verified contraction (contractlearn.verify): soundness tests with known answers, at small sizes."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import contractlearn  # noqa: F401  (float64 on)
+from contractlearn.contraction import rate_from_parts
+from contractlearn.verify import ClosedLoop, Partition, SearchSettings, bounder, enclose, rate_bound, search
+from contractlearn.verify.branch import FALSIFIED, UNDECIDED, VERIFIED
+
+F64 = jnp.float64
+
+
+def _theta_const(theta):
+    return lambda z: jnp.asarray(theta, F64) + 0.0 * z[0]
+
+
+def test_linear_closed_loop_bound_is_the_exact_rate_on_any_box():
+    """x+ = A x with a constant Theta: rho = sigma_max(Theta A Theta^+) everywhere, and the bound is it."""
+    rng = np.random.default_rng(0)
+    n = 3
+    a = rng.normal(size=(n, n)) * 0.4
+    theta = np.concatenate([np.tanh(rng.normal(size=(n, n))), 0.1 * np.eye(n)])
+    exact = np.linalg.svd(theta @ a @ np.linalg.pinv(theta), compute_uv=False)[0]
+    loop = ClosedLoop(lambda z: jnp.asarray(a) @ z, _theta_const(theta), n)
+    for centre, radius in [(np.zeros(n), np.full(n, 1e-3)), (rng.normal(size=n), np.full(n, 0.7)),
+                           (rng.normal(size=n), rng.uniform(0.1, 3.0, n))]:
+        out = rate_bound(loop, jnp.asarray(centre), jnp.asarray(radius))
+        assert abs(float(out.bound) - exact) < 1e-6 * exact
+        # the image box of a linear map: A c +- |A| r, exactly
+        np.testing.assert_allclose(out.g_hi, a @ centre + np.abs(a) @ radius, rtol=1e-10, atol=1e-12)
+
+
+def _net(params, z):
+    """A small closed loop with everything the real ones use: tanh, silu, sin/cos, a division and a wrap."""
+    w1, b1, w2, wt = params
+    h = jax.nn.silu(w1 @ z + b1)
+    step = z + 0.3 * jnp.tanh(w2 @ h) + 0.05 * jnp.sin(z) * jnp.cos(z[::-1])
+    step = step / (1.5 + 0.25 * jnp.tanh(z) ** 2)
+    wrapped = jnp.where(step < 3.0, step, jnp.mod(step + math.pi, 2 * math.pi) - math.pi)
+    theta = jnp.concatenate([jnp.tanh((wt @ jnp.tanh(z)).reshape(2, 2)), 0.2 * jnp.eye(2)])
+    return wrapped, theta
+
+
+N_CASES = 25
+
+
+@settings(max_examples=N_CASES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31 - 1), log_r=st.floats(-4.0, -0.5))
+def test_bound_is_never_below_the_exact_rate_at_sampled_points(seed, log_r):
+    """Random small networks and boxes (25 cases): the bound on rho, and the enclosures of the values
+    and Jacobians, hold at 1000 points sampled in the box (corners included)."""
+    rng = np.random.default_rng(seed)
+    params = (rng.normal(size=(6, 2)), rng.normal(size=6), rng.normal(size=(2, 6)) * 0.5, rng.normal(size=(4, 2)))
+    params = tuple(jnp.asarray(p, F64) for p in params)
+    centre = jnp.asarray(rng.uniform(-1.5, 1.5, 2), F64)
+    radius = jnp.asarray(10 ** log_r * rng.uniform(0.3, 1.0, 2), F64)
+    bound, enc_g, enc_j = _bound_and_enclosures(params, centre, radius)
+    signs = jnp.asarray(rng.choice([-1.0, 1.0], size=(1000, 2)), F64)
+    u = jnp.asarray(rng.uniform(-1, 1, (1000, 2)), F64)
+    zs = centre + radius * jnp.where(jnp.arange(1000)[:, None] < 100, signs, u)
+    rho, gs, js = _exact(params, zs)
+    assert np.all(np.asarray(rho) <= float(bound) * (1 + 1e-9) + 1e-12)
+    for e, v in ((enc_g, gs), (enc_j, js)):
+        assert np.all(np.asarray(v) >= np.asarray(e.lo) - 1e-9) and np.all(np.asarray(v) <= np.asarray(e.hi) + 1e-9)
+
+
+@jax.jit
+def _bound_and_enclosures(params, centre, radius):
+    loop = ClosedLoop(lambda z: _net(params, z)[0], lambda z: _net(params, z)[1], 2)
+    g_enc, j_enc = enclose(lambda z: (loop.g(z), jax.jacfwd(loop.g)(z)), centre, radius)
+    return rate_bound(loop, centre, radius).bound, g_enc, j_enc
+
+
+@jax.jit
+def _exact(params, zs):
+    def one(z):
+        g = lambda w: _net(params, w)[0]  # noqa: E731
+        jac = jax.jacfwd(g)(z)
+        return rate_from_parts(_net(params, z)[1], _net(params, g(z))[1], jac), g(z), jac
+    return jax.vmap(one)(zs)
+
+
+def _partly_contracting():
+    """g(z) = (0.5 z1 + 0.4 z1^3, 0.5 z2), Theta constant: rho = max(|0.5 + 1.2 z1^2|, 0.5 ...) in the
+    metric; with Theta = [I; 0.1 I] scaled, rho(z) = 0.5 + 1.2 z1^2, below 1 exactly where |z1| < sqrt(5/12)."""
+    theta = np.concatenate([np.eye(2), 0.1 * np.eye(2)])
+    loop = ClosedLoop(lambda z: jnp.stack([0.5 * z[0] + 0.4 * z[0] ** 3, 0.5 * z[1]]), _theta_const(theta), 2)
+    exact = lambda z: 0.5 + 1.2 * z[0] ** 2  # noqa: E731
+    return loop, exact
+
+
+def test_branch_and_bound_verifies_inside_and_falsifies_outside_the_contracting_part():
+    loop, exact = _partly_contracting()
+    beta = 0.95
+    part, _ = search(bounder(loop, exact), np.array([-1.0, -1.0]), np.array([1.0, 1.0]),
+                     SearchSettings(beta=beta, budget_s=60.0, max_boxes=4000, batch=64))
+    leaves = part.leaves
+    edge = math.sqrt((beta - 0.5) / 1.2)  # rho <= beta exactly where |z1| <= edge
+    ver = leaves[part.verdict[leaves] == VERIFIED]
+    fal = leaves[part.verdict[leaves] == FALSIFIED]
+    assert ver.size and fal.size
+    assert np.all(np.maximum(np.abs(part.lo[ver, 0]), np.abs(part.hi[ver, 0])) <= edge + 1e-12)
+    centres = 0.5 * (part.lo[fal, 0] + part.hi[fal, 0])
+    assert np.all(np.abs(centres) >= math.sqrt(0.5 / 1.2) - 1e-12)
+    # most of the contracting strip is found: |z1| < edge is edge of the width
+    assert part.fraction(VERIFIED) > 0.8 * edge
+    assert part.fraction(VERIFIED) + part.fraction(FALSIFIED) + part.fraction(UNDECIDED) == pytest.approx(1.0)
+    # the largest verified box centred at 0 reaches to the strip's edge (in units of the half-width 1)
+    assert 0.8 * edge < part.largest_centred(np.zeros(2)) <= edge + 1e-12
+
+
+def test_partition_locates_states_and_measures_the_centred_box():
+    part = Partition.root([0.0, 0.0], [4.0, 2.0])
+    kids = part.split(np.array([0]), np.array([0]))           # x < 2 | x > 2
+    part.verdict[kids] = [VERIFIED, FALSIFIED]
+    np.testing.assert_array_equal(part.locate(np.array([[1.0, 1.0], [3.0, 0.5], [5.0, 1.0]])), [kids[0], kids[1], -1])
+    assert part.fraction(VERIFIED) == pytest.approx(0.5)
+    # centred at (1, 1), half-widths (2, 1): the falsified half starts 1 away in x, i.e. 0.5 half-widths;
+    # the region's edge is 0.5 half-widths away in x as well (and 1 in y)
+    assert part.largest_centred(np.array([1.0, 1.0])) == pytest.approx(0.5)
+    assert part.largest_centred(np.array([3.0, 1.0])) == 0.0
+
+
+def test_verify_region_file_errors_name_the_file_and_field(tmp_path):
+    from contractlearn.errors import InputError
+    from contractlearn.systems import make_system
+    from contractlearn.verify.command import _region
+
+    system = make_system("pendulum")
+    bad = tmp_path / "box.json"
+    bad.write_text(json.dumps({"low": [0, 0, 0], "high": [1, 1, 1, 1]}))
+    with pytest.raises(InputError, match="box.json: field 'low'.*4 numbers"):
+        _region(str(bad), system)
+    bad.write_text(json.dumps({"low": [0, 0, 0, 0], "high": [1, 1, 1, 9]}))
+    with pytest.raises(InputError, match="inside the state box"):
+        _region(str(bad), system)
+    assert _region("x0", system) is system.initial_box
+
+
+@pytest.mark.parametrize("name", ["tanh", "logistic", "silu", "sin", "cos", "exp", "log", "sqrt"])
+def test_elementwise_ranges_contain_the_function_and_its_slope(name):
+    """Each rule's range of phi and of phi' over [l, u] holds at 2001 points of every interval, and is
+    tight: it is reached within the sampling resolution (silu's minimum at -1.278 included)."""
+    from contractlearn.verify.enclosure import ELEMENTWISE
+
+    phi, rng_, drng = ELEMENTWISE[name]
+    rng = np.random.default_rng(1)
+    low = 0.01 if name in ("log", "sqrt") else -6.0
+    ends = np.sort(rng.uniform(low, 6.0, (200, 2)), axis=1)
+    ends[0] = [-3.0, 0.0] if low < 0 else [0.5, 2.0]
+    lo, hi = jnp.asarray(ends[:, 0]), jnp.asarray(ends[:, 1])
+    pts = lo[:, None] + (hi - lo)[:, None] * jnp.linspace(0.0, 1.0, 2001)[None]
+    vals = phi(pts)
+    slopes = jax.vmap(jax.vmap(jax.grad(phi)))(pts)
+    for (a, b), v in ((rng_(lo, hi), vals), (drng(lo, hi), slopes)):
+        assert np.all(np.asarray(v.min(1)) >= np.asarray(a) - 1e-12)
+        assert np.all(np.asarray(v.max(1)) <= np.asarray(b) + 1e-12)
+        assert np.all(np.asarray(v.min(1)) - np.asarray(a) < 1e-3) and np.all(np.asarray(b) - np.asarray(v.max(1)) < 1e-3)
