@@ -21,6 +21,8 @@ SECTIONS = {
     "contractlearn.methods": ["Method", "PolicyMethod", "MPCMethod", "CQLMethod", "get", "from_cli"],
     "contractlearn.lipschitz": ["SampledMax", "ReverseWeibullUpper", "NaiveBound"],
     "contractlearn.certify": ["CertifyConfig", "Certificate", "certify"],
+    "contractlearn.verify": ["VerifyConfig", "Verification", "verify_policy", "ClosedLoop", "rate_bound", "enclose",
+                             "Enclosure", "Partition", "SearchSettings", "bounder", "search"],
     "contractlearn.envs": ["ContractLearnEnv", "policy_actor"],
     "contractlearn.export": ["export_numpy", "verify_numpy", "as_float64"],
     "contractlearn.export.onnx_graph": ["export_onnx", "verify_onnx"],

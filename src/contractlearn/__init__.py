@@ -37,6 +37,7 @@ _LAZY = {
     "ILQRDataConfig": "data.generate", "generate_dataset": "data.generate",
     "MPCConfig": "mpc", "MPCController": "mpc", "LQRTerminal": "mpc", "WeightTerminal": "mpc",
     "CertifyConfig": "certify", "Certificate": "certify", "certify": "certify",
+    "VerifyConfig": "verify", "Verification": "verify", "verify_policy": "verify",
     "StudyConfig": "study", "run_study": "study", "RunFolder": "study",
     "data_view": "equilibrium", "estimate_u_ref": "equilibrium", "EquilibriumEstimate": "equilibrium",
 }
