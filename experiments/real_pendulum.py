@@ -40,9 +40,8 @@ def cards():
     return {
         "cos_sin": {**common, "name": "pendulum_cos_sin", "state_box": {"low": [-1.05, -1.05, -speed],
                                                                         "high": [1.05, 1.05, speed]},
-                    # X0 as the angle card's: omega within +-1 (theta: where the data start, once the
-                    # pair is an angle); without it X0 would take omega over all of X, +-8.5 rad/s
-                    "initial_box": {"low": [-1.0, -1.0, -1.0], "high": [1.0, 1.0, 1.0]},
+                    # X0 as the angle card's: cos theta >= cos 2.5 is |theta| <= 2.5 rad, and omega within +-1
+                    "initial_box": {"low": [math.cos(2.5), -1.0, -1.0], "high": [1.0, 1.0, 1.0]},
                     "x_ref": [1.0, 0.0, 0.0], "circle_pairs": [[0, 1]]},
         "angle": {**common, "name": "pendulum_angle", "state_box": {"low": [-math.pi, -speed], "high": [math.pi, speed]},
                   "initial_box": {"low": [-2.5, -1.0], "high": [2.5, 1.0]}, "x_ref": [0.0, 0.0],

@@ -64,3 +64,29 @@ def test_a_card_can_declare_pairs_and_bad_pairs_name_the_field(tmp_path):
         DataSystem.from_card({**card, "circle_pairs": [[0, 0]]})
     with pytest.raises(InputError, match="circle_pairs"):
         DataSystem.from_card({**card, "circle_pairs": [[0, 5]]})
+
+
+def test_a_pair_box_that_cuts_the_circle_cuts_the_angle_of_x0(tmp_path):
+    """X0 of cos theta in [cos 2.5, 1] is |theta| <= 2.5: the converted X0 is that arc, cut to where the
+    data start; a pair box of the whole circle leaves the data's range."""
+    import json
+
+    from contractlearn.systems import make_system
+
+    path = write_pendulum_csv(tmp_path / "cs.csv", torque_limited_pendulum(episodes=24, steps=40, start_angle=3.1))
+    base = {"state_box": {"low": [-1.05, -1.05, -9], "high": [1.05, 1.05, 9]}, "control_box": {"low": [-2], "high": [2]},
+            "x_ref": [1, 0, 0], "circle_pairs": [[0, 1]], "dt": 0.05}
+    cards = {"arc": {"low": [math.cos(2.5), -1, -1], "high": [1, 1, 1]}, "circle": {"low": [-1, -1, -1], "high": [1, 1, 1]}}
+    first_angles = np.array([(th[0] + math.pi) % (2 * math.pi) - math.pi
+                             for th, _, _ in torque_limited_pendulum(episodes=24, steps=40, start_angle=3.1)])
+    for name, x0 in cards.items():
+        card = tmp_path / f"{name}.json"
+        card.write_text(json.dumps({**base, "initial_box": x0}))
+        checked = open_dataset(path, str(card), make_system, data_only=True, accept_reference=True)
+        low, high = np.asarray(checked.system.initial_box.low), np.asarray(checked.system.initial_box.high)
+        want_low, want_high = first_angles.min(), first_angles.max()
+        if name == "arc":
+            want_low, want_high = max(want_low, -2.5), min(want_high, 2.5)
+        assert low[0] == pytest.approx(want_low, abs=1e-3) and high[0] == pytest.approx(want_high, abs=1e-3)
+        np.testing.assert_allclose([low[1], high[1]], [-1, 1])
+    assert first_angles.min() < -2.5 or first_angles.max() > 2.5  # the data start beyond the arc: the cut shows

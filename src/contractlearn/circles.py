@@ -143,6 +143,19 @@ def to_angle_coordinates(dataset, system, pairs) -> tuple[object, object]:
     states, next_states = coords.to_state(dataset.states), coords.to_state(dataset.next_states)
     firsts = np.stack([states[s.start] for s in dataset.episode_slices])
 
+    def allowed_arc(b, angle_low, angle_high):
+        """Where the data start, cut to the angles whose (cos, sin) lie in the pair's box: a card's X0 of
+        cos in [cos 2.5, 1] means |theta| <= 2.5."""
+        theta = np.linspace(-np.pi, np.pi, 20001)
+        low, high = np.asarray(b.low, np.float64), np.asarray(b.high, np.float64)
+        out_low, out_high = np.array(angle_low, np.float64), np.array(angle_high, np.float64)
+        for k, (ci, si) in enumerate(coords.pairs):
+            inside = theta[(np.cos(theta) >= low[ci]) & (np.cos(theta) <= high[ci])
+                           & (np.sin(theta) >= low[si]) & (np.sin(theta) <= high[si])]
+            if inside.size and not (inside[0] <= -np.pi + 1e-3 and inside[-1] >= np.pi - 1e-3):  # an arc, not the circle
+                out_low[k], out_high[k] = max(out_low[k], inside[0]), min(out_high[k], inside[-1])
+        return out_low, out_high
+
     def box(b, angle_low, angle_high):
         low, high = np.asarray(b.low, np.float64)[kept], np.asarray(b.high, np.float64)[kept]
         low[angles], high[angles] = angle_low, angle_high
@@ -154,7 +167,8 @@ def to_angle_coordinates(dataset, system, pairs) -> tuple[object, object]:
         "n": coords.n,
         "state_names": list(coords.names(system.state_names)),
         "state_box": box(system.state_box, -np.pi, np.pi),
-        "initial_box": box(system.initial_box, firsts[:, angles].min(0), firsts[:, angles].max(0)),
+        "initial_box": box(system.initial_box, *allowed_arc(system.initial_box, firsts[:, angles].min(0),
+                                                            firsts[:, angles].max(0))),
         "x_ref": np.asarray(coords.to_state(np.asarray(system.x_ref, np.float64))).tolist(),
         "angle_indices": sorted({remap[i] for i in system.angle_indices if i in remap} | set(angles)),
         "position_indices": [remap[i] for i in system.position_indices if i in remap],
