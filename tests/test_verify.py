@@ -166,3 +166,26 @@ def test_elementwise_ranges_contain_the_function_and_its_slope(name):
         assert np.all(np.asarray(v.min(1)) >= np.asarray(a) - 1e-12)
         assert np.all(np.asarray(v.max(1)) <= np.asarray(b) + 1e-12)
         assert np.all(np.asarray(v.min(1)) - np.asarray(a) < 1e-3) and np.all(np.asarray(b) - np.asarray(v.max(1)) < 1e-3)
+
+
+def test_the_car_admits_no_verified_box_at_its_reference():
+    """Brockett: no smooth static feedback makes the car's x_r exponentially stable. With x_r a fixed point
+    (u(x_r) = u_r), the lateral position's row of the true closed loop's Jacobian is e_y whatever the
+    policy, so J has the eigenvalue 1 and rho(x_r) >= 1 in any metric: no box holding x_r verifies."""
+    from contractlearn.policy import ContractionMetric, Policy
+    from contractlearn.systems import make_system
+    from contractlearn.verify.verify import closed_loop_of
+
+    system = make_system("car")
+    policy = Policy(system, key=jax.random.PRNGKey(0))
+    metric = ContractionMetric(system, key=jax.random.PRNGKey(1))
+    loop, exact = closed_loop_of(system, None, policy, metric, "true")
+    z_ref = jnp.asarray(metric.scaling.to_scaled(system.x_ref), F64)
+    jac = np.asarray(jax.jacfwd(loop.g)(z_ref))
+    lateral = system.state_names.index("p_y")
+    np.testing.assert_allclose(jac[lateral], np.eye(system.n)[lateral], atol=1e-9)
+    assert float(exact(z_ref)) >= 1 - 1e-6
+    assert float(rate_bound(loop, z_ref, jnp.full(system.n, 1e-4)).bound) >= 1.0
+    part, _ = search(bounder(loop, exact), np.asarray(z_ref) - 0.05, np.asarray(z_ref) + 0.05,
+                     SearchSettings(budget_s=20.0, max_boxes=256, batch=64))
+    assert part.verdict[part.locate(np.asarray(z_ref)[None])[0]] != VERIFIED

@@ -95,5 +95,9 @@ class DoublePendulum(AbstractSystem):
         h2 = -self.m2 * self.l1 * self.l2 * s * dq[0] ** 2 + self.m2 * GRAVITY * self.l2 * jnp.sin(q[1])
         tau = self.tau_max * jnp.tanh(u)
         rhs = jnp.stack([tau[0] - tau[1], tau[1]]) - jnp.stack([h1, h2])
-        ddq = jnp.linalg.solve(self.mass_matrix(q), rhs)
+        # the 2x2 solve written out (Cramer's rule): the same numbers to rounding, and only elementwise
+        # operations, which contractlearn.verify can enclose (an LU factorisation it cannot)
+        mm = self.mass_matrix(q)
+        det = mm[0, 0] * mm[1, 1] - mm[0, 1] * mm[1, 0]
+        ddq = jnp.stack([mm[1, 1] * rhs[0] - mm[0, 1] * rhs[1], mm[0, 0] * rhs[1] - mm[1, 0] * rhs[0]]) / det
         return jnp.concatenate([dq, ddq])
