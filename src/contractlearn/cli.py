@@ -10,27 +10,17 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from .console import console, print_certificate, progress_bar as _progress, results_table, run_app
+from .console import SYSTEM_HELP, console, print_certificate, progress_bar as _progress, results_table, run_app, system_option
 from .methods import CONTRACTION, CONTRACTION_RATE, CQL, LOSSES, POLICIES
+from .export.command import export as export_command
 from .verify.command import verify as verify_command
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Learn contraction policies, with honest certificates, from offline robot data.")
 
 
-SYSTEM_HELP = "car, drone, pendulum, an import path pkg.module:name, a file robots.py:name, or a system card .json"
-
-
 ACCEPT_REFERENCE = typer.Option(False, "--accept-reference", help="with --data and no system card: run on the "
                                 "inferred reference even where its check against the data fails")
-
-
-def _system(spec: str):
-    from .systems import make_system
-    try:
-        return make_system(spec)
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc), param_hint="--system") from None
 
 
 def _load_dataset(data: Path, system: Optional[str], *, required: bool = True, data_only: bool = False,
@@ -38,7 +28,7 @@ def _load_dataset(data: Path, system: Optional[str], *, required: bool = True, d
     """The data set and its system (:func:`contractlearn.data.resolve.open_dataset`), its notes printed."""
     from .data.resolve import open_dataset
 
-    checked = open_dataset(data, system, _system, required=required, data_only=data_only,
+    checked = open_dataset(data, system, system_option, required=required, data_only=data_only,
                            accept_reference=accept_reference)
     for note in checked.notes:
         console.print(f"[yellow]note:[/yellow] {escape(note)}")
@@ -61,7 +51,7 @@ def data(
     """Generate offline data with batched iLQR on the true dynamics."""
     from .data.generate import ILQRDataConfig, generate_dataset
 
-    sys_ = _system(system)
+    sys_ = system_option(system)
     with _progress() as bar:
         task = bar.add_task(f"iLQR {system}", total=episodes, info="")
         ds = generate_dataset(sys_, ILQRDataConfig(episodes=episodes, seed=seed), checkpoint_dir=out,
@@ -240,62 +230,8 @@ def certify(
         doc[name] = cert.to_json()
         write_json(folder.certificate, doc)
         print_certificate(name, cert, [c.kind for c in CHOICES])
-    console.print(f"wrote {folder.certificate}")
-
-
-@app.command()
-def export(
-    run: Path = typer.Option(..., help="a system folder of `reproduce`, or a `train` output folder"),
-    policy: str = typer.Option(CONTRACTION_RATE.name, help="with a reproduce folder: a policy method ("
-                                                          + ", ".join(POLICIES) + ")"),
-    format: str = typer.Option("numpy", help="numpy (dependency-free weights plus a NumPy forward function) or "
-                                             "onnx (a policy.onnx graph; the onnx extra)"),
-    out: Optional[Path] = typer.Option(None, help="output folder (default RUN/export/POLICY)"),
-    system: Optional[str] = typer.Option(None, help=SYSTEM_HELP + " (default: the run's)"),
-    with_metric: bool = typer.Option(True, "--metric/--no-metric", help="export Theta(x) beside u(x) where the "
-                                                                        "policy has a metric"),
-    precision: str = typer.Option("float64", help="onnx: float64 (as contractlearn's controllers run the policy, "
-                                                  "which the study evaluated) or float32 (as the networks train)"),
-):
-    """Export a trained policy (and its metric) for deployment without JAX or contractlearn."""
-    import numpy as np
-    import jax
-
-    from .export import export_numpy, verify_numpy
-    from .policy import load_policy
-    from .checkpoint import read_header
-    from .study import RunFolder
-
-    if format not in ("numpy", "onnx"):
-        raise typer.BadParameter(f"expected numpy or onnx, got {format!r}", param_hint="--format")
-    if precision not in ("float32", "float64"):
-        raise typer.BadParameter(f"expected float32 or float64, got {precision!r}", param_hint="--precision")
-    folder = RunFolder(run)
-    path, label = folder.policy_file(policy)
-    sys_ = _system(system) if system else folder.load_system()
-    if sys_ is None:
-        name = read_header(path, kind="policy").get("system")
-        if not name:
-            raise typer.BadParameter("the policy names no system; pass one", param_hint="--system")
-        sys_ = _system(name)
-    pol, met, header = load_policy(path, sys_)
-    met = met if with_metric else None
-    target = out or folder.export(label)
-    if format == "onnx":
-        from .export.onnx_graph import export_onnx, verify_onnx
-
-        file = export_onnx(pol, target / "policy.onnx", met, dtype=np.dtype(precision))
-        check = verify_onnx(file, pol, met, np.asarray(sys_.state_box.sample(jax.random.PRNGKey(0), 2048)))
-        theta = f", Theta by {check['theta_max_abs_diff']:.2g}" if "theta_max_abs_diff" in check else ""
-        console.print(f"wrote {file}; run by onnxruntime on 2048 states of X it differs from the {precision} JAX "
-                      f"policy by {check['u_max_abs_diff']:.2g} in u{theta}")
-        return
-    export_numpy(pol, target, met, info={"system": sys_.describe(), "source": str(path)})
-    check = verify_numpy(target, pol, met, np.asarray(sys_.state_box.sample(jax.random.PRNGKey(0), 1024)))
-    console.print(f"wrote {target / 'policy.npz'} and {target / 'policy_numpy.py'}; on 1024 states of X the NumPy "
-                  f"policy differs from the policy as contractlearn's controllers run it (float64) by "
-                  f"{check['u_vs_float64_jax']:.2g}, and from its float32 training-time evaluation by "
-                  f"{check['u_vs_float32_jax']:.2g} (float32 rounding)")
+    console.print(f"wrote {folder.certificate}. Its rates are sampled; `contractlearn verify --run {run}` bounds "
+                  "rho soundly over boxes")
 
 
 @app.command()
@@ -348,7 +284,7 @@ def reproduce(
         names = ["car", "drone", "pendulum"] if system == "all" else [system]
         spec = None
         for n in names:
-            _system(n)
+            system_option(n)
     if address is not None and executor != "ray":
         raise typer.BadParameter("--address needs --executor ray", param_hint="--address")
     try:
@@ -392,6 +328,7 @@ def reproduce(
 
 
 app.command("verify")(verify_command)
+app.command("export")(export_command)
 
 
 def main() -> None:

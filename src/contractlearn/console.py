@@ -81,3 +81,17 @@ def run_app(app) -> None:
                       "Files written before this point are complete and kept; nothing half-written was left.",
                       soft_wrap=True)
         sys.exit(3)
+
+
+SYSTEM_HELP = "car, drone, pendulum, an import path pkg.module:name, a file robots.py:name, or a system card .json"
+
+
+def system_option(spec: str):
+    """The system a command-line spec names; a bad spec is a usage error on --system."""
+    import typer
+
+    from .systems import make_system
+    try:
+        return make_system(spec)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--system") from None

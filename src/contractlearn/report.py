@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -189,8 +190,27 @@ def write_report(out: Path, results: StudyResult, config, system_notes: dict[str
              "than 90% of its starts are.", ""]
     for name, r in results.systems.items():
         lines += _system_section(name, r, system_notes.get(name, ""))
+        lines += verified_section(Path(out) / name)
     lines.append(f"Total wall time: {results.timings_s['total']:.0f} s.")
     write_text(Path(out) / "report.md", "\n".join(lines) + "\n")
+
+
+def verified_section(folder: Path) -> list[str]:
+    """What ``contractlearn verify`` found for this system (its ``verification.json``), or how to run it."""
+    path = Path(folder) / "verification.json"
+    lines = ["### Verified (docs/certificate.md)", ""]
+    if not path.exists():
+        return lines + [f"Not run. `contractlearn verify --run {folder}` bounds rho soundly over boxes of X0; the "
+                        "rates above are sampled.", ""]
+    doc = json.loads(path.read_text())
+    lines += ["| policy / closed loop | verified | falsified | undecided | largest verified box at x_r | "
+              "visited states in verified boxes | guarantee |", "|---|---|---|---|---|---|---|"]
+    for key, v in doc.items():
+        visited = "-" if v.get("visited_in_verified") is None else f"{v['visited_in_verified']:.1%}"
+        lines.append(f"| {key} | {v['verified_fraction']:.2%} | {v['falsified_fraction']:.2%} | "
+                     f"{v['undecided_fraction']:.2%} | {v['largest_centred_box']:.3g} | {visited} | "
+                     f"{v['guarantee'] or 'none'} |")
+    return lines + ["", "Shares are of X0's volume; the centred box is a fraction of X0's half-widths.", ""]
 
 
 def _equilibrium_text(eq: dict) -> list[str]:

@@ -47,7 +47,10 @@ class Car(AbstractSystem):
     parameter_shifts: ClassVar = (("steering-0.8", (("steering_gain", 0.8),)),)
     report_note: ClassVar[str] = (
         "The car is nonholonomic: no smooth static feedback drives it to a point (Brockett), so the "
-        "full-state error plateaus; the position error is shown beside it.")
+        "full-state error plateaus; the position error is shown beside it. For the same reason no box holding "
+        "x_r can be verified to contract: contraction there would make x_r exponentially stable. At x_r the "
+        "lateral position's row of the closed loop's Jacobian is e_y whatever the policy, so rho(x_r) >= 1 "
+        "in every metric.")
 
     def vector_field(self, x, u):
         _, _, theta, v = x

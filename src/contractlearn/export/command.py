@@ -1,0 +1,65 @@
+"""The ``contractlearn export`` command (registered by :mod:`contractlearn.cli`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from ..console import SYSTEM_HELP, console, system_option
+from ..methods import CONTRACTION_RATE, POLICIES
+
+
+def export(
+    run: Path = typer.Option(..., help="a system folder of `reproduce`, or a `train` output folder"),
+    policy: str = typer.Option(CONTRACTION_RATE.name, help="with a reproduce folder: a policy method ("
+                                                          + ", ".join(POLICIES) + ")"),
+    format: str = typer.Option("numpy", help="numpy (dependency-free weights plus a NumPy forward function) or "
+                                             "onnx (a policy.onnx graph; the onnx extra)"),
+    out: Optional[Path] = typer.Option(None, help="output folder (default RUN/export/POLICY)"),
+    system: Optional[str] = typer.Option(None, help=SYSTEM_HELP + " (default: the run's)"),
+    with_metric: bool = typer.Option(True, "--metric/--no-metric", help="export Theta(x) beside u(x) where the "
+                                                                        "policy has a metric"),
+    precision: str = typer.Option("float64", help="onnx: float64 (as contractlearn's controllers run the policy, "
+                                                  "which the study evaluated) or float32 (as the networks train)"),
+):
+    """Export a trained policy (and its metric) for deployment without JAX or contractlearn."""
+    import numpy as np
+    import jax
+
+    from . import export_numpy, verify_numpy
+    from ..policy import load_policy
+    from ..checkpoint import read_header
+    from ..study import RunFolder
+
+    if format not in ("numpy", "onnx"):
+        raise typer.BadParameter(f"expected numpy or onnx, got {format!r}", param_hint="--format")
+    if precision not in ("float32", "float64"):
+        raise typer.BadParameter(f"expected float32 or float64, got {precision!r}", param_hint="--precision")
+    folder = RunFolder(run)
+    path, label = folder.policy_file(policy)
+    sys_ = system_option(system) if system else folder.load_system()
+    if sys_ is None:
+        name = read_header(path, kind="policy").get("system")
+        if not name:
+            raise typer.BadParameter("the policy names no system; pass one", param_hint="--system")
+        sys_ = system_option(name)
+    pol, met, header = load_policy(path, sys_)
+    met = met if with_metric else None
+    target = out or folder.export(label)
+    if format == "onnx":
+        from .onnx_graph import export_onnx, verify_onnx
+
+        file = export_onnx(pol, target / "policy.onnx", met, dtype=np.dtype(precision))
+        check = verify_onnx(file, pol, met, np.asarray(sys_.state_box.sample(jax.random.PRNGKey(0), 2048)))
+        theta = f", Theta by {check['theta_max_abs_diff']:.2g}" if "theta_max_abs_diff" in check else ""
+        console.print(f"wrote {file}; run by onnxruntime on 2048 states of X it differs from the {precision} JAX "
+                      f"policy by {check['u_max_abs_diff']:.2g} in u{theta}")
+        return
+    export_numpy(pol, target, met, info={"system": sys_.describe(), "source": str(path)})
+    check = verify_numpy(target, pol, met, np.asarray(sys_.state_box.sample(jax.random.PRNGKey(0), 1024)))
+    console.print(f"wrote {target / 'policy.npz'} and {target / 'policy_numpy.py'}; on 1024 states of X the NumPy "
+                  f"policy differs from the policy as contractlearn's controllers run it (float64) by "
+                  f"{check['u_vs_float64_jax']:.2g}, and from its float32 training-time evaluation by "
+                  f"{check['u_vs_float32_jax']:.2g} (float32 rounding)")
