@@ -90,3 +90,33 @@ def test_a_pair_box_that_cuts_the_circle_cuts_the_angle_of_x0(tmp_path):
         assert low[0] == pytest.approx(want_low, abs=1e-3) and high[0] == pytest.approx(want_high, abs=1e-3)
         np.testing.assert_allclose([low[1], high[1]], [-1, 1])
     assert first_angles.min() < -2.5 or first_angles.max() > 2.5  # the data start beyond the arc: the cut shows
+
+
+def test_exported_policies_read_the_observations(tmp_path):
+    """NumPy and ONNX exports of a policy trained in angle coordinates take the robot's (cos, sin, omega)
+    and agree with ObservationPolicy, also for angles near +-pi (where atan2 changes branch)."""
+    import jax
+
+    from contractlearn.export import export_numpy, verify_numpy
+    from contractlearn.export import runtime
+    from contractlearn.policy import ContractionMetric, Policy
+
+    path = write_pendulum_csv(tmp_path / "cs.csv", torque_limited_pendulum(episodes=12, steps=60))
+    system = open_dataset(path, None, None, data_only=True, accept_reference=True).system
+    policy = Policy(system, key=jax.random.PRNGKey(0))
+    policy = jax.tree_util.tree_map(lambda a: a * 30 if hasattr(a, "ndim") and a.ndim == 2 else a, policy)  # not flat
+    metric = ContractionMetric(system, key=jax.random.PRNGKey(1))
+    states = np.stack([np.concatenate([np.linspace(-math.pi, math.pi - 1e-9, 400), [math.pi - 1e-6, -math.pi]]),
+                       np.linspace(-3, 3, 402)], axis=1)
+    export_numpy(policy, tmp_path / "np", metric, observation=system.observation)
+    check = verify_numpy(tmp_path / "np", policy, metric, states, system.observation)
+    assert check["u_vs_float64_jax"] < 1e-12 and check["theta_vs_float64_jax"] < 1e-12
+    exported = runtime.load(tmp_path / "np" / "policy.npz")
+    obs = system.observation.to_observation(states)
+    np.testing.assert_allclose(exported.state(obs)[:, 1], states[:, 1])
+    assert np.ptp(exported(obs)) > 0.1  # the policy is not constant, so the comparison means something
+    onnx_graph = pytest.importorskip("contractlearn.export.onnx_graph")
+    pytest.importorskip("onnxruntime")
+    file = onnx_graph.export_onnx(policy, tmp_path / "p.onnx", metric, observation=system.observation)
+    check = onnx_graph.verify_onnx(file, policy, metric, states, system.observation)
+    assert check["u_max_abs_diff"] < 1e-12 and check["theta_max_abs_diff"] < 1e-12

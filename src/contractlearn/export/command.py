@@ -47,18 +47,22 @@ def export(
         sys_ = system_option(name)
     pol, met, header = load_policy(path, sys_)
     met = met if with_metric else None
+    obs = getattr(sys_, "observation", None)  # a policy trained in angles of (cos, sin) observations reads them
+    if obs is not None:
+        console.print(f"the exported policy reads the {obs.n_obs} observations: each (cos, sin) pair {list(obs.pairs)} "
+                      "becomes its angle inside it")
     target = out or folder.export(label)
     if format == "onnx":
         from .onnx_graph import export_onnx, verify_onnx
 
-        file = export_onnx(pol, target / "policy.onnx", met, dtype=np.dtype(precision))
-        check = verify_onnx(file, pol, met, np.asarray(sys_.state_box.sample(jax.random.PRNGKey(0), 2048)))
+        file = export_onnx(pol, target / "policy.onnx", met, dtype=np.dtype(precision), observation=obs)
+        check = verify_onnx(file, pol, met, np.asarray(sys_.state_box.sample(jax.random.PRNGKey(0), 2048)), obs)
         theta = f", Theta by {check['theta_max_abs_diff']:.2g}" if "theta_max_abs_diff" in check else ""
         console.print(f"wrote {file}; run by onnxruntime on 2048 states of X it differs from the {precision} JAX "
                       f"policy by {check['u_max_abs_diff']:.2g} in u{theta}")
         return
-    export_numpy(pol, target, met, info={"system": sys_.describe(), "source": str(path)})
-    check = verify_numpy(target, pol, met, np.asarray(sys_.state_box.sample(jax.random.PRNGKey(0), 1024)))
+    export_numpy(pol, target, met, info={"system": sys_.describe(), "source": str(path)}, observation=obs)
+    check = verify_numpy(target, pol, met, np.asarray(sys_.state_box.sample(jax.random.PRNGKey(0), 1024)), obs)
     console.print(f"wrote {target / 'policy.npz'} and {target / 'policy_numpy.py'}; on 1024 states of X the NumPy "
                   f"policy differs from the policy as contractlearn's controllers run it (float64) by "
                   f"{check['u_vs_float64_jax']:.2g}, and from its float32 training-time evaluation by "

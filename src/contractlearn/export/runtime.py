@@ -7,6 +7,10 @@ This file is copied verbatim beside ``policy.npz`` by ``contractlearn export --f
     u = policy(x)             # x: [n] or [B, n] in the system's units; u in the control box U
     theta = policy.metric(x)  # Theta(x), [2n, n] (or [B, 2n, n]), if a metric was exported
 
+A policy trained on (cos, sin) observations in angle coordinates (docs/byo.md) is exported to read
+the observations: ``policy(o)`` takes the robot's observation vector, and ``policy.state(o)`` is the
+state it turns it into (each (cos, sin) pair an angle atan2(sin, cos)).
+
 The forward pass runs in float64 by default (``load(path, dtype=np.float32)`` for float32). The
 trained networks run in float32 inside contractlearn, whose rounding (about 1e-5 on u for widths of
 128) is larger than the difference between this file and the same network evaluated in float64.
@@ -42,14 +46,27 @@ class NumpyPolicy:
         self.layers = [(get(f"policy_w{i}"), get(f"policy_b{i}")) for i in range(header["policy_layers"])]
         self.metric_layers = [(get(f"metric_w{i}"), get(f"metric_b{i}")) for i in range(header.get("metric_layers", 0))]
         self.exact_equilibrium = bool(header["exact_equilibrium"])
+        self.observation = header.get("observation")  # {"n_obs", "pairs"}: the input is an observation
+
+    def state(self, o):
+        """The state of an observation: each (cos, sin) pair becomes atan2(sin, cos); the identity
+        for a policy exported on states."""
+        o = np.asarray(o, dtype=self.dtype)
+        if not self.observation:
+            return o
+        sin_of = {int(c): int(s) for c, s in self.observation["pairs"]}
+        dropped = set(sin_of.values())
+        cols = [np.arctan2(o[..., sin_of[i]], o[..., i]) if i in sin_of else o[..., i]
+                for i in range(int(self.observation["n_obs"])) if i not in dropped]
+        return np.stack(cols, axis=-1)
 
     def _scaled(self, x):
-        return (np.asarray(x, dtype=self.dtype) - self.x_center) / self.x_half
+        return (self.state(x) - self.x_center) / self.x_half
 
     def raw(self, x):
         v = _mlp(self.layers, self._scaled(x))
         if self.exact_equilibrium:
-            v = v - _mlp(self.layers, self._scaled(self.x_ref))
+            v = v - _mlp(self.layers, (self.x_ref - self.x_center) / self.x_half)
         return v + self.v_ref
 
     def __call__(self, x):
@@ -59,7 +76,8 @@ class NumpyPolicy:
         if not self.metric_layers:
             raise ValueError("no contraction metric was exported with this policy")
         n = self.x_center.shape[0]
-        a = _mlp(self.metric_layers, self._scaled(x)).reshape(np.shape(x)[:-1] + (n, n))
+        z = self._scaled(x)
+        a = _mlp(self.metric_layers, z).reshape(np.shape(z)[:-1] + (n, n))
         low = self.header["metric_w_lb"] * np.broadcast_to(np.eye(n, dtype=self.dtype), a.shape)
         return np.concatenate([self.header["metric_gamma"] * np.tanh(a), low], axis=-2)
 
