@@ -47,9 +47,9 @@ def plot_slices(part: Partition, z_ref, scaling, state_names, path: str | Path, 
         ax.set_xlabel(state_names[i])
         ax.set_ylabel(state_names[j])
     handles = [Rectangle((0, 0), 1, 1, color=COLOURS[v]) for v in NAMES]
-    fig.legend(handles, list(NAMES.values()), loc="upper right", ncol=3, fontsize=8)
+    fig.legend(handles, list(NAMES.values()), loc="lower center", ncol=3, fontsize=8, frameon=False)
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout(rect=(0, 0, 1, 0.9))
+    fig.tight_layout(rect=(0, 0.07, 1, 0.93))
     path = Path(path)
     with atomic_path(path, ".png") as tmp:
         fig.savefig(tmp, dpi=110, format="png")
