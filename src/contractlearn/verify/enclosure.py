@@ -190,7 +190,7 @@ def _pow_range(k):
     return rng
 
 
-def _positive_only(rng, fn_name):  # fn_name: for reading
+def _positive_only(rng):
     def out(lo, hi):
         a, b = rng(jnp.where(lo > 0, lo, jnp.nan), hi)
         return jnp.where(lo > 0, a, -INF), jnp.where(lo > 0, b, INF)
@@ -206,10 +206,10 @@ ELEMENTWISE: dict[str, tuple[Callable, Callable, Callable]] = {
     "sin": (jnp.sin, _sin_range, _cos_range),
     "cos": (jnp.cos, _cos_range, _neg_range(_sin_range)),
     "exp": (jnp.exp, _monotone(jnp.exp), _monotone(jnp.exp)),
-    "log": (jnp.log, _positive_only(_monotone(jnp.log), "log"),
-            _positive_only(lambda lo, hi: (1.0 / hi, 1.0 / lo), "log'")),
-    "sqrt": (jnp.sqrt, _positive_only(_monotone(jnp.sqrt), "sqrt"),
-             _positive_only(lambda lo, hi: (0.5 / jnp.sqrt(hi), 0.5 / jnp.sqrt(lo)), "sqrt'")),
+    "log": (jnp.log, _positive_only(_monotone(jnp.log)),
+            _positive_only(lambda lo, hi: (1.0 / hi, 1.0 / lo))),
+    "sqrt": (jnp.sqrt, _positive_only(_monotone(jnp.sqrt)),
+             _positive_only(lambda lo, hi: (0.5 / jnp.sqrt(hi), 0.5 / jnp.sqrt(lo)))),
 }
 
 
@@ -380,6 +380,8 @@ class _Interpreter:
             return self.select(eqn, params, ins)
         if name == "rem":
             return self.rem(*ins)
+        if name == "convert_element_type" and not jnp.issubdtype(params["new_dtype"], jnp.floating):
+            raise UnsupportedOperation("a varying value converted to an integer (a jump the mean-value form cannot hold)")
         if name in STRUCTURAL:
             return self.structural(eqn, params, ins)
         raise UnsupportedOperation(f"no enclosure rule for the operation {name!r}")
