@@ -120,3 +120,22 @@ def test_exported_policies_read_the_observations(tmp_path):
     file = onnx_graph.export_onnx(policy, tmp_path / "p.onnx", metric, observation=system.observation)
     check = onnx_graph.verify_onnx(file, policy, metric, states, system.observation)
     assert check["u_max_abs_diff"] < 1e-12 and check["theta_max_abs_diff"] < 1e-12
+
+
+def test_a_linear_quantity_the_data_conserve_is_found_and_named(tmp_path):
+    """Transitions that keep x0 + 2 x1 constant (the input moves only x0 - 2 x1 and x2) give the note;
+    data whose inputs move every direction give none."""
+    from contractlearn.invariants import conserved_directions
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(500, 3))
+    step = rng.normal(size=(500, 2))
+    d = step[:, :1] * np.array([[2.0, -1.0, 0.0]]) + step[:, 1:] * np.array([[0.0, 0.0, 1.0]])
+    found = conserved_directions(x, x + d)
+    assert len(found) == 1
+    np.testing.assert_allclose(np.abs(found[0]), np.array([1.0, 2.0, 0.0]) / math.sqrt(5), atol=1e-9)
+    assert conserved_directions(x, x + rng.normal(size=(500, 3))) == []
+    # an angle's wrap is no change: theta from pi - 0.01 to -pi + 0.01 moves it by 0.02, conserving nothing
+    th = np.full((4, 1), math.pi - 0.01)
+    assert conserved_directions(np.hstack([th, x[:4, :1]]), np.hstack([th - 2 * math.pi + 0.02, x[4:8, :1]]),
+                                angle_indices=(0,)) == []

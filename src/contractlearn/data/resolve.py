@@ -74,11 +74,20 @@ def open_dataset(data: Path, spec: str | None, make_system: Callable, *, require
     check_dimensions(ds.states, ds.controls, system, str(data))
     if not system.has_true_dynamics:
         ds, system, notes = _on_circles(ds, system, data, notes)
+        notes = notes + _conserved(ds, system, data)
     warnings = tuple(
         f"{data}: {entry['outside']} of {entry['total']} {label} lie outside the {system.name} box "
         f"(worst excess {entry['worst_excess']:.3g} at row {entry['worst_index']})"
         for label, entry in ds.box_report(system).items() if entry["outside"])
     return CheckedDataset(ds, system, notes, warnings)
+
+
+def _conserved(ds: Dataset, system, data: Path) -> tuple[str, ...]:
+    """A note on each linear quantity the data conserve (:mod:`..invariants`)."""
+    from ..invariants import conserved_directions, explain
+
+    found = conserved_directions(ds.states, ds.next_states, system.angle_indices)
+    return (f"{data}: {explain(found, system.state_names)}.",) if found else ()
 
 
 def _on_circles(ds: Dataset, system, data: Path, notes: tuple[str, ...]):
