@@ -120,7 +120,7 @@ class SearchSettings:
     beta: float = 0.999          # verified means rho <= beta at every state of the box
     budget_s: float = 600.0      # wall-clock budget of the search (not counting compilation)
     max_boxes: int = 2_000_000   # leaves at most
-    batch: int = 256             # boxes bounded per compiled call
+    batch: int = 64              # boxes bounded per compiled call (see VerifyConfig.batch)
     min_width: float = 1e-7      # boxes narrower than this (scaled) are not split further
 
 

@@ -43,7 +43,7 @@ def verify(
     region: str = typer.Option("x0", help="x0, or BOX.json: {\"low\": [...], \"high\": [...]} in the system's units"),
     budget_s: float = typer.Option(600.0, min=1.0, help="seconds of branch and bound (compilation not counted)"),
     beta: float = typer.Option(0.999, min=0.0, max=1.0, help="verified means rho <= beta on the whole box"),
-    batch: int = typer.Option(256, min=1, help="boxes bounded per compiled call"),
+    batch: int = typer.Option(64, min=1, help="boxes bounded per compiled call (256 hung XLA on a 2-core CPU for the drone's true loop)"),
 ):
     """Verify contraction soundly: bound rho over boxes of a region, split until verified or falsified."""
     from .._io import write_json

@@ -36,7 +36,9 @@ class VerifyConfig(FrozenConfig):
     beta: float = 0.999
     budget_s: float = 600.0
     max_boxes: int = 2_000_000
-    batch: int = 256
+    # boxes per compiled call: 256 hung XLA (no CPU used) on a 2-core CPU for the drone's true closed loop;
+    # 32 ran; at 64 the real pendulum's learned loop took 0.65 ms a box
+    batch: int = 64
     counterexamples: int = 20   # the worst ones kept (largest rho at a falsified box's centre)
     starts: int = 256           # closed-loop starts in X0 for "where the robot goes" (true dynamics)
     centred_budget_s: float = 60.0  # the search for the largest verified box centred at x_r
