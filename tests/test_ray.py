@@ -11,7 +11,6 @@ from metrics_util import strip_times
 ray = pytest.importorskip("ray")
 
 
-@pytest.mark.slow  # four worker processes on two cores: over CI's time; the executor contract is test_executors.py's
 def test_a_study_on_ray_gives_the_local_executors_metrics(tmp_path):
     # the smallest study with every kind of JAX stage: iLQR data, dynamics, a policy and its
     # evaluation, each a Ray task; both executors run XLA on one thread per task, so bit for bit
