@@ -151,7 +151,7 @@ def test_verify_region_file_errors_name_the_file_and_field(tmp_path):
 def test_elementwise_ranges_contain_the_function_and_its_slope(name):
     """Each rule's range of phi and of phi' over [l, u] holds at 2001 points of every interval, and is
     tight: it is reached within the sampling resolution (silu's minimum at -1.278 included)."""
-    from contractlearn.verify.enclosure import ELEMENTWISE
+    from contractlearn.verify.ranges import ELEMENTWISE
 
     phi, rng_, drng = ELEMENTWISE[name]
     rng = np.random.default_rng(1)

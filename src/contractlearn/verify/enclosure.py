@@ -8,12 +8,10 @@ carries, for inputs x in the box ``c +- r``:
 * ``jc``, ``jr``: an interval matrix (centre, radius) that contains its Jacobian d value / d x at every
   x in the box.
 
-An elementwise nonlinearity phi maps the Jacobian to ``phi'(range) * J``, with the range of phi' over
-the value's bounds; a matrix product by a weight W maps it to ``W J`` exactly at the centre, with radius
-``|W| J_r``. The value's bounds are then tightened by the mean-value theorem,
-``v(x) in v(c) + J(box) (x - c)``. So the centre products keep the cancellations between a network's
-layers, and the radii grow with the box's size, not with the product of |W| over the layers: this is
-what the natural interval extension (immrax's ``natif``) loses, docs/certificate.md.
+An activation phi maps the Jacobian to ``phi'(range) * J`` (:mod:`.ranges`); a weight W maps it to ``W J``
+exactly at the centre, with radius ``|W| J_r``; bounds are then tightened by the mean-value theorem,
+``v(x) in v(c) + J(box) (x - c)``. So centre products keep the cancellations between layers, which the
+natural interval extension (immrax's ``natif``) loses (docs/certificate.md).
 
 Soundness is that of real arithmetic on the stored weights, evaluated in float64: rounding is not
 enclosed. A network that runs in float32 differs from that function by about 1e-6 (docs/certificate.md).
@@ -25,7 +23,6 @@ makes every value it selects unbounded, so the box cannot be verified; a finer b
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any, Callable
 
 import jax
@@ -34,183 +31,10 @@ import numpy as np
 from jax import lax
 from jax.extend import core as jcore
 
-F64 = jnp.float64
-INF = jnp.inf
+from .ranges import ELEMENTWISE, pow_range
+from .values import F64, INF, Enclosure, Term, Tri, UnsupportedOperation, tri_logic, tri_of
 
-
-@dataclasses.dataclass(frozen=True)
-class Term:
-    """One nonlinearity's part of a Jacobian radius, kept factored: ``L diag(e) R`` with |e| <= ``dr``.
-
-    Later linear operations act on ``L`` exactly, signs and all, so the cancellations between a
-    network's layers survive; only at the end is the term bounded by ``|L| diag(dr) R``. Without the
-    factoring, every later layer would multiply the radius by |W|.
-    """
-
-    id: int
-    L: jax.Array   # value shape + [w]
-    dr: jax.Array  # [w]
-    R: jax.Array   # [w, n]
-
-    def radius(self):
-        return jnp.einsum("...w,wn->...n", jnp.abs(self.L) * self.dr, jnp.abs(self.R))
-
-
-jax.tree_util.register_dataclass(Term, data_fields=["L", "dr", "R"], meta_fields=["id"])
-
-
-@dataclasses.dataclass(frozen=True)
-class Enclosure:
-    """A value's centre ``c``, bounds ``[lo, hi]`` and Jacobian interval (trailing axis: x): centre
-    ``jc``, radius ``jr`` plus the factored radii of ``terms``."""
-
-    c: jax.Array
-    lo: jax.Array
-    hi: jax.Array
-    jc: jax.Array
-    jr: jax.Array
-    terms: tuple[Term, ...] = ()
-
-    @property
-    def mid(self):
-        return 0.5 * (self.lo + self.hi)
-
-    @property
-    def rad(self):
-        return 0.5 * (self.hi - self.lo)
-
-    @property
-    def jac_radius(self):
-        """The whole Jacobian radius: ``jr`` plus every term's."""
-        out = self.jr
-        for t in self.terms:
-            out = out + t.radius()
-        return out
-
-    def collapsed(self) -> "Enclosure":
-        """The same enclosure with its terms folded into ``jr``."""
-        return Enclosure(self.c, self.lo, self.hi, self.jc, self.jac_radius)
-
-    def arrays(self):
-        return (self.c, self.lo, self.hi, self.jc, self.jr)
-
-
-jax.tree_util.register_dataclass(Enclosure, data_fields=["c", "lo", "hi", "jc", "jr", "terms"], meta_fields=[])
-
-
-@dataclasses.dataclass(frozen=True)
-class _Tri:
-    """A comparison over the box: its value at the centre, and where it is certainly true or false."""
-
-    c: jax.Array
-    t: jax.Array
-    f: jax.Array
-
-
-class UnsupportedOperation(NotImplementedError):
-    """The function uses an operation that has no enclosure rule here."""
-
-
-# -- elementwise functions: range and derivative range over [l, u] --------------------------------------
-
-def _even_decreasing(fprime):
-    """Range over [l, u] of a derivative that is even and decreasing in |p| (tanh', logistic')."""
-    def rng(lo, hi):
-        near = jnp.clip(0.0, lo, hi)
-        far = jnp.maximum(jnp.abs(lo), jnp.abs(hi))
-        return fprime(far), fprime(near)
-    return rng
-
-
-def _tanh_d(p):
-    return 1.0 - jnp.tanh(p) ** 2
-
-
-def _logistic_d(p):
-    return jax.nn.sigmoid(p) * jax.nn.sigmoid(-p)
-
-
-def _silu(p):
-    return p * jax.nn.sigmoid(p)
-
-
-def _silu_d(p):
-    s = jax.nn.sigmoid(p)
-    return s * (1.0 + p * (1.0 - s))
-
-
-SILU_MIN_AT = -1.2784645427610737  # silu' = 0: silu's minimum
-SILU_D_EXTREMA = 2.3993572805171300  # silu'' = 0 at +-this: silu' has its min and max there
-
-
-def _candidates_range(fn, lo, hi, points):
-    vals = [fn(lo), fn(hi)]
-    lows, highs = list(vals), list(vals)
-    for p in points:
-        inside = (lo <= p) & (p <= hi)
-        v = fn(jnp.asarray(p, lo.dtype))
-        lows.append(jnp.where(inside, v, INF))
-        highs.append(jnp.where(inside, v, -INF))
-    return jnp.min(jnp.stack(lows), 0), jnp.max(jnp.stack(highs), 0)
-
-
-def _sin_range(lo, hi):
-    two_pi = 2.0 * math.pi
-    has_max = math.pi / 2 + two_pi * jnp.ceil((lo - math.pi / 2) / two_pi) <= hi
-    has_min = -math.pi / 2 + two_pi * jnp.ceil((lo + math.pi / 2) / two_pi) <= hi
-    a, b = jnp.sin(lo), jnp.sin(hi)
-    rlo = jnp.where(has_min, -1.0, jnp.minimum(a, b))
-    rhi = jnp.where(has_max, 1.0, jnp.maximum(a, b))
-    wide = hi - lo >= two_pi
-    return jnp.where(wide, -1.0, rlo), jnp.where(wide, 1.0, rhi)
-
-
-def _cos_range(lo, hi):
-    return _sin_range(lo + math.pi / 2, hi + math.pi / 2)
-
-
-def _neg_range(rng):
-    def out(lo, hi):
-        a, b = rng(lo, hi)
-        return -b, -a
-    return out
-
-
-def _monotone(fn):
-    return lambda lo, hi: (fn(lo), fn(hi))
-
-
-def _pow_range(k):
-    def rng(lo, hi):
-        a, b = lo**k, hi**k
-        if k % 2:
-            return a, b
-        has_zero = (lo <= 0) & (hi >= 0)
-        return jnp.where(has_zero, 0.0, jnp.minimum(a, b)), jnp.maximum(a, b)
-    return rng
-
-
-def _positive_only(rng):
-    def out(lo, hi):
-        a, b = rng(jnp.where(lo > 0, lo, jnp.nan), hi)
-        return jnp.where(lo > 0, a, -INF), jnp.where(lo > 0, b, INF)
-    return out
-
-
-#: name -> (phi, range of phi over [l, u], range of phi' over [l, u])
-ELEMENTWISE: dict[str, tuple[Callable, Callable, Callable]] = {
-    "tanh": (jnp.tanh, _monotone(jnp.tanh), _even_decreasing(_tanh_d)),
-    "logistic": (jax.nn.sigmoid, _monotone(jax.nn.sigmoid), _even_decreasing(_logistic_d)),
-    "silu": (_silu, lambda lo, hi: _candidates_range(_silu, lo, hi, [SILU_MIN_AT]),
-             lambda lo, hi: _candidates_range(_silu_d, lo, hi, [-SILU_D_EXTREMA, SILU_D_EXTREMA])),
-    "sin": (jnp.sin, _sin_range, _cos_range),
-    "cos": (jnp.cos, _cos_range, _neg_range(_sin_range)),
-    "exp": (jnp.exp, _monotone(jnp.exp), _monotone(jnp.exp)),
-    "log": (jnp.log, _positive_only(_monotone(jnp.log)),
-            _positive_only(lambda lo, hi: (1.0 / hi, 1.0 / lo))),
-    "sqrt": (jnp.sqrt, _positive_only(_monotone(jnp.sqrt)),
-             _positive_only(lambda lo, hi: (0.5 / jnp.sqrt(hi), 0.5 / jnp.sqrt(lo)))),
-}
+__all__ = ["ELEMENTWISE", "F64", "Enclosure", "Term", "UnsupportedOperation", "enclose"]
 
 
 class _Interpreter:
@@ -323,7 +147,7 @@ class _Interpreter:
             env[v] = x
         for eqn in jaxpr.eqns:
             ins = [read(v) for v in eqn.invars]
-            if not any(isinstance(x, (Enclosure, _Tri)) for x in ins):
+            if not any(isinstance(x, (Enclosure, Tri)) for x in ins):
                 out = eqn.primitive.bind(*[self.const(x) for x in ins], **self._params(eqn))
             else:
                 out = self.rule(eqn, ins)
@@ -375,7 +199,7 @@ class _Interpreter:
         if name in ("lt", "le", "gt", "ge", "eq", "ne"):
             return self.compare(name, *ins)
         if name in ("and", "or", "not"):
-            return self.logic(name, ins)
+            return tri_logic(name, ins)
         if name == "select_n":
             return self.select(eqn, params, ins)
         if name == "rem":
@@ -391,8 +215,8 @@ class _Interpreter:
             return self.lift(jnp.ones_like(e.c))
         if k == 1:
             return e
-        lo, hi = _pow_range(k)(e.lo, e.hi)
-        dlo, dhi = _pow_range(k - 1)(e.lo, e.hi)
+        lo, hi = pow_range(k)(e.lo, e.hi)
+        dlo, dhi = pow_range(k - 1)(e.lo, e.hi)
         jc, jr, terms = self.slope(e, jnp.minimum(k * dlo, k * dhi), jnp.maximum(k * dlo, k * dhi))
         return self.tighten(e.c**k, lo, hi, jc, jr, terms)
 
@@ -453,13 +277,13 @@ class _Interpreter:
         return self.product(lambda x, y: p.bind(x, y, **params), a, b)
 
     def compare(self, name, a, b):
-        if isinstance(a, _Tri) or isinstance(b, _Tri):
+        if isinstance(a, Tri) or isinstance(b, Tri):
             if name not in ("eq", "ne"):
                 raise UnsupportedOperation(f"{name!r} of two booleans")
-            a, b = self._tri(a), self._tri(b)
+            a, b = tri_of(a), tri_of(b)
             same, differ = (a.t & b.t) | (a.f & b.f), (a.t & b.f) | (a.f & b.t)
             c = a.c == b.c
-            return _Tri(c, same, differ) if name == "eq" else _Tri(~c, differ, same)
+            return Tri(c, same, differ) if name == "eq" else Tri(~c, differ, same)
         a = a if isinstance(a, Enclosure) else self.lift(a)
         b = b if isinstance(b, Enclosure) else self.lift(b)
         c = getattr(lax, f"{name}_p").bind(a.c, b.c)
@@ -469,26 +293,11 @@ class _Interpreter:
         ne_sure = lt_sure | gt_sure
         t, f = {"lt": (lt_sure, ge_sure), "ge": (ge_sure, lt_sure), "le": (le_sure, gt_sure),
                 "gt": (gt_sure, le_sure), "eq": (eq_sure, ne_sure), "ne": (ne_sure, eq_sure)}[name]
-        return _Tri(c, t, f)
-
-    def _tri(self, x):
-        if isinstance(x, _Tri):
-            return x
-        x = jnp.asarray(x)
-        return _Tri(x, x, ~x)
-
-    def logic(self, name, ins):
-        xs = [self._tri(x) for x in ins]
-        if name == "not":
-            return _Tri(~xs[0].c, xs[0].f, xs[0].t)
-        a, b = xs
-        if name == "and":
-            return _Tri(a.c & b.c, a.t & b.t, a.f | b.f)
-        return _Tri(a.c | b.c, a.t | b.t, a.f & b.f)
+        return Tri(c, t, f)
 
     def select(self, eqn, params, ins):
         pred, cases = ins[0], ins[1:]
-        if not isinstance(pred, _Tri):
+        if not isinstance(pred, Tri):
             return self.structural(eqn, params, ins)
         if len(cases) != 2:
             raise UnsupportedOperation("select_n over more than two cases of a varying predicate")
@@ -515,13 +324,13 @@ class _Interpreter:
         """Operations that move, copy or sum entries: monotone and linear, so they map bounds to bounds and
         Jacobian radii to radii, and act on a term's ``L`` like on the Jacobian."""
         p = eqn.primitive
-        if any(isinstance(x, _Tri) for x in ins):  # a comparison's outcome, moved about
+        if any(isinstance(x, Tri) for x in ins):  # a comparison's outcome, moved about
             if any(isinstance(x, Enclosure) for x in ins):
                 raise UnsupportedOperation(f"{p.name} of a comparison and a varying value")
-            tris = [self._tri(x) if isinstance(x, _Tri) or jnp.asarray(x).dtype == bool else x for x in ins]
-            part = lambda field: p.bind(*[getattr(x, field) if isinstance(x, _Tri) else x for x in tris],  # noqa: E731
+            tris = [tri_of(x) if isinstance(x, Tri) or jnp.asarray(x).dtype == bool else x for x in ins]
+            part = lambda field: p.bind(*[getattr(x, field) if isinstance(x, Tri) else x for x in tris],  # noqa: E731
                                         **params)
-            return _Tri(part("c"), part("t"), part("f"))
+            return Tri(part("c"), part("t"), part("f"))
         floating = [isinstance(x, Enclosure) or jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) for x in ins]
         encs = [x if (not fl or isinstance(x, Enclosure)) else self.lift(x) for x, fl in zip(ins, floating)]
         pick = lambda field: [getattr(x, field) if isinstance(x, Enclosure) else self.const(x) for x in encs]  # noqa: E731

@@ -1,0 +1,115 @@
+"""Elementwise rules of :mod:`.enclosure`: the range of phi, and of its slope phi', over an interval [l, u].
+
+Each range is exact up to rounding: a monotone function's is its ends'; the others' add their
+interior extrema where [l, u] holds them (silu's minimum, tanh' and logistic' at 0, sin's +-1).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+from .values import INF
+
+
+def _even_decreasing(fprime):
+    """Range over [l, u] of a derivative that is even and decreasing in |p| (tanh', logistic')."""
+    def rng(lo, hi):
+        near = jnp.clip(0.0, lo, hi)
+        far = jnp.maximum(jnp.abs(lo), jnp.abs(hi))
+        return fprime(far), fprime(near)
+    return rng
+
+
+def _tanh_d(p):
+    return 1.0 - jnp.tanh(p) ** 2
+
+
+def _logistic_d(p):
+    return jax.nn.sigmoid(p) * jax.nn.sigmoid(-p)
+
+
+def _silu(p):
+    return p * jax.nn.sigmoid(p)
+
+
+def _silu_d(p):
+    s = jax.nn.sigmoid(p)
+    return s * (1.0 + p * (1.0 - s))
+
+
+SILU_MIN_AT = -1.2784645427610737  # silu' = 0: silu's minimum
+SILU_D_EXTREMA = 2.3993572805171300  # silu'' = 0 at +-this: silu' has its min and max there
+
+
+def _candidates_range(fn, lo, hi, points):
+    vals = [fn(lo), fn(hi)]
+    lows, highs = list(vals), list(vals)
+    for p in points:
+        inside = (lo <= p) & (p <= hi)
+        v = fn(jnp.asarray(p, lo.dtype))
+        lows.append(jnp.where(inside, v, INF))
+        highs.append(jnp.where(inside, v, -INF))
+    return jnp.min(jnp.stack(lows), 0), jnp.max(jnp.stack(highs), 0)
+
+
+def _sin_range(lo, hi):
+    two_pi = 2.0 * math.pi
+    has_max = math.pi / 2 + two_pi * jnp.ceil((lo - math.pi / 2) / two_pi) <= hi
+    has_min = -math.pi / 2 + two_pi * jnp.ceil((lo + math.pi / 2) / two_pi) <= hi
+    a, b = jnp.sin(lo), jnp.sin(hi)
+    rlo = jnp.where(has_min, -1.0, jnp.minimum(a, b))
+    rhi = jnp.where(has_max, 1.0, jnp.maximum(a, b))
+    wide = hi - lo >= two_pi
+    return jnp.where(wide, -1.0, rlo), jnp.where(wide, 1.0, rhi)
+
+
+def _cos_range(lo, hi):
+    return _sin_range(lo + math.pi / 2, hi + math.pi / 2)
+
+
+def _neg_range(rng):
+    def out(lo, hi):
+        a, b = rng(lo, hi)
+        return -b, -a
+    return out
+
+
+def _monotone(fn):
+    return lambda lo, hi: (fn(lo), fn(hi))
+
+
+def pow_range(k):
+    def rng(lo, hi):
+        a, b = lo**k, hi**k
+        if k % 2:
+            return a, b
+        has_zero = (lo <= 0) & (hi >= 0)
+        return jnp.where(has_zero, 0.0, jnp.minimum(a, b)), jnp.maximum(a, b)
+    return rng
+
+
+def _positive_only(rng):
+    def out(lo, hi):
+        a, b = rng(jnp.where(lo > 0, lo, jnp.nan), hi)
+        return jnp.where(lo > 0, a, -INF), jnp.where(lo > 0, b, INF)
+    return out
+
+
+#: name -> (phi, range of phi over [l, u], range of phi' over [l, u])
+ELEMENTWISE: dict[str, tuple[Callable, Callable, Callable]] = {
+    "tanh": (jnp.tanh, _monotone(jnp.tanh), _even_decreasing(_tanh_d)),
+    "logistic": (jax.nn.sigmoid, _monotone(jax.nn.sigmoid), _even_decreasing(_logistic_d)),
+    "silu": (_silu, lambda lo, hi: _candidates_range(_silu, lo, hi, [SILU_MIN_AT]),
+             lambda lo, hi: _candidates_range(_silu_d, lo, hi, [-SILU_D_EXTREMA, SILU_D_EXTREMA])),
+    "sin": (jnp.sin, _sin_range, _cos_range),
+    "cos": (jnp.cos, _cos_range, _neg_range(_sin_range)),
+    "exp": (jnp.exp, _monotone(jnp.exp), _monotone(jnp.exp)),
+    "log": (jnp.log, _positive_only(_monotone(jnp.log)),
+            _positive_only(lambda lo, hi: (1.0 / hi, 1.0 / lo))),
+    "sqrt": (jnp.sqrt, _positive_only(_monotone(jnp.sqrt)),
+             _positive_only(lambda lo, hi: (0.5 / jnp.sqrt(hi), 0.5 / jnp.sqrt(lo)))),
+}
