@@ -37,9 +37,10 @@ class Scenario(Strategy):
     """One perturbation (module docstring). Each hook defaults to no change."""
 
     @property
-    @abc.abstractmethod
     def name(self) -> str:
-        """The scenario's name in tables and on the command line."""
+        """The scenario's name in tables and on the command line (its kind, unless it has parameters
+        that name it)."""
+        return self.kind
 
     @abc.abstractmethod
     def describe(self, system) -> str:
@@ -68,10 +69,6 @@ class Scenario(Strategy):
 class ProcessNoise(Scenario):
     kind: ClassVar[str] = "noise"
     scale: float = 0.01
-
-    @property
-    def name(self) -> str:
-        return "noise"
 
     def std(self, system) -> np.ndarray:
         return self.scale * np.asarray(system.state_box.half_width)
@@ -109,10 +106,6 @@ class ActuatorGain(Scenario):
     kind: ClassVar[str] = "gain"
     gain: float = 0.8
 
-    @property
-    def name(self) -> str:
-        return "gain"
-
     def describe(self, system):
         return f"actuator gain {self.gain:g}: the robot applies {self.gain:g} u"
 
@@ -123,10 +116,6 @@ class ActuatorGain(Scenario):
 @dataclasses.dataclass(frozen=True)
 class InputDelay(Scenario):
     kind: ClassVar[str] = "delay"
-
-    @property
-    def name(self) -> str:
-        return "delay"
 
     def describe(self, system):
         return f"one-step input delay ({system.dt:g} s): the robot applies the input computed a step earlier"
@@ -140,10 +129,6 @@ class InputDelay(Scenario):
 class WideStarts(Scenario):
     kind: ClassVar[str] = "wide"
     factor: float = 2.0
-
-    @property
-    def name(self) -> str:
-        return "wide"
 
     def describe(self, system):
         return f"starts from X0 widened {self.factor:g} times about its centre, clipped to X"
