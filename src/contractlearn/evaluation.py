@@ -85,40 +85,56 @@ class Evaluation:
         return out
 
 
-def rollout(step: Callable, controller, x0s, horizon: int, disturbance=None) -> Trajectories:
+def rollout(step: Callable, controller, x0s, horizon: int, disturbance=None, *, gain: float = 1.0,
+            delay: bool = False) -> Trajectories:
     """Closed-loop rollout of a batched controller under ``step(x, u) -> x_next`` (single sample).
 
-    ``disturbance`` (``[horizon, B, n]``) is added to the state after each step (process noise).
+    ``disturbance`` (``[horizon, B, n]``) is added to the state after each step (process noise). The
+    robot applies ``gain`` times the input, and with ``delay`` the input computed one step earlier (the
+    first step's at once); the controls recorded are the inputs applied, before the gain.
+
+    The perturbations enter a jitted rollout as values, not as code, so the nominal rollout and every
+    perturbed one of the same controller share one compilation (an MPC rollout takes seconds to compile).
+    Pass ``step`` as a function or module method that stays the same between calls, not a fresh lambda,
+    for the same reason.
     """
     x0s = jnp.asarray(x0s)
-    w = None if disturbance is None else jnp.asarray(disturbance, x0s.dtype)
+    w = jnp.zeros((horizon, *x0s.shape), x0s.dtype) if disturbance is None else jnp.asarray(disturbance, x0s.dtype)
+    gain_, delay_ = jnp.asarray(gain, x0s.dtype), jnp.asarray(delay, bool)
     if isinstance(controller, AbstractController):
-        xs, us = _scan(step, controller, x0s, horizon, w)
+        xs, us = _scan(step, controller, x0s, horizon, w, gain_, delay_)
         return Trajectories(np.asarray(xs), np.asarray(us))
     state = controller.reset(np.asarray(x0s))
     xs, us = [x0s], []
-    step_b = jax.jit(jax.vmap(step))
-    x = x0s
+    x, previous = x0s, None
     for t in range(horizon):
         u, state = controller.act(state, np.asarray(x))
         u = jnp.asarray(u, x.dtype)
-        x = step_b(x, u) if w is None else step_b(x, u) + w[t]
+        applied = previous if delay and previous is not None else u
+        previous = u
+        x = _step_batch(step, x, gain_ * applied) + w[t]
         xs.append(x)
-        us.append(u)
+        us.append(applied)
     return Trajectories(np.stack([np.asarray(a) for a in xs], 1), np.stack([np.asarray(a) for a in us], 1))
 
 
 @eqx.filter_jit
-def _scan(step, controller, x0s, horizon, w):
-    def body(carry, w_t):
-        x, st = carry
-        u, st = controller.act(st, x)
-        x_next = jax.vmap(step)(x, u.astype(x.dtype))
-        if w_t is not None:
-            x_next = x_next + w_t
-        return (x_next, st), (x_next, u)
+def _step_batch(step, x, u):
+    return jax.vmap(step)(x, u)
 
-    _, (xs, us) = jax.lax.scan(body, (x0s, controller.reset(x0s)), w, length=horizon)
+
+@eqx.filter_jit
+def _scan(step, controller, x0s, horizon, w, gain, delay):
+    def body(carry, w_t):
+        x, st, previous, first = carry
+        u, st = controller.act(st, x)
+        applied = jnp.where(delay & ~first, previous, u)
+        x_next = jax.vmap(step)(x, gain * applied.astype(x.dtype)) + w_t
+        return (x_next, st, u, jnp.array(False)), (x_next, applied)
+
+    u0 = jax.eval_shape(controller.act, controller.reset(x0s), x0s)[0]  # the input's shape, without acting
+    carry = (x0s, controller.reset(x0s), jnp.zeros(u0.shape, u0.dtype), jnp.array(True))
+    _, (xs, us) = jax.lax.scan(body, carry, w, length=horizon)
     return jnp.concatenate([x0s[None], xs], 0).swapaxes(0, 1), us.swapaxes(0, 1)
 
 

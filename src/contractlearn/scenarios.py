@@ -28,7 +28,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import Strategy
-from .controllers import AbstractController
 from .errors import InputError
 from .evaluation import Criterion, Evaluation, Trajectories, evaluate_trajectories, rollout
 
@@ -50,12 +49,15 @@ class Scenario(Strategy):
         """The system the robot is (the true system, or a shifted one)."""
         return system
 
-    def input_map(self, u):
-        """The input the robot applies when the controller asks for ``u``."""
-        return u
+    @property
+    def input_gain(self) -> float:
+        """The robot applies this multiple of the input the controller asks for."""
+        return 1.0
 
-    def controller(self, controller):
-        return controller
+    @property
+    def input_delay(self) -> bool:
+        """Whether the robot applies the input computed one step earlier."""
+        return False
 
     def disturbance(self, system, key, horizon: int, n_starts: int) -> np.ndarray | None:
         """Added to the state after each step, ``[horizon, n_starts, n]``, or None."""
@@ -109,8 +111,9 @@ class ActuatorGain(Scenario):
     def describe(self, system):
         return f"actuator gain {self.gain:g}: the robot applies {self.gain:g} u"
 
-    def input_map(self, u):
-        return self.gain * u
+    @property
+    def input_gain(self) -> float:
+        return self.gain
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,9 +123,9 @@ class InputDelay(Scenario):
     def describe(self, system):
         return f"one-step input delay ({system.dt:g} s): the robot applies the input computed a step earlier"
 
-    def controller(self, controller):
-        return (_JitDelayed(controller) if isinstance(controller, AbstractController)
-                else _PythonDelayed(controller))
+    @property
+    def input_delay(self) -> bool:
+        return True
 
 
 @dataclasses.dataclass(frozen=True)
@@ -137,38 +140,6 @@ class WideStarts(Scenario):
         c, h = system.initial_box.center, system.initial_box.half_width * self.factor
         x0s = jax.random.uniform(key, (n, system.n), jnp.float64, c - h, c + h)
         return jnp.clip(x0s, system.state_box.low, system.state_box.high)
-
-
-def _delay(first, previous, u):
-    # the first step has nothing older to apply: it gets its own input
-    return jnp.where(first, u, previous)
-
-
-class _JitDelayed(AbstractController):
-    inner: AbstractController
-
-    def reset(self, x0s):
-        inner = self.inner.reset(x0s)
-        u = jax.eval_shape(self.inner.act, inner, x0s)[0]  # the input's shape, without acting
-        return inner, jnp.zeros(u.shape, u.dtype), jnp.array(True)
-
-    def act(self, state, xs):
-        inner, previous, first = state
-        u, inner = self.inner.act(inner, xs)
-        return _delay(first, previous, u), (inner, u, jnp.array(False))
-
-
-class _PythonDelayed:
-    def __init__(self, inner):
-        self.inner = inner
-
-    def reset(self, x0s):
-        return self.inner.reset(x0s), None
-
-    def act(self, state, xs):
-        inner, previous = state
-        u, inner = self.inner.act(inner, xs)
-        return (u if previous is None else previous), (inner, u)
 
 
 #: The scenario names a study accepts; ``shift`` expands to the system's parameter shifts.
@@ -199,7 +170,7 @@ def evaluate_scenario(system, controller, scenario: Scenario, *, n_starts: int =
     robot = scenario.system(system)
     x0s = scenario.starts(system, jax.random.PRNGKey(seed), n_starts)
     disturbance = disturbance_of(system, scenario, n_starts=n_starts, seed=seed)
-    step = lambda x, u: robot.step(x, scenario.input_map(u))  # noqa: E731
-    traj = rollout(step, scenario.controller(controller), x0s, system.horizon, disturbance=disturbance)
+    traj = rollout(robot.step, controller, x0s, system.horizon, disturbance=disturbance, gain=scenario.input_gain,
+                   delay=scenario.input_delay)
     return evaluate_trajectories(traj, system.x_ref, system.position_indices, criterion, system.state_box,
                                  system.angle_indices), traj

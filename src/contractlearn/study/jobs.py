@@ -280,7 +280,7 @@ def _traces(system, model, policy, seed) -> dict[str, np.ndarray]:
     x0s = system.sample_initial(jax.random.PRNGKey(seed + 7), 2)
     ctrl = PolicyController(policy)
     true = rollout(system.step, ctrl, x0s, system.horizon).states
-    learned = rollout(lambda x, u: model(x, u), ctrl, x0s.astype(DTYPE), system.horizon).states
+    learned = rollout(model, ctrl, x0s.astype(DTYPE), system.horizon).states
     return {"true": np.asarray(true), "learned": np.asarray(learned)}
 
 

@@ -178,6 +178,8 @@ class _Interpreter:
         if name in ("custom_jvp_call", "custom_vjp_call", "custom_vjp_call_jaxpr"):
             closed = params.get("call_jaxpr") or params.get("fun_jaxpr")
             return self.run(closed.jaxpr, closed.consts, ins)
+        if name == "scan":
+            return self.loop(params, ins)
         if name in ELEMENTWISE:
             return self.elementwise(name, ins[0])
         if name == "integer_pow":
@@ -209,6 +211,17 @@ class _Interpreter:
         if name in STRUCTURAL:
             return self.structural(eqn, params, ins)
         raise UnsupportedOperation(f"no enclosure rule for the operation {name!r}")
+
+    def loop(self, params, ins):
+        """A scan that repeats one step on its carry (an integrator's substeps), run step by step."""
+        n_consts, n_carry = params["num_consts"], params["num_carry"]
+        body = params["jaxpr"]
+        if params["reverse"] or len(ins) != n_consts + n_carry or len(body.jaxpr.outvars) != n_carry:
+            raise UnsupportedOperation("a scan over sequences (only a loop repeating a step on its carry is enclosed)")
+        consts, carry = list(ins[:n_consts]), list(ins[n_consts:])
+        for _ in range(params["length"]):
+            carry = self.run(body.jaxpr, body.consts, consts + carry)
+        return carry
 
     def power(self, e, k):
         if k == 0:
