@@ -86,3 +86,26 @@ def test_resume_continues_from_checkpoint(tmp_path):
     assert resumed_steps[0] == 300 and rep.steps_run == 400
     x, u = jnp.ones(2), jnp.ones(1)
     np.testing.assert_allclose(np.asarray(full(x, u)), np.asarray(resumed(x, u)), rtol=1e-6)
+
+
+def test_training_runs_in_chunks_of_one_length():
+    """400 steps with chunks of at most 250 run as 2 x 200 (one compilation), not 250 + 150."""
+    import dataclasses
+
+    from contractlearn.training import run_training
+
+    @dataclasses.dataclass
+    class State:
+        step: int
+
+    calls = []
+
+    def run_chunk(state, n):
+        calls.append(n)
+        return State(state.step + n), {"loss": 1.0}
+
+    run = run_training(State(0), run_chunk, name="t", config_json={}, total=400, chunk=250, checkpoint_every=500)
+    assert calls == [200, 200] and run.state.step == 400
+    calls.clear()
+    run_training(State(0), run_chunk, name="t", config_json={}, total=3000, chunk=250, checkpoint_every=500)
+    assert calls == [250] * 12

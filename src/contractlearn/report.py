@@ -312,8 +312,8 @@ def _budget_note(config) -> list[str]:
     full = type(config)(seed=config.seed).to_json()
     mine = config.to_json()
     cut = [f"{k} {mine[k]} (full study: {full[k]})" for k in
-           ("episodes", "data_max_iter", "dynamics_steps", "policy_steps", "family_size", "n_starts", "cql_steps",
-            "methods", "scenarios") if mine[k] != full[k]]
+           ("episodes", "data_max_iter", "dynamics_steps", "dynamics_batch", "policy_steps", "policy_batch",
+            "policy_starts", "family_size", "n_starts", "cql_steps", "methods", "scenarios") if mine[k] != full[k]]
     if not cut:
         return []
     return [f"**A reduced study.** It ran with smaller budgets than the full study: {'; '.join(cut)}. Its numbers "

@@ -66,6 +66,7 @@ def run_training(
 
     ``diagnostics(state)`` adds figures to each log entry after the finiteness check (they may be
     anything, a rate fraction for example). ``progress(step, total, entry)`` follows every chunk.
+    ``total`` is split into chunks of equal length, at most ``chunk`` steps each.
     The checkpoint's kind is ``f"{name}_train"``. It resumes only a run of the same ``config_json``,
     initial ``state`` and ``inputs`` (the model, the data: :func:`inputs_digest`).
     """
@@ -81,6 +82,8 @@ def run_training(
                 state = load_checkpoint(checkpoint, state)
                 elapsed_before = float(header.get("elapsed_s", 0.0))
                 log = list(header.get("log", []))
+    # chunks of one length: a shorter last chunk would compile the chunk function a second time
+    chunk = -(-total // -(-total // max(chunk, 1))) if total > 0 else chunk
     t0 = time.perf_counter()
     while _step_of(state) < total and not (stop is not None and stop(state)):
         before = _step_of(state)

@@ -18,7 +18,13 @@ class StudyConfig(FrozenConfig):
     #: iLQR iterations per data episode (the solver's default; fewer give rougher but still feedback-tracked data)
     data_max_iter: int = 100
     dynamics_steps: int = 3000
+    #: Windows per dynamics training step (None: :class:`DynamicsConfig`'s default).
+    dynamics_batch: int | None = None
     policy_steps: int = 2000
+    #: Points of D' per policy training step, and tracking starts drawn from X0 per step (None:
+    #: :class:`PolicyConfig`'s defaults).
+    policy_batch: int | None = None
+    policy_starts: int | None = None
     family_size: int = 5
     family_systems: tuple[str, ...] = ("drone",)
     n_starts: int = 256
@@ -78,6 +84,7 @@ class StudyConfig(FrozenConfig):
     @classmethod
     def quick(cls, seed: int = 0) -> "StudyConfig":
         """A first look in about three minutes: less data and training, 64 starts, no rate variant."""
-        return cls(episodes=24, data_max_iter=40, dynamics_steps=400, policy_steps=200, family_size=2, n_starts=64,
-                   cql_steps=150, methods=(registry.CONTRACTION.name, registry.NO_CONTRACTION.name),
+        return cls(episodes=24, data_max_iter=40, dynamics_steps=400, dynamics_batch=256, policy_steps=200,
+                   policy_batch=256, policy_starts=16, family_size=2, n_starts=64,
+                   cql_steps=60, methods=(registry.CONTRACTION.name, registry.NO_CONTRACTION.name),
                    scenarios=("delay",), seed=seed)

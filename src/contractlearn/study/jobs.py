@@ -130,14 +130,16 @@ class PolicyInputs:
     states: np.ndarray
 
     def stage(self, method: PolicyMethod, i: int, config: StudyConfig, run: RunFolder) -> PolicyStage:
-        cfg = PolicyConfig(objective=method.objective, steps=config.policy_steps, seed=config.seed)
+        sizes = {k: v for k, v in (("batch_size", config.policy_batch), ("n_starts", config.policy_starts)) if v}
+        cfg = PolicyConfig(objective=method.objective, steps=config.policy_steps, seed=config.seed, **sizes)
         return PolicyStage(self.views[i], method, cfg, self.models[i], self.dyn_keys[i], self.states, run, i)
 
 
 def dynamics_stages(system, config: StudyConfig, run: RunFolder) -> list[DynamicsStage]:
     """The stages of one system's learned models: model 0, and the rest of the graded family."""
     ds, data_key = run.load_dataset(system), run.stage_key(run.data)
-    base = DynamicsConfig(steps=config.dynamics_steps, seed=config.seed)
+    sizes = {"batch_size": config.dynamics_batch} if config.dynamics_batch else {}
+    base = DynamicsConfig(steps=config.dynamics_steps, seed=config.seed, **sizes)
     n_models = config.family_size_of(system.name)
     dyn_cfgs = family_configs(base, n_models) if n_models > 1 else [base]
     return [DynamicsStage(system, ds, data_key, cfg, run, i, len(dyn_cfgs)) for i, cfg in enumerate(dyn_cfgs)]
