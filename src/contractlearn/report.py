@@ -309,8 +309,14 @@ def _robustness_section(r: SystemResult) -> list[str]:
 
 def _budget_note(config) -> list[str]:
     """Say so, first, when a study ran on smaller budgets than the full study's (``--quick``, ``--smoke``)."""
-    full = type(config)(seed=config.seed).to_json()
-    mine = config.to_json()
+    from .contraction import PolicyConfig
+    from .dynamics import DynamicsConfig
+
+    # None stands for the training config's own default: show the number
+    default = {"dynamics_batch": DynamicsConfig().batch_size, "policy_batch": PolicyConfig().batch_size,
+               "policy_starts": PolicyConfig().n_starts}
+    full, mine = ({k: default.get(k) if v is None else v for k, v in c.to_json().items()}
+                  for c in (type(config)(seed=config.seed), config))
     cut = [f"{k} {mine[k]} (full study: {full[k]})" for k in
            ("episodes", "data_max_iter", "dynamics_steps", "dynamics_batch", "policy_steps", "policy_batch",
             "policy_starts", "family_size", "n_starts", "cql_steps", "methods", "scenarios") if mine[k] != full[k]]

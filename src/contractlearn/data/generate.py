@@ -155,7 +155,7 @@ def _solve_fn(system: AbstractSystem, config: ILQRDataConfig) -> Callable:
         return jnp.concatenate([x0[None], xs]), vs
 
     @jax.jit
-    def solve(x0s, key):
+    def solve(x0s, keys):
         b = x0s.shape[0]
         v0 = jax.vmap(lambda x0: _warm_start(system, x0))(x0s)
         params = iLQRParams(x0=x0s, theta=jnp.zeros((b, 1)))
@@ -170,7 +170,7 @@ def _solve_fn(system: AbstractSystem, config: ILQRDataConfig) -> Callable:
             return_info=True,
         )
         if config.exploration_noise > 0:
-            xs, vs = jax.vmap(explore)(x0s, xs, vs, jax.random.split(key, b))
+            xs, vs = jax.vmap(explore)(x0s, xs, vs, keys)
         return xs, system.squash_control(vs), converged, iters
 
     return solve
@@ -192,6 +192,9 @@ def generate_dataset(
     """
     solve = _solve_fn(system, config)
     chunk = max(1, config.chunk)
+    # every call solves this many problems, padded with copies of the last start: a shorter call (the
+    # last of a round, or a later round) would compile the solver again, which costs more than the padding
+    size = min(chunk * 4, config.episodes)
     ckpt = Path(checkpoint_dir) / "data_progress.npz" if checkpoint_dir is not None else None
     tag = json.dumps({"system": system.describe(), "config": config.to_json()}, sort_keys=True, default=str)
     st = _load_progress(ckpt, tag, system) if ckpt is not None else None
@@ -217,8 +220,13 @@ def generate_dataset(
         x0s = system.sample_initial(jnp.asarray(round_key, jnp.uint32), need).astype(jnp.float64)
         while start < need:
             key, noise_key = jax.random.split(key)
-            xs, us, _, _ = solve(x0s[start : start + chunk * 4], noise_key)
-            xs, us = np.asarray(xs), np.asarray(us)
+            batch = x0s[start : start + chunk * 4]
+            n_real = batch.shape[0]
+            keys = jax.random.split(noise_key, n_real)
+            pad = max(size - n_real, 0)
+            xs, us, _, _ = solve(jnp.concatenate([batch, jnp.repeat(batch[-1:], pad, 0)]),
+                                 jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, 0)]))
+            xs, us = np.asarray(xs)[:n_real], np.asarray(us)[:n_real]
             inside = np.asarray(system.state_box.contains(xs)).all(axis=1) & np.isfinite(xs).all(axis=(1, 2))
             with np.errstate(invalid="ignore"):
                 excess = np.nan_to_num(np.maximum(low - xs, xs - high), nan=np.inf).max(axis=(0, 1))
