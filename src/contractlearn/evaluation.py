@@ -112,15 +112,15 @@ def rollout(step: Callable, controller, x0s, horizon: int, disturbance=None, *, 
         u = jnp.asarray(u, x.dtype)
         applied = previous if delay and previous is not None else u
         previous = u
-        x = _step_batch(step, x, gain_ * applied) + w[t]
+        x = _step_batch(step, x, gain_ * applied, w[t])
         xs.append(x)
         us.append(applied)
     return Trajectories(np.stack([np.asarray(a) for a in xs], 1), np.stack([np.asarray(a) for a in us], 1))
 
 
 @eqx.filter_jit
-def _step_batch(step, x, u):
-    return jax.vmap(step)(x, u)
+def _step_batch(step, x, u, w):
+    return jax.vmap(step)(x, u) + w
 
 
 @eqx.filter_jit
@@ -132,8 +132,9 @@ def _scan(step, controller, x0s, horizon, w, gain, delay):
         x_next = jax.vmap(step)(x, gain * applied.astype(x.dtype)) + w_t
         return (x_next, st, u, jnp.array(False)), (x_next, applied)
 
-    u0 = jax.eval_shape(controller.act, controller.reset(x0s), x0s)[0]  # the input's shape, without acting
-    carry = (x0s, controller.reset(x0s), jnp.zeros(u0.shape, u0.dtype), jnp.array(True))
+    st0 = controller.reset(x0s)
+    u0 = jax.eval_shape(controller.act, st0, x0s)[0]  # the input's shape, without acting
+    carry = (x0s, st0, jnp.zeros(u0.shape, u0.dtype), jnp.array(True))
     _, (xs, us) = jax.lax.scan(body, carry, w, length=horizon)
     return jnp.concatenate([x0s[None], xs], 0).swapaxes(0, 1), us.swapaxes(0, 1)
 

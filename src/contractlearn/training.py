@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -83,7 +84,8 @@ def run_training(
                 elapsed_before = float(header.get("elapsed_s", 0.0))
                 log = list(header.get("log", []))
     # chunks of one length: a shorter last chunk would compile the chunk function a second time
-    chunk = -(-total // -(-total // max(chunk, 1))) if total > 0 else chunk
+    if total > 0:
+        chunk = math.ceil(total / math.ceil(total / max(chunk, 1)))
     t0 = time.perf_counter()
     while _step_of(state) < total and not (stop is not None and stop(state)):
         before = _step_of(state)

@@ -223,9 +223,8 @@ def generate_dataset(
             batch = x0s[start : start + chunk * 4]
             n_real = batch.shape[0]
             keys = jax.random.split(noise_key, n_real)
-            pad = max(size - n_real, 0)
-            xs, us, _, _ = solve(jnp.concatenate([batch, jnp.repeat(batch[-1:], pad, 0)]),
-                                 jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, 0)]))
+            pad = ((0, size - n_real), (0, 0))
+            xs, us, _, _ = solve(jnp.pad(batch, pad, mode="edge"), jnp.pad(keys, pad, mode="edge"))
             xs, us = np.asarray(xs)[:n_real], np.asarray(us)[:n_real]
             inside = np.asarray(system.state_box.contains(xs)).all(axis=1) & np.isfinite(xs).all(axis=(1, 2))
             with np.errstate(invalid="ignore"):
