@@ -223,3 +223,28 @@ def test_a_checkpoint_of_other_data_is_not_resumed(tmp_path):
     seen.clear()
     train_policy(system, model, xs * 0.5, cfg, checkpoint_dir=tmp_path, progress=lambda s, t, i: seen.append(s))
     assert seen == []  # the same inputs again: the finished checkpoint is this run's
+
+
+def test_each_network_is_clipped_by_its_own_gradient_norm():
+    """The policy's updates do not depend on the metric's gradient: with a metric gradient 1e4 times
+    the policy's at the first step, the policy moves as it would alone (a clip over both would shrink
+    its first step, and through Adam's moments, the next)."""
+    import optax
+
+    from contractlearn.contraction import PolicyConfig, _optimiser
+
+    cfg = PolicyConfig(steps=10)
+    opt = _optimiser(cfg)
+    params = (jnp.ones(3, DTYPE), jnp.ones(2, DTYPE))
+    g_policy = [jnp.asarray([0.3, -0.2, 0.1], DTYPE), jnp.asarray([-0.1, 0.4, 0.2], DTYPE)]
+    g_metric = [jnp.asarray([1e4, -1e4], DTYPE), jnp.asarray([0.1, 0.1], DTYPE)]
+    state = opt.init(params)
+    alone = optax.chain(optax.clip_by_global_norm(1.0),
+                        optax.adam(optax.cosine_decay_schedule(cfg.learning_rate, cfg.steps, 0.05)))
+    alone_state = alone.init(params[0])
+    for gp, gm in zip(g_policy, g_metric):
+        (up, um), state = opt.update((gp, gm), state, params)
+        ua, alone_state = alone.update(gp, alone_state, params[0])
+        np.testing.assert_allclose(np.asarray(up), np.asarray(ua), rtol=1e-6)
+    # and the metric is clipped too: its first step is Adam's on a gradient of norm 1, not 1e4
+    assert np.all(np.abs(np.asarray(um)) < 10 * cfg.learning_rate)

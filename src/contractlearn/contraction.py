@@ -298,9 +298,24 @@ def _initial_state(system, config: PolicyConfig, opt) -> tuple[_State, jax.Array
     return _State(policy, metric, opt.init(eqx.filter(_trainable(policy, metric), eqx.is_array)), jnp.array(0)), kloop
 
 
+#: What :func:`_optimiser` builds; part of a study's policy stage key, so a change retrains.
+OPTIMISER = "adam, cosine schedule, gradient clipped per network"
+
+
 def _optimiser(config: PolicyConfig):
+    """Adam on a cosine schedule, each network's gradient clipped by its own norm.
+
+    One clip over both would couple them: a large metric gradient (the rate hinge's, early on) would
+    shrink the policy's tracking step with it, and on the real pendulum's (cos, sin) data that held
+    the rate variant's policy, seed 0, at a tracking loss of 0.76 where the paper loss reaches 0.28."""
     schedule = optax.cosine_decay_schedule(config.learning_rate, max(config.steps, 1), 0.05)
-    return optax.chain(optax.clip_by_global_norm(1.0), optax.adam(schedule))
+    one = lambda: optax.chain(optax.clip_by_global_norm(1.0), optax.adam(schedule))  # noqa: E731
+    return optax.multi_transform({"policy": one(), "metric": one()}, _network_labels)
+
+
+def _network_labels(trainable):
+    policy, metric = trainable
+    return jax.tree.map(lambda _: "policy", policy), jax.tree.map(lambda _: "metric", metric)
 
 
 def _step_function(system, config: PolicyConfig, opt, batch: int):

@@ -19,7 +19,7 @@ import numpy as np
 
 from .._io import write_json, write_npz
 from ..contraction import (PolicyConfig, closed_loop, contraction_rates, contraction_terms, sample_ball,
-                           train_policy)
+                           OPTIMISER, train_policy)
 from ..data import Dataset
 from ..data.generate import ILQRDataConfig, generate_dataset
 from ..dynamics import DTYPE, DynamicsConfig, LearnedDynamics, fit_dynamics
@@ -172,7 +172,7 @@ class PolicyStage(Stage):
     def key(self) -> str:
         # the system here is the data view: its u_r is the estimate from the model
         digest = hashlib.sha256(np.ascontiguousarray(self.states).tobytes()).hexdigest()[:16]
-        return key_of(self.dyn_key, self.system.describe(), self.config.to_json(), digest)
+        return key_of(self.dyn_key, self.system.describe(), self.config.to_json(), digest, OPTIMISER)
 
     def run(self):
         res = train_policy(self.system, self.model, self.states, self.config, checkpoint_dir=self.folder)
