@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -34,6 +35,8 @@ if __name__ == "__main__":
     wall = time.perf_counter() - t0
     entry = {"command": " ".join(["contractlearn", *cmd[3:]]), "returncode": rc, "wall_s": wall,
              "date": time.strftime("%Y-%m-%d %H:%M:%S"), "machine": machine()}
+    if os.environ.get("XLA_FLAGS"):
+        entry["xla_flags"] = os.environ["XLA_FLAGS"]
     metrics = out / "metrics.json"
     if metrics.exists():
         doc = json.loads(metrics.read_text())

@@ -248,3 +248,34 @@ def test_each_network_is_clipped_by_its_own_gradient_norm():
         np.testing.assert_allclose(np.asarray(up), np.asarray(ua), rtol=1e-6)
     # and the metric is clipped too: its first step is Adam's on a gradient of norm 1, not 1e4
     assert np.all(np.abs(np.asarray(um)) < 10 * cfg.learning_rate)
+
+
+def test_tracking_loss_is_the_final_or_the_mean_error_of_each_rollout():
+    """L_tr, recomputed by hand from the k-step rollouts: the mean over Y of the scaled error after k
+    steps (the paper's), or with ``tracking="mean"`` the mean over Y and the k steps."""
+    from contractlearn.contraction import PolicyConfig, RateLoss, policy_losses
+
+    system = _DoubleIntegrator()
+    model = _LinearModel(jnp.asarray(A_DI, DTYPE), jnp.asarray(B_DI, DTYPE))
+    scaling = StateScaling.from_box(system.state_box)
+    key = jax.random.PRNGKey(4)
+    policy = Policy(system, width=16, key=key)
+    metric = ContractionMetric(system, width=16, key=jax.random.fold_in(key, 1))
+    xs = jax.random.uniform(key, (32, 2), DTYPE, -1.0, 1.0)
+    dz = sample_ball(jax.random.fold_in(key, 2), (32,), 2, 0.1)
+    z_ref = scaling.to_scaled(jnp.zeros(2, DTYPE))
+    x0s = np.asarray(xs[:5], np.float64)
+    errors = []  # errors[t][i]: start i after t + 1 steps, in scaled units (half-widths 2)
+    x = x0s
+    for _ in range(6):
+        u = np.asarray(jax.vmap(policy)(jnp.asarray(x, DTYPE)), np.float64)
+        x = x @ A_DI.T + u @ B_DI.T
+        errors.append(np.linalg.norm(x / 2.0, axis=1))
+    errors = np.asarray(errors)
+    for tracking, expected in [("final", errors[-1].mean()), ("mean", errors.mean())]:
+        cfg = PolicyConfig(objective=RateLoss(), k=6, tracking=tracking)
+        _, info = policy_losses((policy, metric), model, scaling, z_ref, xs, xs[:5], dz, cfg)
+        assert float(info["L_tr"]) == pytest.approx(expected, rel=1e-4), tracking
+    assert abs(errors[-1].mean() - errors.mean()) > 1e-3  # the two differ here, so each is checked
+    with pytest.raises(Exception, match="tracking"):
+        PolicyConfig.from_json({"tracking": "sum"})

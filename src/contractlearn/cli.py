@@ -22,6 +22,15 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
 ACCEPT_REFERENCE = typer.Option(False, "--accept-reference", help="with --data and no system card: run on the "
                                 "inferred reference even where its check against the data fails")
 
+TRACKING_HELP = ("what the contraction policies' L_tr measures of each k-step rollout: final (its last error, the "
+                 "paper's) or mean (its mean error: steadier training; see docs/results.md, real-robot data)")
+
+
+def _tracking(value: str) -> str:
+    if value not in ("final", "mean"):
+        raise typer.BadParameter(f"expected final or mean, got {value!r}", param_hint="--tracking")
+    return value
+
 
 def _load_dataset(data: Path, system: Optional[str], *, required: bool = True, data_only: bool = False,
                   accept_reference: bool = False):
@@ -133,6 +142,7 @@ def train(
     system: Optional[str] = typer.Option(None),
     steps: Optional[int] = typer.Option(None, min=1),
     checkpoint_every: int = typer.Option(500, min=1, help="steps between checkpoints (a rerun resumes from the last)"),
+    tracking: str = typer.Option("final", help=TRACKING_HELP),
     seed: int = typer.Option(0),
     accept_reference: bool = ACCEPT_REFERENCE,
 ):
@@ -174,7 +184,8 @@ def train(
                                  param_hint="--dynamics")
     ds, sys_ = _load_dataset(data, system, accept_reference=accept_reference)
     model = LearnedDynamics.load(Path(dynamics) / "model", n=sys_.n, m=sys_.m)
-    cfg = PolicyConfig(objective=chosen.objective, seed=seed, checkpoint_every=checkpoint_every)
+    cfg = PolicyConfig(objective=chosen.objective, seed=seed, checkpoint_every=checkpoint_every,
+                       tracking=_tracking(tracking))
     if steps is not None:
         cfg = cfg.replace(steps=steps)
     out.mkdir(parents=True, exist_ok=True)
@@ -254,6 +265,7 @@ def reproduce(
     scenarios: Optional[str] = typer.Option(None, help="comma-separated perturbation scenarios: noise, shift, gain, "
                                                        "delay, wide, or none (default: all; with --quick, "
                                                        "delay); see docs/robustness.md"),
+    tracking: str = typer.Option("final", help=TRACKING_HELP),
     seed: int = typer.Option(0),
     seeds: int = typer.Option(1, min=1, help="full replicates, seeds SEED onwards, each in OUT/seed_S; the claims "
                                              "become paired tests across them (OUT/report.md)"),
@@ -295,6 +307,7 @@ def reproduce(
     try:  # StudyConfig checks the names (the registry's)
         cfg = cfg.replace(baselines=tuple(b for b in (x.strip() for x in baselines.split(",")) if b),
                           **({} if family else {"family_systems": ()}))
+        cfg = cfg.replace(tracking=_tracking(tracking))
         if methods is not None:
             cfg = cfg.replace(methods=tuple(registry.from_cli(x).name for x in methods.split(",") if x.strip()))
     except InputError as exc:

@@ -22,7 +22,7 @@ from __future__ import annotations
 import abc
 import dataclasses
 from pathlib import Path
-from typing import Any, Callable, ClassVar
+from typing import Any, Callable, ClassVar, Literal
 
 import equinox as eqx
 import jax
@@ -139,9 +139,13 @@ class ContractionObjective(PolicyObjective):
 
     def loss(self, policy, metric, dynamics, scaling, z_ref, x_data, x0s, dz, config):
         g = closed_loop(dynamics, policy)
-        final = jax.vmap(lambda x: tracking_rollout(dynamics, policy, x, config.k)[-1])(x0s)
         angles = angles_of(dynamics)
-        l_tr = jnp.mean(scaled_error(scaling, final, z_ref, angles))
+        if config.tracking == "final":
+            final = jax.vmap(lambda x: tracking_rollout(dynamics, policy, x, config.k)[-1])(x0s)
+            l_tr = jnp.mean(scaled_error(scaling, final, z_ref, angles))
+        else:
+            traj = jax.vmap(lambda x: tracking_rollout(dynamics, policy, x, config.k))(x0s)
+            l_tr = jnp.mean(scaled_error(scaling, traj, z_ref, angles))
         after, before = jax.vmap(lambda x, d: contraction_terms(metric, g, scaling, x, d, angles))(x_data, dz)
         l_u = jnp.mean(after - before)
         info = {"L_u": l_u, "L_tr": l_tr, "frac_C_neg": jnp.mean(after < before)}
@@ -223,13 +227,15 @@ class PolicyConfig(FrozenConfig):
     :class:`TrackingOnly`). ``lambda_`` is the radius of the displacement ball in scaled units,
     ``alpha`` the tracking weight, ``k`` the tracking horizon in steps (``None``:
     :data:`TRACKING_TIME_S` of the system's time, 40 steps at dt 0.1 s), ``n_starts`` the size of the
-    fresh set Y drawn from X0 at every step.
+    fresh set Y drawn from X0 at every step. ``tracking`` is what L_tr measures of each rollout: its
+    error after k steps (``"final"``, the paper's) or its mean error over the k steps (``"mean"``).
     """
 
     objective: PolicyObjective = PaperLoss()
     lambda_: float = 0.1
     alpha: float = 1.0
     k: int | None = None
+    tracking: Literal["final", "mean"] = "final"
     n_starts: int = 64
     batch_size: int = 1024
     steps: int = 2000

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import Literal
 
 from .. import methods as registry
 from ..config import FrozenConfig
@@ -25,6 +26,9 @@ class StudyConfig(FrozenConfig):
     #: :class:`PolicyConfig`'s defaults).
     policy_batch: int | None = None
     policy_starts: int | None = None
+    #: What the contraction policies' L_tr measures of each rollout (:class:`PolicyConfig`'s
+    #: ``tracking``): its final error, the paper's, or its mean error.
+    tracking: Literal["final", "mean"] = "final"
     family_size: int = 5
     family_systems: tuple[str, ...] = ("drone",)
     n_starts: int = 256
