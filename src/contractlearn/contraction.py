@@ -312,8 +312,8 @@ def _optimiser(config: PolicyConfig):
     """Adam on a cosine schedule, each network's gradient clipped by its own norm.
 
     One clip over both would couple them: a large metric gradient (the rate hinge's, early on) would
-    shrink the policy's tracking step with it, and on the real pendulum's (cos, sin) data that held
-    the rate variant's policy, seed 0, at a tracking loss of 0.76 where the paper loss reaches 0.28."""
+    shrink the policy's tracking step with it. On the real pendulum's (cos, sin) data that held the
+    rate variant's policy, seed 0, at a tracking loss of 0.76 for all its steps; apart, 0.29."""
     schedule = optax.cosine_decay_schedule(config.learning_rate, max(config.steps, 1), 0.05)
     one = lambda: optax.chain(optax.clip_by_global_norm(1.0), optax.adam(schedule))  # noqa: E731
     return optax.multi_transform({"policy": one(), "metric": one()}, _network_labels)
