@@ -119,9 +119,10 @@ def main(argv=None):
     from contractlearn.data import Dataset
     from contractlearn.dynamics import DynamicsConfig, fit_dynamics
 
-    steps = {"steps": 400} if args.quick else {}
-    _, rep = fit_dynamics(Dataset.load(args.out / "cos_sin.csv"), config=DynamicsConfig(**steps))
-    results["raw_cos_sin_test_mse"] = rep.test_mse
+    if args.logging == "both":
+        steps = {"steps": 400} if args.quick else {}
+        _, rep = fit_dynamics(Dataset.load(args.out / "cos_sin.csv"), config=DynamicsConfig(**steps))
+        results["raw_cos_sin_test_mse"] = rep.test_mse
     (args.out / "results.json").write_text(json.dumps(results, indent=1))
     print(json.dumps(results, indent=1))
 
