@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from enum import Enum
 from pathlib import Path
 from typing import Optional
 
@@ -22,14 +23,16 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
 ACCEPT_REFERENCE = typer.Option(False, "--accept-reference", help="with --data and no system card: run on the "
                                 "inferred reference even where its check against the data fails")
 
-TRACKING_HELP = ("what the contraction policies' L_tr measures of each k-step rollout: final (its last error, the "
-                 "paper's) or mean (its mean error: steadier training; see docs/results.md, real-robot data)")
 
 
-def _tracking(value: str) -> str:
-    if value not in ("final", "mean"):
-        raise typer.BadParameter(f"expected final or mean, got {value!r}", param_hint="--tracking")
-    return value
+class Tracking(str, Enum):
+    final = "final"
+    mean = "mean"
+
+
+TRACKING = typer.Option(Tracking.final, help="what the contraction policies' L_tr measures of each k-step rollout: "
+                        "final (its last error, the paper's) or mean (its mean error: steadier training; see "
+                        "docs/results.md, real-robot data)")
 
 
 def _load_dataset(data: Path, system: Optional[str], *, required: bool = True, data_only: bool = False,
@@ -142,7 +145,7 @@ def train(
     system: Optional[str] = typer.Option(None),
     steps: Optional[int] = typer.Option(None, min=1),
     checkpoint_every: int = typer.Option(500, min=1, help="steps between checkpoints (a rerun resumes from the last)"),
-    tracking: str = typer.Option("final", help=TRACKING_HELP),
+    tracking: Tracking = TRACKING,
     seed: int = typer.Option(0),
     accept_reference: bool = ACCEPT_REFERENCE,
 ):
@@ -185,7 +188,7 @@ def train(
     ds, sys_ = _load_dataset(data, system, accept_reference=accept_reference)
     model = LearnedDynamics.load(Path(dynamics) / "model", n=sys_.n, m=sys_.m)
     cfg = PolicyConfig(objective=chosen.objective, seed=seed, checkpoint_every=checkpoint_every,
-                       tracking=_tracking(tracking))
+                       tracking=tracking.value)
     if steps is not None:
         cfg = cfg.replace(steps=steps)
     out.mkdir(parents=True, exist_ok=True)
@@ -265,7 +268,7 @@ def reproduce(
     scenarios: Optional[str] = typer.Option(None, help="comma-separated perturbation scenarios: noise, shift, gain, "
                                                        "delay, wide, or none (default: all; with --quick, "
                                                        "delay); see docs/robustness.md"),
-    tracking: str = typer.Option("final", help=TRACKING_HELP),
+    tracking: Tracking = TRACKING,
     seed: int = typer.Option(0),
     seeds: int = typer.Option(1, min=1, help="full replicates, seeds SEED onwards, each in OUT/seed_S; the claims "
                                              "become paired tests across them (OUT/report.md)"),
@@ -307,7 +310,7 @@ def reproduce(
     try:  # StudyConfig checks the names (the registry's)
         cfg = cfg.replace(baselines=tuple(b for b in (x.strip() for x in baselines.split(",")) if b),
                           **({} if family else {"family_systems": ()}))
-        cfg = cfg.replace(tracking=_tracking(tracking))
+        cfg = cfg.replace(tracking=tracking.value)
         if methods is not None:
             cfg = cfg.replace(methods=tuple(registry.from_cli(x).name for x in methods.split(",") if x.strip()))
     except InputError as exc:

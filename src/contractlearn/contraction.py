@@ -140,12 +140,8 @@ class ContractionObjective(PolicyObjective):
     def loss(self, policy, metric, dynamics, scaling, z_ref, x_data, x0s, dz, config):
         g = closed_loop(dynamics, policy)
         angles = angles_of(dynamics)
-        if config.tracking == "final":
-            final = jax.vmap(lambda x: tracking_rollout(dynamics, policy, x, config.k)[-1])(x0s)
-            l_tr = jnp.mean(scaled_error(scaling, final, z_ref, angles))
-        else:
-            traj = jax.vmap(lambda x: tracking_rollout(dynamics, policy, x, config.k))(x0s)
-            l_tr = jnp.mean(scaled_error(scaling, traj, z_ref, angles))
+        traj = jax.vmap(lambda x: tracking_rollout(dynamics, policy, x, config.k))(x0s)
+        l_tr = jnp.mean(scaled_error(scaling, traj[:, -1] if config.tracking == "final" else traj, z_ref, angles))
         after, before = jax.vmap(lambda x, d: contraction_terms(metric, g, scaling, x, d, angles))(x_data, dz)
         l_u = jnp.mean(after - before)
         info = {"L_u": l_u, "L_tr": l_tr, "frac_C_neg": jnp.mean(after < before)}
