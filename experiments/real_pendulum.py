@@ -10,7 +10,7 @@ equations reach nothing), and then every trained policy is run on the simulator 
 starts within 60 degrees of upright, at rest. The (cos, sin) policies read the simulator's
 observations through :class:`contractlearn.circles.ObservationPolicy`.
 
-    python experiments/real_pendulum.py --out runs/real_pendulum [--quick] [--tracking mean] [--logging cos_sin]
+    python experiments/real_pendulum.py --out runs/real_pendulum [--quick] [--tracking final] [--logging cos_sin]
 
 writes OUT/results.json and prints the table of docs/results.md.
 """
@@ -71,7 +71,8 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=Path("runs/real_pendulum"))
     ap.add_argument("--quick", action="store_true", help="the quick study's sizes (no rate variant)")
     ap.add_argument("--episodes", type=int, default=64)
-    ap.add_argument("--tracking", choices=("final", "mean"), default="final", help="passed to reproduce")
+    ap.add_argument("--tracking", choices=("final", "mean"), default=None,
+                    help="passed to reproduce (default: reproduce's, the mean error on these cards' systems)")
     ap.add_argument("--logging", choices=("both", "cos_sin", "angle"), default="both", help="which logging to run")
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -95,7 +96,7 @@ def main(argv=None):
         study = args.out / f"study_{logging}"
         cmd = [sys.executable, "-m", "contractlearn.cli", "reproduce", "--data", str(csv), "--system",
                str(args.out / f"{logging}_card.json"), "--out", str(study), "--no-family", "--baselines", "mpc",
-               "--scenarios", "none", "--tracking", args.tracking] + (["--quick"] if args.quick else [])
+               "--scenarios", "none"] + (["--tracking", args.tracking] if args.tracking else []) + (["--quick"] if args.quick else [])
         print("$", " ".join(cmd), flush=True)
         subprocess.run(cmd, check=True)
         doc = json.loads((study / "metrics.json").read_text())

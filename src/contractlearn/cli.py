@@ -30,9 +30,10 @@ class Tracking(str, Enum):
     mean = "mean"
 
 
-TRACKING = typer.Option(Tracking.final, help="what the contraction policies' L_tr measures of each k-step rollout: "
+TRACKING = typer.Option(None, help="what the contraction policies' L_tr measures of each k-step rollout: "
                         "final (its last error, the paper's) or mean (its mean error: steadier training; see "
-                        "docs/results.md, real-robot data)")
+                        "docs/results.md, real-robot data). Default: final on the paper's systems (car, drone, "
+                        "pendulum), mean on any other")
 
 
 def _load_dataset(data: Path, system: Optional[str], *, required: bool = True, data_only: bool = False,
@@ -145,7 +146,7 @@ def train(
     system: Optional[str] = typer.Option(None),
     steps: Optional[int] = typer.Option(None, min=1),
     checkpoint_every: int = typer.Option(500, min=1, help="steps between checkpoints (a rerun resumes from the last)"),
-    tracking: Tracking = TRACKING,
+    tracking: Optional[Tracking] = TRACKING,
     seed: int = typer.Option(0),
     accept_reference: bool = ACCEPT_REFERENCE,
 ):
@@ -178,7 +179,7 @@ def train(
     if not isinstance(chosen, PolicyMethod):
         raise typer.BadParameter(f"{chosen.name} needs no training; expected a policy method or cql",
                                  param_hint="--method")
-    from .contraction import PolicyConfig, train_policy
+    from .contraction import PolicyConfig, default_tracking, train_policy
     from .dynamics import LearnedDynamics
     from .policy import save_policy
 
@@ -188,7 +189,7 @@ def train(
     ds, sys_ = _load_dataset(data, system, accept_reference=accept_reference)
     model = LearnedDynamics.load(Path(dynamics) / "model", n=sys_.n, m=sys_.m)
     cfg = PolicyConfig(objective=chosen.objective, seed=seed, checkpoint_every=checkpoint_every,
-                       tracking=tracking.value)
+                       tracking=tracking.value if tracking else default_tracking(sys_.name))
     if steps is not None:
         cfg = cfg.replace(steps=steps)
     out.mkdir(parents=True, exist_ok=True)
@@ -268,7 +269,7 @@ def reproduce(
     scenarios: Optional[str] = typer.Option(None, help="comma-separated perturbation scenarios: noise, shift, gain, "
                                                        "delay, wide, or none (default: all; with --quick, "
                                                        "delay); see docs/robustness.md"),
-    tracking: Tracking = TRACKING,
+    tracking: Optional[Tracking] = TRACKING,
     seed: int = typer.Option(0),
     seeds: int = typer.Option(1, min=1, help="full replicates, seeds SEED onwards, each in OUT/seed_S; the claims "
                                              "become paired tests across them (OUT/report.md)"),
@@ -310,7 +311,7 @@ def reproduce(
     try:  # StudyConfig checks the names (the registry's)
         cfg = cfg.replace(baselines=tuple(b for b in (x.strip() for x in baselines.split(",")) if b),
                           **({} if family else {"family_systems": ()}))
-        cfg = cfg.replace(tracking=tracking.value)
+        cfg = cfg.replace(tracking=tracking.value if tracking else None)
         if methods is not None:
             cfg = cfg.replace(methods=tuple(registry.from_cli(x).name for x in methods.split(",") if x.strip()))
     except InputError as exc:

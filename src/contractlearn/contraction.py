@@ -109,6 +109,20 @@ def steps_in(seconds: float, dt: float) -> int:
     return max(1, round(seconds / dt))
 
 
+Tracking = Literal["final", "mean"]
+
+
+def default_tracking(system_name: str) -> Tracking:
+    """The form of L_tr a study or ``train`` uses when none is asked for: the paper's final error on the
+    paper's three systems, so that the study tests the paper's method, and the mean error on every other
+    system. Where the open loop is unstable and the starts are far from x_r, the final error is a seed
+    lottery: on the real pendulum's (cos, sin) data (docs/results.md) the paper loss with it stabilised
+    95% of the simulator's starts in 1 of 6 runs (3 seeds, 2 clippings), and with the mean in 3 of 3."""
+    from .systems import BUILTIN_SYSTEMS
+
+    return "final" if system_name in BUILTIN_SYSTEMS else "mean"
+
+
 def tracking_rollout(dynamics, policy, x0, k: int):
     def body(x, _):
         x = dynamics(x, policy(x))
@@ -231,7 +245,7 @@ class PolicyConfig(FrozenConfig):
     lambda_: float = 0.1
     alpha: float = 1.0
     k: int | None = None
-    tracking: Literal["final", "mean"] = "final"
+    tracking: Tracking = "final"
     n_starts: int = 64
     batch_size: int = 1024
     steps: int = 2000

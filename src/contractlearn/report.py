@@ -225,6 +225,14 @@ def _equilibrium_text(eq: dict) -> list[str]:
     return [text + ".", ""]
 
 
+def _tracking_text(tracking: str | None) -> list[str]:
+    if tracking is None:  # a result written before the form was recorded
+        return []
+    form = ("its final error after k steps (the paper's)" if tracking == "final"
+            else "its mean error over the k steps (`--tracking mean`), not the paper's final error")
+    return [f"The contraction policies' L_tr measured each tracking rollout by {form}.", ""]
+
+
 def _system_section(name: str, r: SystemResult, note: str) -> list[str]:
     st = r.settings
     lines = [f"## {name}", "", f"Boxes and reference: `{st['state_box']}` (X), "
@@ -233,6 +241,7 @@ def _system_section(name: str, r: SystemResult, note: str) -> list[str]:
               if "reached_fraction" in r.data else f"Data: {r.data.get('episodes')} given episodes. ") +
              f"Dynamics: one-step test MSE {r.dynamics['test_mse']:.3g}, {rollout_error_text(r.dynamics)} "
              "(open-loop, held-out test episodes).", "",
+             *_tracking_text(st.get("tracking")),
              *_equilibrium_text(r.equilibrium),
              f"Evaluated on: {r.evaluated_on}.", "",
              "| method | RMSE | stabilised | diverged | median converged error | median converged position error | rho<1 on data | E[C]<0 on data |",

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
 
 from .. import methods as registry
 from ..config import FrozenConfig
+from ..contraction import Tracking, default_tracking
 from ..errors import InputError
 from ..methods import CQLMethod, MPCMethod, PolicyMethod
 from ..mpc import MPCConfig
@@ -27,8 +27,9 @@ class StudyConfig(FrozenConfig):
     policy_batch: int | None = None
     policy_starts: int | None = None
     #: What the contraction policies' L_tr measures of each rollout (:class:`PolicyConfig`'s
-    #: ``tracking``): its final error, the paper's, or its mean error.
-    tracking: Literal["final", "mean"] = "final"
+    #: ``tracking``): its final error, the paper's, or its mean error. None: each system's
+    #: :func:`~contractlearn.contraction.default_tracking` (the paper's on the paper's systems).
+    tracking: Tracking | None = None
     family_size: int = 5
     family_systems: tuple[str, ...] = ("drone",)
     n_starts: int = 256
@@ -74,6 +75,10 @@ class StudyConfig(FrozenConfig):
     @property
     def baseline_methods(self) -> list:
         return [registry.REGISTRY[n] for n in self.baselines]
+
+    def tracking_of(self, system_name: str) -> Tracking:
+        """The form of L_tr the system's contraction policies train with."""
+        return self.tracking or default_tracking(system_name)
 
     def family_size_of(self, system_name: str) -> int:
         """How many learned models the system gets: the graded family, or one."""

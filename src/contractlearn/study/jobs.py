@@ -132,7 +132,7 @@ class PolicyInputs:
     def stage(self, method: PolicyMethod, i: int, config: StudyConfig, run: RunFolder) -> PolicyStage:
         sizes = {k: v for k, v in (("batch_size", config.policy_batch), ("n_starts", config.policy_starts)) if v}
         cfg = PolicyConfig(objective=method.objective, steps=config.policy_steps, seed=config.seed,
-                           tracking=config.tracking, **sizes)
+                           tracking=config.tracking_of(self.views[i].name), **sizes)
         return PolicyStage(self.views[i], method, cfg, self.models[i], self.dyn_keys[i], self.states, run, i)
 
 
@@ -360,7 +360,7 @@ def summary_job(ref, config_json, folder, force, results: dict[str, Any]) -> Sys
     figures = system_figures(run.figures, system, curves, core.model_family, core.traces,
                              Criterion.from_json(core.criterion), robustness=robust, nominal=methods)
     return SystemResult(
-        system=name, settings=system.describe(),
+        system=name, settings={**system.describe(), "tracking": config.tracking_of(name)},
         data={"episodes": ds.num_episodes, "transitions": len(ds),
               **{k: v for k, v in ds.info.items() if k not in ("generator_settings", "system_card")}},
         dynamics=core.dynamics, equilibrium=core.equilibrium, criterion=core.criterion, evaluated_on=core.evaluated_on,
