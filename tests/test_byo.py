@@ -152,6 +152,10 @@ def test_dataset_only_mode_on_an_independent_csv(tmp_path):
     assert doc["methods"]["contraction"]["n_starts"] == n_held
     report = (out / "report.md").read_text()
     assert "What this study cannot check" in report and "on the learned model, not on the robot" in report
+    # not one of the paper's systems, so L_tr is each rollout's mean error unless asked otherwise
+    policy = json.loads((out / "pend" / "policy_contraction_0" / "policy.json").read_text())
+    assert policy["config"]["tracking"] == "mean"
+    assert "by its mean error over the k steps" in report
     # the inferred boxes hold the data, and x_r is where the episodes end, checked against them
     card = json.loads((out / "pend" / "system.json").read_text())["card"]
     ds = Dataset.load(tmp_path / "pend.csv")

@@ -36,6 +36,9 @@ def test_smoke_study_writes_valid_metrics_and_caches(tmp_path):
     assert list(rb.results) == ["noise"] and all(set(r) == set(doc["methods"]) for r in rb.results.values())
     assert set(rb.tubes) == {"contraction", "contraction_rate"}
     assert "### Robustness" in (first_run / "report.md").read_text()
+    # one of the paper's systems: its contraction policies train on the paper's L_tr, and the report says so
+    assert json.loads((first_run / "car" / "policy_contraction_0" / "policy.json").read_text())["config"]["tracking"] == "final"
+    assert "by its final error after k steps (the paper's)" in (first_run / "report.md").read_text()
 
     def evaluation_markers():
         paths = [*first_run.glob("car/*/evaluation/stage.json"), *first_run.glob("car/mpc_*/stage.json")]
