@@ -144,8 +144,10 @@ def test_rate_variant_learns_a_certificate_on_a_linear_system():
     model = _LinearModel(jnp.asarray(A_DI, DTYPE), jnp.asarray(B_DI, DTYPE))
     scaling = StateScaling.from_box(system.state_box)
     xs = jax.random.uniform(jax.random.PRNGKey(0), (512, 2), DTYPE, -1.5, 1.5)
-    cfg = PolicyConfig(objective=RateLoss(), steps=400, batch_size=256, k=10, n_starts=16, policy_width=32, metric_width=32,
-                       log_every=100, checkpoint_every=10**9)
+    # margin 0.1, not the default 0.02: the hinge then stops at rho 0.9, so the 95% below holds with room
+    # (at 400 steps, seeds 0-2: 99.8% to 100%; with 0.02 it was 93% to 99%, a coin toss at the threshold)
+    cfg = PolicyConfig(objective=RateLoss(margin=0.1), steps=400, batch_size=256, k=10, n_starts=16, policy_width=32,
+                       metric_width=32, log_every=100, checkpoint_every=10**9)
     res = train_policy(system, model, np.asarray(xs), cfg)
     g = closed_loop(model, res.policy)
     rho = np.asarray(jax.vmap(lambda x: contraction_rate(res.metric, g, scaling, x))(xs))

@@ -28,6 +28,7 @@ from .checkpoint import rebuild, save_checkpoint
 from .config import FrozenConfig
 from .data import Dataset
 from .errors import InputError
+from .networks import mlp
 from .training import pad_runs, run_training, stack_runs
 
 ACTIVATIONS = {"silu": jax.nn.silu, "tanh": jnp.tanh, "relu": jax.nn.relu}
@@ -64,7 +65,7 @@ class LearnedDynamics(eqx.Module):
         self.angle_indices = tuple(int(i) for i in angle_indices)
         self.width, self.depth, self.activation = int(width), int(depth), activation
         n_features = self.n + len(self.angle_indices) + self.m
-        self.mlp = eqx.nn.MLP(n_features, self.n, width, depth, activation=ACTIVATIONS[activation], key=key, dtype=DTYPE)
+        self.mlp = mlp(n_features, self.n, width, depth, activation=ACTIVATIONS[activation], key=key, dtype=DTYPE)
         stats = stats or {}
         self.feature_mean = jnp.asarray(stats.get("feature_mean", np.zeros(n_features)), DTYPE)
         self.feature_std = jnp.asarray(stats.get("feature_std", np.ones(n_features)), DTYPE)

@@ -1,0 +1,35 @@
+"""The MLPs of the model, the policy and the metric, built without compiling anything.
+
+``eqx.nn.MLP`` draws each layer with ``jax.random`` op by op, and on the CPU every layer shape costs a
+compilation of the threefry generator: the three built-in systems' nine networks took 12.7 s to
+build in one process, a large share of the quick study's three minutes (BENCHMARKS.md). Here the
+layout comes from ``eqx.filter_eval_shape`` (traced, never compiled) and the weights are drawn by
+NumPy from the same distribution as equinox's default: each Linear's weight and bias uniform in
++-1/sqrt(fan_in). The same nine networks take 0.9 s.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def mlp(in_size: int, out_size: int, width: int, depth: int, *, activation: Callable, key, dtype) -> eqx.nn.MLP:
+    """An ``eqx.nn.MLP`` with equinox's default initialisation, drawn from a NumPy generator seeded by
+    ``key`` (a JAX PRNG key): the same key gives the same weights."""
+    layout = eqx.filter_eval_shape(lambda: eqx.nn.MLP(in_size, out_size, width, depth, activation=activation,
+                                                      key=jax.random.PRNGKey(0), dtype=dtype))
+    seed = np.asarray(jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key)
+    rng = np.random.default_rng(seed.astype(np.uint64).ravel())
+
+    def draw(layer: eqx.nn.Linear) -> eqx.nn.Linear:
+        lim = 1.0 / np.sqrt(layer.in_features)
+        weight = jnp.asarray(rng.uniform(-lim, lim, layer.weight.shape), dtype)
+        bias = jnp.asarray(rng.uniform(-lim, lim, layer.bias.shape), dtype)
+        return eqx.tree_at(lambda lin: (lin.weight, lin.bias), layer, (weight, bias))
+
+    return eqx.tree_at(lambda net: net.layers, layout, tuple(draw(layer) for layer in layout.layers))
