@@ -117,7 +117,7 @@ def default_tracking(system_name: str) -> Tracking:
     paper's three systems, so that the study tests the paper's method, and the mean error on every other
     system. Where the open loop is unstable and the starts are far from x_r, the final error is a seed
     lottery: on the real pendulum's (cos, sin) data (docs/results.md) the paper loss with it stabilised
-    95% of the simulator's starts in 1 of 6 runs (3 seeds, 2 clippings), and with the mean in 3 of 3."""
+    at least 95% of the simulator's starts in 1 of 6 runs (3 seeds, 2 clippings), and with the mean in 3 of 3."""
     from .systems import BUILTIN_SYSTEMS
 
     return "final" if system_name in BUILTIN_SYSTEMS else "mean"

@@ -1,11 +1,11 @@
 """The MLPs of the model, the policy and the metric, built without compiling anything.
 
-``eqx.nn.MLP`` draws each layer with ``jax.random`` op by op, and on the CPU every layer shape costs a
-compilation of the threefry generator: the three built-in systems' nine networks took 12.7 s to
-build in one process, a large share of the quick study's three minutes (BENCHMARKS.md). Here the
-layout comes from ``eqx.filter_eval_shape`` (traced, never compiled) and the weights are drawn by
-NumPy from the same distribution as equinox's default: each Linear's weight and bias uniform in
-+-1/sqrt(fan_in). The same nine networks take 0.9 s.
+``eqx.nn.MLP`` draws each layer with ``jax.random`` op by op, and on the CPU every new layer shape
+compiles the threefry generator again: building the three built-in systems' policy, metric and model
+took 8.8 s in a fresh process (BENCHMARKS.md), and every process and checkpoint load pays it. Here
+the layout comes from ``eqx.filter_eval_shape`` (traced, never compiled) and the weights are drawn by
+NumPy from equinox's default distribution: each Linear's weight and bias uniform in +-1/sqrt(fan_in).
+The same nine networks take 2.6 s.
 """
 
 from __future__ import annotations
