@@ -96,7 +96,8 @@ def main(argv=None):
         study = args.out / f"study_{logging}"
         cmd = [sys.executable, "-m", "contractlearn.cli", "reproduce", "--data", str(csv), "--system",
                str(args.out / f"{logging}_card.json"), "--out", str(study), "--no-family", "--baselines", "mpc",
-               "--scenarios", "none"] + (["--tracking", args.tracking] if args.tracking else []) + (["--quick"] if args.quick else [])
+               "--scenarios", "none"]
+        cmd += (["--tracking", args.tracking] if args.tracking else []) + (["--quick"] if args.quick else [])
         print("$", " ".join(cmd), flush=True)
         subprocess.run(cmd, check=True)
         doc = json.loads((study / "metrics.json").read_text())

@@ -5,13 +5,14 @@ from __future__ import annotations
 import json
 from enum import Enum
 from pathlib import Path
-from typing import Optional
+from typing import Optional, get_args
 
 import typer
 from rich.console import Console
 from rich.markup import escape
 
 from .console import SYSTEM_HELP, console, print_certificate, progress_bar as _progress, results_table, run_app, system_option
+from .contraction import Tracking as TrackingForm
 from .methods import CONTRACTION, CONTRACTION_RATE, CQL, LOSSES, POLICIES
 from .export.command import export as export_command
 from .verify.command import verify as verify_command
@@ -25,9 +26,8 @@ ACCEPT_REFERENCE = typer.Option(False, "--accept-reference", help="with --data a
 
 
 
-class Tracking(str, Enum):
-    final = "final"
-    mean = "mean"
+# typer's choice of L_tr's forms, from the one definition (contraction.Tracking)
+Tracking = Enum("Tracking", {form: form for form in get_args(TrackingForm)}, type=str)
 
 
 TRACKING = typer.Option(None, help="what the contraction policies' L_tr measures of each k-step rollout: "
