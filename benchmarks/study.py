@@ -2,6 +2,11 @@
 
 Runs ``contractlearn reproduce`` in a fresh output folder and appends its wall time, the per-stage
 timings from metrics.json and the machine to ``benchmarks/study_times.json``.
+
+``--xla-cache`` picks the state of JAX's compilation cache (:mod:`contractlearn.compile_cache`):
+``cold`` (the default) gives the run a new, empty cache, as on a machine that never ran the tool;
+``warm`` uses the user's cache as it is; ``off`` turns it off. The entry records which, and how many
+compiled programs the cache held before the run.
 """
 
 from __future__ import annotations
@@ -25,16 +30,27 @@ if __name__ == "__main__":
     p.add_argument("--quick", action="store_true")
     p.add_argument("--out", type=Path, default=None, help="study folder (default: a fresh temporary one)")
     p.add_argument("--workers", type=int, default=None, help="passed to reproduce (default: its own)")
+    p.add_argument("--xla-cache", choices=("cold", "warm", "off"), default="cold",
+                   help="JAX's compilation cache: new and empty (default), the user's as it is, or none")
     a = p.parse_args()
     out = a.out or Path(tempfile.mkdtemp(prefix="study_"))
+    env = dict(os.environ)
+    if a.xla_cache != "warm":
+        env.pop("JAX_COMPILATION_CACHE_DIR", None)
+        env["CONTRACTLEARN_XLA_CACHE"] = tempfile.mkdtemp(prefix="xla_cache_") if a.xla_cache == "cold" else "off"
+    from contractlearn.compile_cache import cache_dir
+
+    cache = cache_dir(env)
+    cached_before = len(list(cache.glob("*"))) if cache is not None and cache.exists() else 0
     cmd = [sys.executable, "-c", "from contractlearn.cli import main; main()", "reproduce", "--system", a.system,
            "--out", str(out)] + (["--quick"] if a.quick else []) + (
         ["--workers", str(a.workers)] if a.workers else [])
     t0 = time.perf_counter()
-    rc = subprocess.run(cmd).returncode
+    rc = subprocess.run(cmd, env=env).returncode
     wall = time.perf_counter() - t0
     entry = {"command": " ".join(["contractlearn", *cmd[3:]]), "returncode": rc, "wall_s": wall,
-             "date": time.strftime("%Y-%m-%d %H:%M:%S"), "machine": machine()}
+             "date": time.strftime("%Y-%m-%d %H:%M:%S"), "machine": machine(),
+             "xla_cache": {"state": a.xla_cache, "programs_before": cached_before}}
     if os.environ.get("XLA_FLAGS"):
         entry["xla_flags"] = os.environ["XLA_FLAGS"]
     metrics = out / "metrics.json"

@@ -349,6 +349,9 @@ app.command("export")(export_command)
 
 
 def main() -> None:
+    from .compile_cache import enable
+
+    enable()
     run_app(app)
 
 
