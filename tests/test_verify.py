@@ -64,12 +64,13 @@ def test_bound_is_never_below_the_exact_rate_at_sampled_points(seed, log_r):
     params = tuple(jnp.asarray(p, F64) for p in params)
     centre = jnp.asarray(rng.uniform(-1.5, 1.5, 2), F64)
     radius = jnp.asarray(10 ** log_r * rng.uniform(0.3, 1.0, 2), F64)
-    bound, enc_g, enc_j = _bound_and_enclosures(params, centre, radius)
+    bound, taylor, enc_g, enc_j = _bound_and_enclosures(params, centre, radius)
     signs = jnp.asarray(rng.choice([-1.0, 1.0], size=(1000, 2)), F64)
     u = jnp.asarray(rng.uniform(-1, 1, (1000, 2)), F64)
     zs = centre + radius * jnp.where(jnp.arange(1000)[:, None] < 100, signs, u)
     rho, gs, js = _exact(params, zs)
     assert np.all(np.asarray(rho) <= float(bound) * (1 + 1e-9) + 1e-12)
+    assert np.all(np.asarray(rho) <= float(taylor) * (1 + 1e-9) + 1e-12)  # the second-order form on its own
     for e, v in ((enc_g, gs), (enc_j, js)):
         assert np.all(np.asarray(v) >= np.asarray(e.lo) - 1e-9) and np.all(np.asarray(v) <= np.asarray(e.hi) + 1e-9)
 
@@ -78,7 +79,7 @@ def test_bound_is_never_below_the_exact_rate_at_sampled_points(seed, log_r):
 def _bound_and_enclosures(params, centre, radius):
     loop = ClosedLoop(lambda z: _net(params, z)[0], lambda z: _net(params, z)[1], 2)
     g_enc, j_enc = enclose(lambda z: (loop.g(z), jax.jacfwd(loop.g)(z)), centre, radius)
-    return rate_bound(loop, centre, radius).bound, g_enc, j_enc
+    return rate_bound(loop, centre, radius).bound, rate_bound(loop, centre, radius, taylor="only"), g_enc, j_enc
 
 
 @jax.jit
@@ -97,6 +98,20 @@ def _partly_contracting():
     loop = ClosedLoop(lambda z: jnp.stack([0.5 * z[0] + 0.4 * z[0] ** 3, 0.5 * z[1]]), _theta_const(theta), 2)
     exact = lambda z: 0.5 + 1.2 * z[0] ** 2  # noqa: E731
     return loop, exact
+
+
+@pytest.mark.parametrize("centre", [0.0, 0.3, -0.45])
+def test_taylor_form_is_exact_where_rho_is_quadratic(centre):
+    """rho(z) = 0.5 + 1.2 z1^2 (a cubic map, constant metric): over z1 in c +- r its supremum is
+    0.5 + 1.2 (|c| + r)^2, and the second-order form reaches it exactly (its remainder, 1.2 r^2, is the
+    quadratic term itself), on small boxes and on large ones."""
+    loop, _ = _partly_contracting()
+    for r in (0.01, 0.1, 0.4):
+        c, rad = jnp.asarray([centre, 0.2], F64), jnp.asarray([r, r], F64)
+        exact = 0.5 + 1.2 * (abs(centre) + r) ** 2
+        taylor = float(rate_bound(loop, c, rad, taylor="only"))
+        assert taylor == pytest.approx(exact, rel=1e-8)
+        assert float(rate_bound(loop, c, rad).bound) == pytest.approx(exact, rel=1e-8)
 
 
 def test_branch_and_bound_verifies_inside_and_falsifies_outside_the_contracting_part():

@@ -124,13 +124,14 @@ class SearchSettings:
     min_width: float = 1e-7      # boxes narrower than this (scaled) are not split further
 
 
-def bounder(loop: ClosedLoop, exact_rate: Callable) -> Callable:
+def bounder(loop: ClosedLoop, exact_rate: Callable, taylor: bool = True) -> Callable:
     """The compiled batch step: bounds on rho over boxes (centres, radii), and rho at their centres.
     ``exact_rate(z)`` is rho at a state (scaled), for the falsification check. Build it once and pass
-    it to every :func:`search` on the same closed loop: each build compiles anew."""
+    it to every :func:`search` on the same closed loop: each build compiles anew. ``taylor``: see
+    :func:`~contractlearn.verify.rate.rate_bound`."""
     @jax.jit
     def bound_batch(c, r):
-        out = jax.vmap(lambda cc, rr: rate_bound(loop, cc, rr))(c, r)
+        out = jax.vmap(lambda cc, rr: rate_bound(loop, cc, rr, taylor=taylor))(c, r)
         return out, jax.vmap(exact_rate)(c)
     return bound_batch
 

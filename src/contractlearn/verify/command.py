@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Optional
 
 import typer
 
@@ -44,6 +45,8 @@ def verify(
     budget_s: float = typer.Option(600.0, min=1.0, help="seconds of branch and bound (compilation not counted)"),
     beta: float = typer.Option(0.999, min=0.0, max=1.0, help="verified means rho <= beta on the whole box"),
     batch: int = typer.Option(64, min=1, help="boxes bounded per compiled call (256 hung XLA on a 2-core CPU for the drone's true loop)"),
+    taylor: Optional[bool] = typer.Option(None, "--taylor/--no-taylor", help="also bound rho by the second-order form "
+                                          "(tighter on small boxes, slower to compile); default: on the learned loop only"),
 ):
     """Verify contraction soundly: bound rho over boxes of a region, split until verified or falsified."""
     from .._io import write_json
@@ -63,7 +66,7 @@ def verify(
     pol, met, _ = folder.load_policy(policy, system)
     if met is None:
         raise InputError(folder.policy(policy) / "policy.json", "metric", "this policy has no contraction metric")
-    cfg = VerifyConfig(beta=beta, budget_s=budget_s, batch=batch)
+    cfg = VerifyConfig(beta=beta, budget_s=budget_s, batch=batch, taylor=taylor)
     with progress_bar() as bar:
         task = bar.add_task(f"verify {policy} ({dynamics})", total=budget_s, info="compiling")
         result, part = verify_policy(

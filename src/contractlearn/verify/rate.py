@@ -17,15 +17,28 @@ For any E with |E| <= R entrywise, ||E||_2 <= ||R||_2. So
 
 the midpoint-radius bound, after a congruence by T that makes it exact at the centre. T need not be
 exact for the bound to hold: any invertible T gives an upper bound.
+
+The second-order (Taylor) form is tighter on small boxes (docs/certificate.md). With delta = x - x_c,
+each entry of A obeys Taylor's theorem with the Lagrange remainder,
+
+    A(x) = A(x_c) + DA(x_c) delta + R,   |R_kl| <= 1/2 sum_ij |delta_i| |delta_j| sup_box |d_i d_j A_kl|,
+
+with A(x_c) and DA(x_c) exact (``jax.jacfwd``), and the second derivatives enclosed over the box. The
+norm of an affine map of delta is convex, so its maximum over the box is at one of its 2^n vertices:
+the first-order part is bounded exactly. B likewise, with sigma_min(B) >= sigma_min(B(x_c)) - the
+largest norm of DB(x_c) delta at a vertex - ||R_B||. :func:`rate_bound` returns the smaller of the
+two bounds; both hold, so the smaller does.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from typing import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .enclosure import F64, enclose
 
@@ -71,9 +84,31 @@ class BoxBound:
     sensitivity: jax.Array
 
 
-def rate_bound(loop: ClosedLoop, center, radius, factored: bool = False) -> BoxBound:
-    """Sound upper bound on rho over the box ``center +- radius`` (scaled coordinates); vmap it over boxes."""
+#: the largest state size whose 2^n box vertices the Taylor form visits (above it, the triangle inequality)
+MAX_VERTEX_DIM = 12
+
+
+def _ratio(smax, smin, ok=True):
+    ok = ok & jnp.isfinite(smax) & (smin > 0)
+    return jnp.where(ok, smax / jnp.where(smin > 0, smin, 1.0), jnp.inf)
+
+
+def _vertex_norm(a0, da, radius):
+    """max over the box's vertices delta of ||a0 + da delta||_2 (da: [..., n]); the maximum over the box."""
+    n = radius.shape[0]
+    if n > MAX_VERTEX_DIM:
+        return _norm2(a0) + jnp.sum(jax.vmap(_norm2, in_axes=-1)(da) * radius)
+    signs = jnp.asarray(np.array(list(itertools.product((-1.0, 1.0), repeat=n))), F64)
+    moved = a0[None] + jnp.einsum("...i,vi->v...", da, signs * radius)
+    return jnp.max(jax.vmap(_norm2)(moved))
+
+
+def rate_bound(loop: ClosedLoop, center, radius, factored: bool = False, taylor: bool | str = True):
+    """Sound upper bound on rho over the box ``center +- radius`` (scaled coordinates), as a
+    :class:`BoxBound`; vmap it over boxes. ``taylor``: also the second-order form (module docstring), and
+    the smaller of the two; ``"only"``: that form's bound alone, as an array (for tests)."""
     center = jnp.asarray(center, F64)
+    radius = jnp.asarray(radius, F64)
     theta_c = jnp.asarray(loop.theta(center), F64)
     chol = jnp.linalg.cholesky(theta_c.T @ theta_c)
     t = jax.scipy.linalg.solve_triangular(chol.T, jnp.eye(loop.n, dtype=F64), lower=False)  # L^-T
@@ -84,11 +119,30 @@ def rate_bound(loop: ClosedLoop, center, radius, factored: bool = False) -> BoxB
         gz = loop.g(z)
         return loop.theta(gz) @ (jac @ t), loop.theta(z) @ t, gz
 
+    if taylor == "only":
+        return _taylor_bound(parts, center, radius, factored)
     a, b, gz = enclose(parts, center, radius, factored=factored)
     smin = jnp.linalg.svd(b.mid, compute_uv=False)[-1] * (1 - ROUNDING) - _norm2(b.rad) * (1 + ROUNDING)
     smax = (_norm2(a.mid) + _norm2(a.rad)) * (1 + ROUNDING)
-    finite = jnp.isfinite(smax) & jnp.all(jnp.isfinite(b.rad)) & (smin > 0)
-    bound = jnp.where(finite, smax / jnp.where(smin > 0, smin, 1.0), jnp.inf)
+    bound = _ratio(smax, smin, jnp.all(jnp.isfinite(b.rad)))
+    if taylor:
+        bound = jnp.minimum(bound, _taylor_bound(parts, center, radius, factored))
     # how much of A's spread each axis makes: the axis to split first
     sens = jnp.sum(jnp.abs(a.jc) + a.jr, axis=(0, 1)) * radius
     return BoxBound(bound, gz.lo, gz.hi, jnp.where(jnp.isfinite(sens), sens, radius))
+
+
+def _taylor_bound(parts, center, radius, factored):
+    """The second-order form of the module docstring, for ``parts`` of :func:`rate_bound`."""
+    ab = lambda z: parts(z)[:2]  # noqa: E731
+    (a0, b0), (da, db) = ab(center), jax.jacfwd(ab)(center)
+    ea, eb = enclose(jax.jacfwd(ab), center, radius, factored=factored)  # their Jacobians: d2A, d2B on the box
+
+    def remainder(e):
+        h = jnp.abs(e.jc) + e.jr
+        return _norm2(0.5 * jnp.einsum("klij,i,j->kl", h, radius, radius))
+
+    smax = (_vertex_norm(a0, da, radius) + remainder(ea)) * (1 + ROUNDING)
+    spread = _vertex_norm(jnp.zeros_like(b0), db, radius) + remainder(eb)
+    smin = jnp.linalg.svd(b0, compute_uv=False)[-1] * (1 - ROUNDING) - spread * (1 + ROUNDING)
+    return _ratio(smax, smin)

@@ -42,6 +42,10 @@ class VerifyConfig(FrozenConfig):
     counterexamples: int = 20   # the worst ones kept (largest rho at a falsified box's centre)
     starts: int = 256           # closed-loop starts in X0 for "where the robot goes" (true dynamics)
     centred_budget_s: float = 60.0  # the search for the largest verified box centred at x_r
+    #: also bound rho by the second-order (Taylor) form, and keep the smaller bound (verify/rate.py).
+    #: None: on the learned closed loop only. On the double pendulum's true loop (RK4 substeps, third
+    #: derivatives enclosed) it compiled in 513 s against 148 s here, too long for a 15-minute run.
+    taylor: bool | None = None
     seed: int = 0
 
 
@@ -97,7 +101,8 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
     hi = np.asarray(scaling.to_scaled(jnp.asarray(region.high, jnp.float64)), np.float64)
     loop, exact = closed_loop_of(system, model, policy, metric, dynamics)
     settings = SearchSettings(beta=config.beta, budget_s=config.budget_s, max_boxes=config.max_boxes, batch=config.batch)
-    step = bounder(loop, exact)
+    taylor = config.taylor if config.taylor is not None else dynamics == "learned"
+    step = bounder(loop, exact, taylor=taylor)
     try:
         part, timing = search(step, lo, hi, settings, progress)
     except UnsupportedOperation as exc:
