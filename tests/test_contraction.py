@@ -281,3 +281,18 @@ def test_tracking_loss_is_the_final_or_the_mean_error_of_each_rollout():
     assert abs(errors[-1].mean() - errors.mean()) > 1e-3  # the two differ here, so each is checked
     with pytest.raises(Exception, match="tracking"):
         PolicyConfig.from_json({"tracking": "sum"})
+
+
+def test_falsifier_climbs_rho_and_stays_in_the_state_box():
+    """g(x) = (0.5 x1 + 0.4 x1^3, 0.5 x2) with a constant metric: rho(x) = 0.5 + 1.2 x1^2, so signed
+    gradient ascent moves x1 away from 0 by ``size`` a step, x2 not at all (rho does not depend on it,
+    and sign(0) is 0), until the box edge stops it."""
+    from contractlearn.contraction import falsify
+
+    scaling = StateScaling(jnp.zeros(2, DTYPE), jnp.ones(2, DTYPE))
+    theta = jnp.asarray(np.concatenate([np.eye(2), 0.1 * np.eye(2)]), DTYPE)
+    g = lambda x: jnp.stack([0.5 * x[0] + 0.4 * x[0] ** 3, 0.5 * x[1]])  # noqa: E731
+    xs = jnp.asarray([[0.1, 0.3], [-0.2, -0.5], [0.95, 0.0]], DTYPE)
+    out = np.asarray(falsify(lambda x: theta, g, scaling, xs, steps=4, size=0.02))
+    np.testing.assert_allclose(out[:, 0], [0.18, -0.28, 1.0], atol=1e-6)
+    np.testing.assert_allclose(out[:, 1], np.asarray(xs)[:, 1], atol=1e-7)

@@ -160,12 +160,29 @@ class ContractionObjective(PolicyObjective):
         l_u = jnp.mean(after - before)
         info = {"L_u": l_u, "L_tr": l_tr, "frac_C_neg": jnp.mean(after < before)}
         rates = lambda xs, chunk: contraction_rates(metric, g, scaling, xs, chunk)  # noqa: E731
-        return self.penalty(l_u, after, before, rates, x_data, info) + config.alpha * l_tr, info
+        search = lambda k, steps, size: falsify(metric, g, scaling, x0s[:k], steps, size)  # noqa: E731
+        return self.penalty(l_u, after, before, rates, x_data, info, search) + config.alpha * l_tr, info
 
     @abc.abstractmethod
-    def penalty(self, l_u, after, before, rates, x_data, info: dict) -> jax.Array:
+    def penalty(self, l_u, after, before, rates, x_data, info: dict, search) -> jax.Array:
         """The contraction term, from the paper's two norms per sample (``after``, ``before``) or from
-        ``rates(points, chunk)``, the exact rho; it may add diagnostics to ``info``."""
+        ``rates(points, chunk)``, the exact rho; it may add diagnostics to ``info``. ``search(k, steps,
+        size)`` gives k points of high rho found from the step's starts in X0 (:func:`falsify`)."""
+
+
+def falsify(metric, g, scaling: StateScaling, xs, steps: int, size: float):
+    """Points of high rho near ``xs``: ``steps`` signed-gradient ascent steps on rho of ``size`` (scaled
+    units), kept inside X (the scaled box [-1, 1]). The points carry no gradient back to the networks:
+    the penalty at them does, not the search that found them."""
+    def rho_at(z):
+        return contraction_rate(metric, g, scaling, scaling.from_scaled(z))
+
+    def body(z, _):
+        up = jax.vmap(jax.grad(rho_at))(z)
+        return jnp.clip(z + size * jnp.sign(up), -1.0, 1.0), None
+
+    z = jax.lax.scan(body, scaling.to_scaled(xs), None, length=steps)[0]
+    return jax.lax.stop_gradient(scaling.from_scaled(z))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -174,7 +191,7 @@ class PaperLoss(ContractionObjective):
 
     kind: ClassVar[str] = "paper"
 
-    def penalty(self, l_u, after, before, rates, x_data, info):
+    def penalty(self, l_u, after, before, rates, x_data, info, search):
         return l_u
 
 
@@ -185,24 +202,39 @@ class RatioLoss(ContractionObjective):
     kind: ClassVar[str] = "ratio"
     margin: float = 0.02
 
-    def penalty(self, l_u, after, before, rates, x_data, info):
+    def penalty(self, l_u, after, before, rates, x_data, info, search):
         return jnp.mean(jax.nn.relu(after / (before + 1e-12) - (1.0 - self.margin)))
 
 
 @dataclasses.dataclass(frozen=True)
 class RateLoss(ContractionObjective):
     """A hinge on rho^2 above ``(1 - margin)^2`` at the first ``points`` points of the batch, their
-    rates computed in chunks of ``chunk`` (:data:`LAPACK_CHUNK`)."""
+    rates computed in chunks of ``chunk`` (:data:`LAPACK_CHUNK`).
+
+    Counterexample-guided (``region_points`` > 0): the hinge also at that many of the step's fresh
+    starts in X0, each first moved uphill in rho by :func:`falsify` (``ascent_steps`` steps of
+    ``ascent_size``). The data points lie on converging trajectories; X0, which a verifier must cover,
+    is mostly away from them, and there the plain variant's rho is above 1 far more often
+    (docs/certificate.md). Everything here runs on the learned model.
+    """
 
     kind: ClassVar[str] = "rate"
     margin: float = 0.02
     points: int = 256
     chunk: int = LAPACK_CHUNK
+    region_points: int = 0
+    ascent_steps: int = 4
+    ascent_size: float = 0.02
 
-    def penalty(self, l_u, after, before, rates, x_data, info):
+    def penalty(self, l_u, after, before, rates, x_data, info, search):
         rho = rates(x_data[: self.points], self.chunk)
         info["frac_rho_lt_1"] = jnp.mean(rho < 1.0)
-        return jnp.mean(jax.nn.relu(rho**2 - (1.0 - self.margin) ** 2))
+        hinge = jnp.mean(jax.nn.relu(rho**2 - (1.0 - self.margin) ** 2))
+        if self.region_points:
+            rho_x0 = rates(search(self.region_points, self.ascent_steps, self.ascent_size), self.chunk)
+            info["frac_rho_lt_1_falsifier"] = jnp.mean(rho_x0 < 1.0)
+            hinge = hinge + jnp.mean(jax.nn.relu(rho_x0**2 - (1.0 - self.margin) ** 2))
+        return hinge
 
 
 @dataclasses.dataclass(frozen=True)

@@ -48,13 +48,16 @@ class CQLMethod(Method):
 
 CONTRACTION = PolicyMethod("contraction", "contraction (paper loss)", in_family=True, objective=PaperLoss())
 CONTRACTION_RATE = PolicyMethod("contraction_rate", "contraction (rate variant)", objective=RateLoss())
+#: The rate variant trained also where a verifier must cover: X0, at points a falsifier found (RateLoss)
+CONTRACTION_CEGIS = PolicyMethod("contraction_cegis", "contraction (rate, counterexample-guided)",
+                                 objective=RateLoss(region_points=64))
 CONTRACTION_RATIO = PolicyMethod("contraction_ratio", "contraction (ratio variant)", objective=RatioLoss())
 NO_CONTRACTION = PolicyMethod("no_contraction", "no contraction", in_family=True, objective=TrackingOnly())
 MPC = MPCMethod("mpc", "MPC (iLQR)", in_family=True)
 CQL = CQLMethod("cql", "CQL")
 
-REGISTRY: dict[str, Method] = {m.name: m for m in (CONTRACTION, CONTRACTION_RATE, CONTRACTION_RATIO, NO_CONTRACTION,
-                                                    MPC, CQL)}
+REGISTRY: dict[str, Method] = {m.name: m for m in (CONTRACTION, CONTRACTION_RATE, CONTRACTION_CEGIS, CONTRACTION_RATIO,
+                                                    NO_CONTRACTION, MPC, CQL)}
 #: The policies a full study trains, in this order.
 STUDY_POLICIES: tuple[str, ...] = (CONTRACTION.name, CONTRACTION_RATE.name, NO_CONTRACTION.name)
 POLICIES: tuple[str, ...] = tuple(n for n, m in REGISTRY.items() if isinstance(m, PolicyMethod))
