@@ -4,7 +4,8 @@
 For each closed loop, with the first-order bound and with the smaller of it and the second-order
 (Taylor) form: the bound on boxes centred at x_r (half-widths a fraction of X0's), and on 64 random
 boxes in X0 of half-width 0.003 (the median of bound - rho(centre), and how many are verified at
-rho <= 0.999); the compile time and the time per box of one batch of 64. Appends to
+rho <= 0.999); the compile time, and the time per box over the random boxes, in the batches
+``verify`` uses (:func:`contractlearn.verify.verify.default_batch`). Appends to
 ``benchmarks/verify_bounds.json``.
 """
 
@@ -19,7 +20,7 @@ from .__main__ import machine
 
 ROOT = Path(__file__).resolve().parent
 CENTRED = (1e-3, 3e-3, 1e-2, 3e-2)
-BATCH = 64
+BOXES = 64
 
 
 def measure(run: Path, policy: str, dynamics: str, taylor: bool) -> dict:
@@ -29,7 +30,7 @@ def measure(run: Path, policy: str, dynamics: str, taylor: bool) -> dict:
 
     from contractlearn.study import RunFolder
     from contractlearn.verify.branch import bounder
-    from contractlearn.verify.verify import closed_loop_of
+    from contractlearn.verify.verify import closed_loop_of, default_batch
 
     folder = RunFolder(run)
     system = folder.load_system()
@@ -40,22 +41,35 @@ def measure(run: Path, policy: str, dynamics: str, taylor: bool) -> dict:
     h = 0.5 * (hi - lo)
     loop, exact = closed_loop_of(system, model, pol, met, dynamics)
     step = bounder(loop, exact, taylor=taylor)
-    c = np.tile(z_ref, (BATCH, 1))
-    r = np.stack([h * s for s in CENTRED] + [h * CENTRED[0]] * (BATCH - len(CENTRED)))
+    batch = default_batch(system.n, taylor)
+
+    def bound_all(c, r):  # in calls of the batch verify uses, padded with the first box
+        bounds, rhos = [], []
+        for s in range(0, len(c), batch):
+            cc, rr = c[s:s + batch], r[s:s + batch]
+            pad = batch - len(cc)
+            out, rho = step(jnp.asarray(np.concatenate([cc, np.repeat(cc[:1], pad, 0)])),
+                            jnp.asarray(np.concatenate([rr, np.repeat(rr[:1], pad, 0)])))
+            bounds.append(np.asarray(out.bound)[:len(cc)])
+            rhos.append(np.asarray(rho)[:len(cc)])
+        return np.concatenate(bounds), np.concatenate(rhos)
+
+    c = np.tile(z_ref, (len(CENTRED), 1))
+    r = np.stack([h * s for s in CENTRED])
     t0 = time.perf_counter()
-    jax.block_until_ready(step(jnp.asarray(c), jnp.asarray(r)))
+    jax.block_until_ready(step(jnp.asarray(np.repeat(c[:1], batch, 0)), jnp.asarray(np.repeat(r[:1], batch, 0))))
     compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    out, rho = jax.block_until_ready(step(jnp.asarray(c), jnp.asarray(r)))
-    per_box = (time.perf_counter() - t0) / BATCH
     rng = np.random.default_rng(0)
-    cr = lo + (hi - lo) * rng.uniform(size=(BATCH, len(lo)))
-    out_r, rho_r = step(jnp.asarray(cr), jnp.asarray(np.tile(h * 3e-3, (BATCH, 1))))
-    excess = np.asarray(out_r.bound) - np.asarray(rho_r)
+    cr = lo + (hi - lo) * rng.uniform(size=(BOXES, len(lo)))
+    t0 = time.perf_counter()
+    bound_r, rho_r = bound_all(cr, np.tile(h * 3e-3, (BOXES, 1)))
+    per_box = (time.perf_counter() - t0) / BOXES
+    bound_c, rho_c = bound_all(c, r)
+    excess = bound_r - rho_r
     return {"policy": policy, "dynamics": dynamics, "bound": "taylor" if taylor else "first_order",
-            "rho_ref": float(rho[0]), "centred": {str(s): float(b) for s, b in zip(CENTRED, out.bound)},
+            "rho_ref": float(rho_c[0]), "centred": {str(s): float(b) for s, b in zip(CENTRED, bound_c)},
             "random_median_excess": float(np.median(excess)),
-            "random_verified": int(np.sum(np.asarray(out_r.bound) <= 0.999)), "random_boxes": BATCH,
+            "random_verified": int(np.sum(bound_r <= 0.999)), "random_boxes": BOXES, "batch": batch,
             "compile_s": compile_s, "per_box_s": per_box}
 
 

@@ -44,7 +44,8 @@ def verify(
     region: str = typer.Option("x0", help="x0, or BOX.json: {\"low\": [...], \"high\": [...]} in the system's units"),
     budget_s: float = typer.Option(600.0, min=1.0, help="seconds of branch and bound (compilation not counted)"),
     beta: float = typer.Option(0.999, min=0.0, max=1.0, help="verified means rho <= beta on the whole box"),
-    batch: int = typer.Option(64, min=1, help="boxes bounded per compiled call (256 hung XLA on a 2-core CPU for the drone's true loop)"),
+    batch: Optional[int] = typer.Option(None, min=1, help="boxes bounded per compiled call (default 64; 4 for the "
+                                        "second-order form above 6 states: larger batches hung XLA on a 2-core CPU)"),
     taylor: Optional[bool] = typer.Option(None, "--taylor/--no-taylor", help="also bound rho by the second-order form "
                                           "(tighter on small boxes, slower to compile); default: on the learned loop only"),
 ):

@@ -36,9 +36,9 @@ class VerifyConfig(FrozenConfig):
     beta: float = 0.999
     budget_s: float = 600.0
     max_boxes: int = 2_000_000
-    # boxes per compiled call: 256 hung XLA (no CPU used) on a 2-core CPU for the drone's true closed loop;
-    # 32 ran; at 64 the real pendulum's learned loop took 0.65 ms a box
-    batch: int = 64
+    # boxes per compiled call (None: :func:`default_batch`): 256 hung XLA (no CPU used) on a 2-core CPU
+    # for the drone's true closed loop; 32 ran; at 64 the real pendulum's learned loop took 0.65 ms a box
+    batch: int | None = None
     counterexamples: int = 20   # the worst ones kept (largest rho at a falsified box's centre)
     starts: int = 256           # closed-loop starts in X0 for "where the robot goes" (true dynamics)
     centred_budget_s: float = 60.0  # the search for the largest verified box centred at x_r
@@ -72,6 +72,13 @@ class Verification:
         return dataclasses.asdict(self)
 
 
+def default_batch(n: int, taylor: bool) -> int:
+    """Boxes per compiled call: 64, but 4 for the second-order form above 6 states. On the drone's
+    learned loop (10 states) that form ran at 4 boxes a call (0.1 s a box) and hung XLA at 16 and at 64
+    (no CPU used, 13 minutes), as larger batches did for the first-order form on its true loop."""
+    return 4 if taylor and n > 6 else 64
+
+
 def closed_loop_of(system, model, policy, metric, dynamics: str) -> tuple[ClosedLoop, Callable]:
     """The closed loop to verify, and rho at a scaled state (exact, for falsification)."""
     scaling = metric.scaling
@@ -100,8 +107,9 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
     lo = np.asarray(scaling.to_scaled(jnp.asarray(region.low, jnp.float64)), np.float64)
     hi = np.asarray(scaling.to_scaled(jnp.asarray(region.high, jnp.float64)), np.float64)
     loop, exact = closed_loop_of(system, model, policy, metric, dynamics)
-    settings = SearchSettings(beta=config.beta, budget_s=config.budget_s, max_boxes=config.max_boxes, batch=config.batch)
     taylor = config.taylor if config.taylor is not None else dynamics == "learned"
+    batch = config.batch or default_batch(system.n, taylor)
+    settings = SearchSettings(beta=config.beta, budget_s=config.budget_s, max_boxes=config.max_boxes, batch=batch)
     step = bounder(loop, exact, taylor=taylor)
     try:
         part, timing = search(step, lo, hi, settings, progress)
