@@ -148,7 +148,8 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
         boxes={"verified": int(np.sum(verdicts == VERIFIED)), "falsified": int(np.sum(verdicts == FALSIFIED)),
                "undecided": int(np.sum(verdicts == UNDECIDED))},
         counterexamples=counter, forward_invariant=invariant, guarantee=guarantee, visited_in_verified=visited,
-        time_s={**timing, "total_s": time.perf_counter() - t0}, config=config.to_json())
+        time_s={**timing, "total_s": time.perf_counter() - t0},
+        config=config.replace(taylor=taylor, batch=batch).to_json())  # as run: the defaults resolved
     return result, part
 
 
