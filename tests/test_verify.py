@@ -14,7 +14,8 @@ from hypothesis import strategies as st
 
 import contractlearn  # noqa: F401  (float64 on)
 from contractlearn.contraction import rate_from_parts
-from contractlearn.verify import ClosedLoop, Partition, SearchSettings, bounder, enclose, rate_bound, search
+from contractlearn.verify import (ClosedLoop, Partition, SearchSettings, bounder, enclose, rate_bound, search,
+                                  taylor_rate_bound)
 from contractlearn.verify.branch import FALSIFIED, UNDECIDED, VERIFIED
 
 F64 = jnp.float64
@@ -79,7 +80,7 @@ def test_bound_is_never_below_the_exact_rate_at_sampled_points(seed, log_r):
 def _bound_and_enclosures(params, centre, radius):
     loop = ClosedLoop(lambda z: _net(params, z)[0], lambda z: _net(params, z)[1], 2)
     g_enc, j_enc = enclose(lambda z: (loop.g(z), jax.jacfwd(loop.g)(z)), centre, radius)
-    return rate_bound(loop, centre, radius).bound, rate_bound(loop, centre, radius, taylor="only"), g_enc, j_enc
+    return rate_bound(loop, centre, radius).bound, taylor_rate_bound(loop, centre, radius), g_enc, j_enc
 
 
 @jax.jit
@@ -109,7 +110,7 @@ def test_taylor_form_is_exact_where_rho_is_quadratic(centre):
     for r in (0.01, 0.1, 0.4):
         c, rad = jnp.asarray([centre, 0.2], F64), jnp.asarray([r, r], F64)
         exact = 0.5 + 1.2 * (abs(centre) + r) ** 2
-        taylor = float(rate_bound(loop, c, rad, taylor="only"))
+        taylor = float(taylor_rate_bound(loop, c, rad))
         assert taylor == pytest.approx(exact, rel=1e-8)
         assert float(rate_bound(loop, c, rad).bound) == pytest.approx(exact, rel=1e-8)
 

@@ -8,8 +8,9 @@
 
 from .branch import Partition, SearchSettings, bounder, search
 from .enclosure import Enclosure, UnsupportedOperation, enclose
-from .rate import BoxBound, ClosedLoop, rate_bound
+from .rate import BoxBound, ClosedLoop, rate_bound, taylor_rate_bound
 from .verify import Verification, VerifyConfig, verify_policy
 
 __all__ = ["BoxBound", "ClosedLoop", "Enclosure", "Partition", "SearchSettings", "UnsupportedOperation",
-           "Verification", "VerifyConfig", "bounder", "enclose", "rate_bound", "search", "verify_policy"]
+           "Verification", "VerifyConfig", "bounder", "enclose", "rate_bound", "search",
+           "taylor_rate_bound", "verify_policy"]

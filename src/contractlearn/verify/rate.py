@@ -103,12 +103,8 @@ def _vertex_norm(a0, da, radius):
     return jnp.max(jax.vmap(_norm2)(moved))
 
 
-def rate_bound(loop: ClosedLoop, center, radius, factored: bool = False, taylor: bool | str = True):
-    """Sound upper bound on rho over the box ``center +- radius`` (scaled coordinates), as a
-    :class:`BoxBound`; vmap it over boxes. ``taylor``: also the second-order form (module docstring), and
-    the smaller of the two; ``"only"``: that form's bound alone, as an array (for tests)."""
-    center = jnp.asarray(center, F64)
-    radius = jnp.asarray(radius, F64)
+def _parts(loop: ClosedLoop, center):
+    """``z -> (A(z), B(z), g(z))`` with T = L^-T fixed at ``center`` (module docstring)."""
     theta_c = jnp.asarray(loop.theta(center), F64)
     chol = jnp.linalg.cholesky(theta_c.T @ theta_c)
     t = jax.scipy.linalg.solve_triangular(chol.T, jnp.eye(loop.n, dtype=F64), lower=False)  # L^-T
@@ -118,31 +114,48 @@ def rate_bound(loop: ClosedLoop, center, radius, factored: bool = False, taylor:
         jac = jax.jacfwd(loop.g)(z)
         gz = loop.g(z)
         return loop.theta(gz) @ (jac @ t), loop.theta(z) @ t, gz
+    return parts
 
-    if taylor == "only":
-        return _taylor_bound(parts, center, radius, factored)
+
+def rate_bound(loop: ClosedLoop, center, radius, factored: bool = False, taylor: bool = True) -> BoxBound:
+    """Sound upper bound on rho over the box ``center +- radius`` (scaled coordinates); vmap it over boxes.
+    ``taylor``: also the second-order form (module docstring), and the smaller of the two."""
+    center = jnp.asarray(center, F64)
+    radius = jnp.asarray(radius, F64)
+    parts = _parts(loop, center)
     a, b, gz = enclose(parts, center, radius, factored=factored)
     smin = jnp.linalg.svd(b.mid, compute_uv=False)[-1] * (1 - ROUNDING) - _norm2(b.rad) * (1 + ROUNDING)
     smax = (_norm2(a.mid) + _norm2(a.rad)) * (1 + ROUNDING)
     bound = _ratio(smax, smin, jnp.all(jnp.isfinite(b.rad)))
     if taylor:
-        bound = jnp.minimum(bound, _taylor_bound(parts, center, radius, factored))
+        bound = jnp.minimum(bound, _taylor_bound(parts, a.c, b.c, center, radius, factored))
     # how much of A's spread each axis makes: the axis to split first
     sens = jnp.sum(jnp.abs(a.jc) + a.jr, axis=(0, 1)) * radius
     return BoxBound(bound, gz.lo, gz.hi, jnp.where(jnp.isfinite(sens), sens, radius))
 
 
-def _taylor_bound(parts, center, radius, factored):
-    """The second-order form of the module docstring, for ``parts`` of :func:`rate_bound`."""
-    ab = lambda z: parts(z)[:2]  # noqa: E731
-    (a0, b0), (da, db) = ab(center), jax.jacfwd(ab)(center)
-    ea, eb = enclose(jax.jacfwd(ab), center, radius, factored=factored)  # their Jacobians: d2A, d2B on the box
+def taylor_rate_bound(loop: ClosedLoop, center, radius, factored: bool = False) -> jax.Array:
+    """The second-order form's bound on rho over the box alone (module docstring)."""
+    center = jnp.asarray(center, F64)
+    radius = jnp.asarray(radius, F64)
+    parts = _parts(loop, center)
+    a, b, _ = enclose(parts, center, radius, factored=factored)  # for A(c), B(c) as the enclosures compute them
+    return _taylor_bound(parts, a.c, b.c, center, radius, factored)
+
+
+def _taylor_bound(parts, a0, b0, center, radius, factored):
+    """The second-order form, given A and B at the centre. Every centre value is taken from an enclosure
+    (the float64 function of the stored weights that the remainder bounds), not from a second evaluation
+    that may run parts of a network in float32."""
+    jac = jax.jacfwd(lambda z: parts(z)[:2])
+    # DA, DB on the box; their centre values are DA(c), DB(c) exactly, their Jacobians enclose d2A, d2B
+    ea, eb = enclose(jac, center, radius, factored=factored)
 
     def remainder(e):
         h = jnp.abs(e.jc) + e.jr
         return _norm2(0.5 * jnp.einsum("klij,i,j->kl", h, radius, radius))
 
-    smax = (_vertex_norm(a0, da, radius) + remainder(ea)) * (1 + ROUNDING)
-    spread = _vertex_norm(jnp.zeros_like(b0), db, radius) + remainder(eb)
+    smax = (_vertex_norm(a0, ea.c, radius) + remainder(ea)) * (1 + ROUNDING)
+    spread = _vertex_norm(jnp.zeros_like(b0), eb.c, radius) + remainder(eb)
     smin = jnp.linalg.svd(b0, compute_uv=False)[-1] * (1 - ROUNDING) - spread * (1 + ROUNDING)
     return _ratio(smax, smin)
