@@ -296,3 +296,84 @@ def test_falsifier_climbs_rho_and_stays_in_the_state_box():
     out = np.asarray(falsify(lambda x: theta, g, scaling, xs, steps=4, size=0.02))
     np.testing.assert_allclose(out[:, 0], [0.18, -0.28, 1.0], atol=1e-6)
     np.testing.assert_allclose(out[:, 1], np.asarray(xs)[:, 1], atol=1e-7)
+
+
+def test_focus_points_add_the_rate_hinge_at_exactly_those_points():
+    """The loss with focus points is the loss without them plus mean(relu(rho^2 - (1 - margin)^2)) over
+    them, rho computed here point by point: nothing else of the step changes."""
+    from contractlearn.contraction import (PolicyConfig, RateLoss, closed_loop, contraction_rate,
+                                           policy_losses)
+
+    system = _DoubleIntegrator()
+    model = _LinearModel(jnp.asarray(A_DI, DTYPE), jnp.asarray(B_DI, DTYPE))
+    scaling = StateScaling.from_box(system.state_box)
+    key = jax.random.PRNGKey(5)
+    policy = Policy(system, width=16, key=key)
+    metric = ContractionMetric(system, width=16, key=jax.random.fold_in(key, 1))
+    xs = jax.random.uniform(key, (32, 2), DTYPE, -1.0, 1.0)
+    dz = sample_ball(jax.random.fold_in(key, 2), (32,), 2, 0.1)
+    z_ref = scaling.to_scaled(jnp.zeros(2, DTYPE))
+    focus = jax.random.uniform(jax.random.fold_in(key, 3), (6, 2), DTYPE, -1.5, 1.5)
+    cfg = PolicyConfig(objective=RateLoss(margin=0.02), k=4)
+    base, _ = policy_losses((policy, metric), model, scaling, z_ref, xs, xs[:5], dz, cfg)
+    with_focus, info = policy_losses((policy, metric), model, scaling, z_ref, xs, xs[:5], dz, cfg, focus)
+    g = closed_loop(model, policy)
+    rho = np.array([float(contraction_rate(metric, g, scaling, x)) for x in focus])
+    hinge = np.mean(np.maximum(rho**2 - 0.98**2, 0.0))
+    assert hinge > 0  # some focus point is above the margin here, so the term is tested
+    assert float(with_focus) - float(base) == pytest.approx(hinge, rel=1e-4, abs=1e-6)
+    assert float(info["frac_rho_lt_1_focus"]) == pytest.approx(np.mean(rho < 1.0))
+
+
+def test_verifier_rounds_refocus_at_round_ends_and_resume_to_the_same_networks(tmp_path):
+    """With ``refocus`` the run trains in rounds: the set is asked for at steps 40 and 80 of 120 (rounds
+    of 40), with the networks of those steps; refocus time counts as training time; and a run killed
+    after step 80 resumes from the round's checkpoint to networks bit-identical to an uninterrupted
+    run's. Only the rate objective takes a focus set."""
+    import time
+
+    from contractlearn.contraction import (PaperLoss, PolicyConfig, RateLoss, closed_loop, contraction_rates,
+                                           train_policy)
+
+    system = _DoubleIntegrator()
+    model = _LinearModel(jnp.asarray(A_DI, DTYPE), jnp.asarray(B_DI, DTYPE))
+    scaling = StateScaling.from_box(system.state_box)
+    xs = np.asarray(jax.random.uniform(jax.random.PRNGKey(0), (256, 2), DTYPE, -1.5, 1.5))
+    cfg = PolicyConfig(objective=RateLoss(focus_points=8), steps=120, batch_size=64, k=5, n_starts=8,
+                       policy_width=16, metric_width=16, log_every=20, checkpoint_every=10**9)
+    point = np.array([[0.7, -0.4]])
+
+    def make_refocus(calls):
+        def refocus(policy, metric):
+            rho = contraction_rates(metric, closed_loop(model, policy), scaling, jnp.asarray(point, DTYPE))
+            calls.append(float(rho[0]))
+            time.sleep(0.05)
+            return np.repeat(point, 3, axis=0)
+        return refocus
+
+    calls: list[float] = []
+    whole = train_policy(system, model, xs, cfg, refocus=make_refocus(calls), refocus_every=40)
+    assert len(calls) == 2 and calls[0] != calls[1]
+    assert whole.train_time_s >= 0.1 and whole.log[-1]["refocus_s"] >= 0.1
+    assert all("frac_rho_lt_1_focus" in e for e in whole.log)
+
+    class Killed(Exception):
+        pass
+
+    def kill_at_100(step, total, info):
+        if step == 100:
+            raise Killed
+
+    with pytest.raises(Killed):
+        train_policy(system, model, xs, cfg, checkpoint_dir=tmp_path, progress=kill_at_100,
+                     refocus=make_refocus([]), refocus_every=40)
+    again: list[float] = []
+    resumed = train_policy(system, model, xs, cfg, checkpoint_dir=tmp_path, refocus=make_refocus(again),
+                           refocus_every=40)
+    assert again == [pytest.approx(calls[1], rel=1e-6)]  # once, at step 80's networks
+    for a, b in zip(jax.tree.leaves(eqx.filter(whole.policy, eqx.is_array)),
+                    jax.tree.leaves(eqx.filter(resumed.policy, eqx.is_array))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert [e["step"] for e in resumed.log] == [20, 40, 60, 80, 100, 120]
+    with pytest.raises(ValueError, match="RateLoss"):
+        train_policy(system, model, xs, cfg.replace(objective=PaperLoss()), refocus=make_refocus([]))

@@ -147,6 +147,31 @@ def test_partition_locates_states_and_measures_the_centred_box():
     assert part.largest_centred(np.array([3.0, 1.0])) == 0.0
 
 
+def test_focus_points_are_the_unverified_centres_falsified_first_then_worst_rho():
+    """On the partly contracting map, the focus set is the centres of the boxes branch and bound left
+    unverified: every falsified centre (rho >= 1 there) comes before every undecided one, each group by
+    rho at the centre, worst first; a short set is cycled; with nothing left unverified, uniform points."""
+    from contractlearn.verify.feedback import focus_points
+
+    loop, exact = _partly_contracting()
+    lo, hi = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
+    part, _ = search(bounder(loop, exact), lo, hi, SearchSettings(beta=0.95, budget_s=60.0, max_boxes=300, batch=64))
+    leaves = part.leaves
+    open_ = leaves[part.verdict[leaves] != VERIFIED]
+    n_fal = int(np.sum(part.verdict[open_] == FALSIFIED))
+    assert n_fal and len(open_) - n_fal  # both kinds are there, so the order is tested
+    z = focus_points(part, lo, hi, len(open_) + 3, np.random.default_rng(0))
+    rho = 0.5 + 1.2 * z[:, 0] ** 2   # the exact rate at each returned centre
+    assert np.all(rho[:n_fal] >= 1.0) and np.all(np.diff(rho[:n_fal]) <= 1e-12)
+    assert np.all(rho[n_fal:len(open_)] < 1.0) and np.all(np.diff(rho[n_fal:len(open_)]) <= 1e-12)
+    np.testing.assert_array_equal(z[len(open_):], z[:3])
+    # a verified-everywhere partition gives uniform points of the region
+    whole = Partition.root(lo, hi)
+    whole.verdict[:] = VERIFIED
+    u = focus_points(whole, lo, hi, 500, np.random.default_rng(1))
+    assert u.shape == (500, 2) and np.all((u >= lo) & (u <= hi)) and abs(float(u.mean())) < 0.1
+
+
 def test_verify_region_file_errors_name_the_file_and_field(tmp_path):
     from contractlearn.errors import InputError
     from contractlearn.systems import make_system

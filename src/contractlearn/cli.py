@@ -13,7 +13,7 @@ from rich.markup import escape
 
 from .console import SYSTEM_HELP, console, print_certificate, progress_bar as _progress, results_table, run_app, system_option
 from .contraction import Tracking as TrackingForm
-from .methods import CONTRACTION, CONTRACTION_RATE, CQL, LOSSES, POLICIES
+from .methods import CONTRACTION, CONTRACTION_CEGIS, CONTRACTION_RATE, CQL, LOSSES, POLICIES
 from .export.command import export as export_command
 from .verify.command import verify as verify_command
 
@@ -149,6 +149,11 @@ def train(
     tracking: Optional[Tracking] = TRACKING,
     seed: int = typer.Option(0),
     accept_reference: bool = ACCEPT_REFERENCE,
+    verifier_every: Optional[int] = typer.Option(
+        None, min=1, help="with a rate method: every this many steps, run the verifier on the learned closed loop "
+                          "over X0 and add the rate hinge at the centres of the boxes it could not verify"),
+    verifier_budget_s: float = typer.Option(20.0, min=0.0, help="with --verifier-every: seconds of branch and "
+                                                                "bound per round (its compile comes on top)"),
 ):
     """Train a policy: Algorithm 1, the contraction-free ablation (both on a frozen learned model), or CQL."""
     from ._io import write_json
@@ -199,11 +204,30 @@ def train(
     view, estimate = data_view(sys_, model, seed=seed)  # the card and u_r from the model, nothing true
     console.print(f"u_r from the learned model: {[round(u, 4) for u in estimate.u_ref]} "
                   f"(residual {estimate.residual:.3g})")
+    refocus, rounds = None, []
+    if verifier_every is not None:
+        from .contraction import RateLoss
+        from .verify.feedback import verifier_focus
+
+        if not isinstance(cfg.objective, RateLoss):
+            raise typer.BadParameter(f"the verifier feeds the rate hinge; {chosen.name} has none (try "
+                                     f"{CONTRACTION_CEGIS.name})", param_hint="--verifier-every")
+        refocus = verifier_focus(view, model, budget_s=verifier_budget_s, seed=seed, reports=rounds)
     with _progress() as bar:
         task = bar.add_task(f"{chosen.name} policy", total=cfg.steps, info="")
         res = train_policy(view, model, ds.states, cfg, checkpoint_dir=out,
-                           progress=lambda s, t, i: bar.update(task, completed=s, info=_fmt(i)))
-    save_policy(out / "policy", res.policy, res.metric, sys_, {"config": res.config.to_json(), "dynamics": str(dynamics)})
+                           progress=lambda s, t, i: bar.update(task, completed=s, info=_fmt(i)),
+                           refocus=refocus, refocus_every=verifier_every or 500)
+    extra = {"verifier_every": verifier_every, "verifier_budget_s": verifier_budget_s} if refocus else {}
+    save_policy(out / "policy", res.policy, res.metric, sys_, {"config": res.config.to_json(), "dynamics": str(dynamics),
+                                                               **extra})
+    if rounds:
+        import dataclasses
+
+        write_json(out / "verifier_rounds.json", [dataclasses.asdict(r) for r in rounds])
+        for r in rounds:
+            console.print(f"verifier round: {r.boxes} boxes, {r.falsified} falsified, {r.undecided} undecided, "
+                          f"{100 * r.verified_fraction:.2f}% of X0 verified ({r.time_s:.1f} s)")
     console.print(f"wrote {out / 'policy.eqx'} ({res.train_time_s:.1f} s)")
 
 

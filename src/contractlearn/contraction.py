@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import math
+import time
 from pathlib import Path
 from typing import Any, Callable, ClassVar, Literal
 
@@ -144,14 +146,15 @@ class PolicyObjective(Strategy):
 
     @abc.abstractmethod
     def loss(self, policy, metric, dynamics, scaling: StateScaling, z_ref, x_data, x0s, dz,
-             config: "PolicyConfig") -> tuple[jax.Array, dict[str, jax.Array]]:
-        """``(loss, info)`` for one batch."""
+             config: "PolicyConfig", x_focus=None) -> tuple[jax.Array, dict[str, jax.Array]]:
+        """``(loss, info)`` for one batch; ``x_focus``, where given, are points drawn from the verifier's
+        focus set (:func:`train_policy`'s ``refocus``)."""
 
 
 class ContractionObjective(PolicyObjective):
     """A contraction penalty on D' plus alpha L_tr; members differ in the penalty only."""
 
-    def loss(self, policy, metric, dynamics, scaling, z_ref, x_data, x0s, dz, config):
+    def loss(self, policy, metric, dynamics, scaling, z_ref, x_data, x0s, dz, config, x_focus=None):
         g = closed_loop(dynamics, policy)
         angles = angles_of(dynamics)
         traj = jax.vmap(lambda x: tracking_rollout(dynamics, policy, x, config.k))(x0s)
@@ -161,13 +164,15 @@ class ContractionObjective(PolicyObjective):
         info = {"L_u": l_u, "L_tr": l_tr, "frac_C_neg": jnp.mean(after < before)}
         rates = lambda xs, chunk: contraction_rates(metric, g, scaling, xs, chunk)  # noqa: E731
         search = lambda k, steps, size: falsify(metric, g, scaling, x0s[:k], steps, size)  # noqa: E731
-        return self.penalty(l_u, after, before, rates, x_data, info, search) + config.alpha * l_tr, info
+        penalty = self.penalty(l_u, after, before, rates, x_data, info, search, x_focus)
+        return penalty + config.alpha * l_tr, info
 
     @abc.abstractmethod
-    def penalty(self, l_u, after, before, rates, x_data, info: dict, search) -> jax.Array:
+    def penalty(self, l_u, after, before, rates, x_data, info: dict, search, focus=None) -> jax.Array:
         """The contraction term, from the paper's two norms per sample (``after``, ``before``) or from
         ``rates(points, chunk)``, the exact rho; it may add diagnostics to ``info``. ``search(k, steps,
-        size)`` gives k points of high rho found from the step's starts in X0 (:func:`falsify`)."""
+        size)`` gives k points of high rho found from the step's starts in X0 (:func:`falsify`);
+        ``focus``, where given, the step's points of the verifier's focus set."""
 
 
 def falsify(metric, g, scaling: StateScaling, xs, steps: int, size: float):
@@ -191,7 +196,7 @@ class PaperLoss(ContractionObjective):
 
     kind: ClassVar[str] = "paper"
 
-    def penalty(self, l_u, after, before, rates, x_data, info, search):
+    def penalty(self, l_u, after, before, rates, x_data, info, search, focus=None):
         return l_u
 
 
@@ -202,7 +207,7 @@ class RatioLoss(ContractionObjective):
     kind: ClassVar[str] = "ratio"
     margin: float = 0.02
 
-    def penalty(self, l_u, after, before, rates, x_data, info, search):
+    def penalty(self, l_u, after, before, rates, x_data, info, search, focus=None):
         return jnp.mean(jax.nn.relu(after / (before + 1e-12) - (1.0 - self.margin)))
 
 
@@ -216,6 +221,9 @@ class RateLoss(ContractionObjective):
     ``ascent_size``). The data points lie on converging trajectories; X0, which a verifier must cover,
     is mostly away from them, and there the plain variant's rho is above 1 far more often
     (docs/certificate.md). Everything here runs on the learned model.
+
+    Verifier-guided (:func:`train_policy` with ``refocus``): the hinge also at ``focus_points`` points
+    per step drawn from the verifier's focus set, the centres of the boxes it could not verify.
     """
 
     kind: ClassVar[str] = "rate"
@@ -225,8 +233,9 @@ class RateLoss(ContractionObjective):
     region_points: int = 0
     ascent_steps: int = 4
     ascent_size: float = 0.02
+    focus_points: int = 64
 
-    def penalty(self, l_u, after, before, rates, x_data, info, search):
+    def penalty(self, l_u, after, before, rates, x_data, info, search, focus=None):
         rho = rates(x_data[: self.points], self.chunk)
         info["frac_rho_lt_1"] = jnp.mean(rho < 1.0)
         hinge = jnp.mean(jax.nn.relu(rho**2 - (1.0 - self.margin) ** 2))
@@ -234,6 +243,10 @@ class RateLoss(ContractionObjective):
             rho_x0 = rates(search(self.region_points, self.ascent_steps, self.ascent_size), self.chunk)
             info["frac_rho_lt_1_falsifier"] = jnp.mean(rho_x0 < 1.0)
             hinge = hinge + jnp.mean(jax.nn.relu(rho_x0**2 - (1.0 - self.margin) ** 2))
+        if focus is not None:
+            rho_focus = rates(focus, self.chunk)
+            info["frac_rho_lt_1_focus"] = jnp.mean(rho_focus < 1.0)
+            hinge = hinge + jnp.mean(jax.nn.relu(rho_focus**2 - (1.0 - self.margin) ** 2))
         return hinge
 
 
@@ -252,7 +265,7 @@ class TrackingOnly(PolicyObjective):
     def resolved(self, dt: float) -> "TrackingOnly":
         return self if self.horizon is not None else dataclasses.replace(self, horizon=steps_in(ABLATION_TIME_S, dt))
 
-    def loss(self, policy, metric, dynamics, scaling, z_ref, x_data, x0s, dz, config):
+    def loss(self, policy, metric, dynamics, scaling, z_ref, x_data, x0s, dz, config, x_focus=None):
         h = self.horizon
         traj = jax.vmap(lambda x: tracking_rollout(dynamics, policy, x, h))(x0s)
         err = scaled_error(scaling, traj, z_ref, angles_of(dynamics))
@@ -327,10 +340,10 @@ def _with_trainable(policy, metric, trainable):
     return policy, metric
 
 
-def policy_losses(params, dynamics, system_scaling, z_ref, x_data, x0s, dz, config: PolicyConfig):
+def policy_losses(params, dynamics, system_scaling, z_ref, x_data, x0s, dz, config: PolicyConfig, x_focus=None):
     """The training loss and its parts for one batch. Returns ``(loss, info)``."""
     policy, metric = params
-    return config.objective.loss(policy, metric, dynamics, system_scaling, z_ref, x_data, x0s, dz, config)
+    return config.objective.loss(policy, metric, dynamics, system_scaling, z_ref, x_data, x0s, dz, config, x_focus)
 
 
 def _initial_state(system, config: PolicyConfig, opt) -> tuple[_State, jax.Array]:
@@ -367,24 +380,29 @@ def _network_labels(trainable):
 
 
 def _step_function(system, config: PolicyConfig, opt, batch: int):
-    """One optimiser step ``(state, dynamics, data, n_data, kloop) -> (state, info)``: a batch of
-    ``batch`` of the first ``n_data`` rows of ``data``, fresh Delta x_t in the lambda-ball and a fresh Y
-    from X0. Pure in its arguments, so a batch of seeds is its ``vmap``."""
+    """One optimiser step ``(state, dynamics, data, n_data, kloop[, focus]) -> (state, info)``: a batch
+    of ``batch`` of the first ``n_data`` rows of ``data``, fresh Delta x_t in the lambda-ball and a fresh
+    Y from X0 (and, with ``focus``, the objective's ``focus_points`` rows of it). Pure in its arguments,
+    so a batch of seeds is its ``vmap``."""
     scaling = StateScaling.from_box(system.state_box)
     z_ref = scaling.to_scaled(jnp.asarray(system.x_ref, DTYPE))
     x0_low = jnp.asarray(system.initial_box.low, DTYPE)
     x0_high = jnp.asarray(system.initial_box.high, DTYPE)
 
-    def step(st: _State, dynamics, data, n_data, kloop):
+    def step(st: _State, dynamics, data, n_data, kloop, focus=None):
         k = jax.random.fold_in(kloop, st.step)
         k1, k2, k3 = jax.random.split(k, 3)
         idx = jax.random.randint(k1, (batch,), 0, n_data)
         dz = sample_ball(k2, (batch,), system.n, config.lambda_)
         x0s = jax.random.uniform(k3, (config.n_starts, system.n), DTYPE, x0_low, x0_high)
+        x_focus = None
+        if focus is not None:  # its own key, so that a run without a focus set draws what it always drew
+            pick = jax.random.randint(jax.random.fold_in(k, 1), (config.objective.focus_points,), 0, focus.shape[0])
+            x_focus = focus[pick]
 
         def loss_of(trainable):
             return policy_losses(_with_trainable(st.policy, st.metric, trainable), dynamics, scaling, z_ref,
-                                 data[idx], x0s, dz, config)
+                                 data[idx], x0s, dz, config, x_focus)
 
         trainable = _trainable(st.policy, st.metric)
         (loss, info), grads = eqx.filter_value_and_grad(loss_of, has_aux=True)(trainable)
@@ -420,6 +438,8 @@ def train_policy(
     *,
     checkpoint_dir: str | Path | None = None,
     progress: Callable[[int, int, dict[str, float]], None] | None = None,
+    refocus: Callable[[Policy, ContractionMetric], np.ndarray] | None = None,
+    refocus_every: int = 500,
 ) -> PolicyTrainingResult:
     """Learn u (and Theta, when the objective uses a metric) on the frozen model ``dynamics``.
 
@@ -427,15 +447,25 @@ def train_policy(
     the lambda-ball (Algorithm 1 redraws D' every epoch) and a fresh Y from X0. With
     ``checkpoint_dir`` the run writes ``train.jsonl`` and a checkpoint every ``checkpoint_every``
     steps, and a rerun with the same config resumes from it.
+
+    With ``refocus`` (a :class:`RateLoss` objective only) training runs in rounds of ``refocus_every``
+    steps. Before each round ``refocus(policy, metric)`` gives the focus set, points in the system's
+    units (:func:`contractlearn.verify.feedback.verifier_focus`: the centres of the boxes the verifier
+    could not verify), and every step of the round adds the rate hinge at ``focus_points`` of them. The
+    first round's set is drawn uniformly from X0. A checkpoint is written at the end of each round, and
+    a resumed run recomputes the set from the checkpointed networks. The time spent in ``refocus``
+    counts in ``train_time_s``, so that runs compare at equal time.
     """
     config = config.resolved(system.dt)
+    if refocus is not None and not isinstance(config.objective, RateLoss):
+        raise ValueError(f"refocus needs the rate objective (RateLoss), got {type(config.objective).__name__}")
     opt = _optimiser(config)
     state, kloop = _initial_state(system, config, opt)
+    origin = state
     scaling = StateScaling.from_box(system.state_box)
     data = jnp.asarray(states, DTYPE)
     n_data = data.shape[0]
     step = _step_function(system, config, opt, min(config.batch_size, n_data))
-    run_chunk = _chunk_runner(step, (dynamics, data, n_data, kloop))
 
     @eqx.filter_jit
     def sampled_rate(pol, met, xs):
@@ -444,12 +474,41 @@ def train_policy(
 
     metric = state.metric
     rate_points = data[jax.random.choice(jax.random.PRNGKey(config.seed + 1), n_data, (min(256, n_data),), replace=False)]
-    run = run_training(state, run_chunk, name="policy", config_json=config.to_json(), total=config.steps,
-                       inputs=(dynamics, data, system.initial_box.low, system.initial_box.high),
-                       chunk=config.log_every, checkpoint_every=config.checkpoint_every,
-                       checkpoint=Path(checkpoint_dir) / "policy_train" if checkpoint_dir is not None else None,
-                       progress=progress,
-                       diagnostics=None if metric is None else lambda st: {
-                           "frac_rho_lt_1_sampled": float(sampled_rate(st.policy, st.metric, rate_points))})
-    state = run.state
-    return PolicyTrainingResult(state.policy, state.metric, run.log, run.elapsed_s, config)
+    checkpoint = Path(checkpoint_dir) / "policy_train" if checkpoint_dir is not None else None
+
+    def train(state, focus, stop=None, checkpoint_every=config.checkpoint_every):
+        args = (dynamics, data, n_data, kloop) + (() if focus is None else (jnp.asarray(focus, DTYPE),))
+        # a verifier-guided run resumes only its own kind of checkpoint
+        config_json = config.to_json() if focus is None else {**config.to_json(), "refocus_every": every}
+        return run_training(state, _chunk_runner(step, args), name="policy", config_json=config_json,
+                            total=config.steps, inputs=(dynamics, data, system.initial_box.low,
+                                                        system.initial_box.high),
+                            chunk=config.log_every, checkpoint_every=checkpoint_every, checkpoint=checkpoint,
+                            progress=progress, stop=stop, origin=origin,
+                            diagnostics=None if metric is None else lambda st: {
+                                "frac_rho_lt_1_sampled": float(sampled_rate(st.policy, st.metric, rate_points))})
+
+    if refocus is None:
+        run = train(state, None)
+        return PolicyTrainingResult(run.state.policy, run.state.metric, run.log, run.elapsed_s, config)
+
+    # rounds end on chunk boundaries (run_training stops between chunks), each with a checkpoint
+    chunk = math.ceil(config.steps / math.ceil(config.steps / max(config.log_every, 1)))
+    every = max(chunk, math.ceil(refocus_every / chunk) * chunk)
+    focus = np.asarray(system.initial_box.sample(jax.random.PRNGKey(config.seed + 2), 256))
+    log: list[dict[str, float]] = []
+    elapsed = refocus_s = 0.0
+    while True:
+        end = (int(state.step) // every + 1) * every
+        run = train(state, focus, stop=lambda st, end=end: int(st.step) >= end, checkpoint_every=every)
+        state = run.state
+        # a checkpointed run's log and time are the whole run's; an unsaved one's are this round's
+        log, elapsed = (run.log, run.elapsed_s) if checkpoint is not None else (log + run.log, elapsed + run.elapsed_s)
+        if int(state.step) >= config.steps:
+            break
+        t0 = time.perf_counter()
+        focus = np.asarray(refocus(state.policy, state.metric))
+        refocus_s += time.perf_counter() - t0
+    if log:
+        log[-1]["refocus_s"] = refocus_s
+    return PolicyTrainingResult(state.policy, state.metric, log, elapsed + refocus_s, config)

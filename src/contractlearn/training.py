@@ -62,6 +62,7 @@ def run_training(
     stop: Callable[[Any], bool] | None = None,
     diagnostics: Callable[[Any], dict[str, float]] | None = None,
     inputs: tuple = (),
+    origin: Any = None,
 ) -> TrainingRun:
     """Run ``run_chunk(state, n) -> (state, losses)`` until ``total`` steps, or until ``stop(state)``.
 
@@ -69,10 +70,11 @@ def run_training(
     anything, a rate fraction for example). ``progress(step, total, entry)`` follows every chunk.
     ``total`` is split into chunks of equal length, at most ``chunk`` steps each.
     The checkpoint's kind is ``f"{name}_train"``. It resumes only a run of the same ``config_json``,
-    initial ``state`` and ``inputs`` (the model, the data: :func:`inputs_digest`).
+    initial ``state`` and ``inputs`` (the model, the data: :func:`inputs_digest`). A run continued in
+    several calls passes its first state as ``origin``, so that every call names the same run.
     """
     kind = f"{name}_train"
-    config_json = {**config_json, "inputs": inputs_digest(state, *inputs)}
+    config_json = {**config_json, "inputs": inputs_digest(state if origin is None else origin, *inputs)}
     log: list[dict[str, float]] = []
     elapsed_before = 0.0
     if checkpoint is not None:

@@ -95,5 +95,5 @@ class StudyConfig(FrozenConfig):
         """A first look in about three minutes: less data and training, 64 starts, no rate variant."""
         return cls(episodes=24, data_max_iter=40, dynamics_steps=400, dynamics_batch=256, policy_steps=200,
                    policy_batch=256, policy_starts=16, family_size=2, n_starts=64,
-                   cql_steps=60, methods=(registry.CONTRACTION.name, registry.NO_CONTRACTION.name),
+                   cql_steps=20, methods=(registry.CONTRACTION.name, registry.NO_CONTRACTION.name),
                    scenarios=("delay",), seed=seed)
