@@ -252,20 +252,29 @@ def test_each_network_is_clipped_by_its_own_gradient_norm():
     assert np.all(np.abs(np.asarray(um)) < 10 * cfg.learning_rate)
 
 
+def _double_integrator_batch(seed: int):
+    """Untrained networks on the double integrator, and one batch of D' for them."""
+    from types import SimpleNamespace
+
+    system = _DoubleIntegrator()
+    scaling = StateScaling.from_box(system.state_box)
+    key = jax.random.PRNGKey(seed)
+    return SimpleNamespace(
+        system=system, model=_LinearModel(jnp.asarray(A_DI, DTYPE), jnp.asarray(B_DI, DTYPE)), scaling=scaling,
+        policy=Policy(system, width=16, key=key),
+        metric=ContractionMetric(system, width=16, key=jax.random.fold_in(key, 1)),
+        xs=jax.random.uniform(key, (32, 2), DTYPE, -1.0, 1.0),
+        dz=sample_ball(jax.random.fold_in(key, 2), (32,), 2, 0.1),
+        z_ref=scaling.to_scaled(jnp.zeros(2, DTYPE)))
+
+
 def test_tracking_loss_is_the_final_or_the_mean_error_of_each_rollout():
     """L_tr, recomputed by hand from the k-step rollouts: the mean over Y of the scaled error after k
     steps (the paper's), or with ``tracking="mean"`` the mean over Y and the k steps."""
     from contractlearn.contraction import PolicyConfig, RateLoss, policy_losses
 
-    system = _DoubleIntegrator()
-    model = _LinearModel(jnp.asarray(A_DI, DTYPE), jnp.asarray(B_DI, DTYPE))
-    scaling = StateScaling.from_box(system.state_box)
-    key = jax.random.PRNGKey(4)
-    policy = Policy(system, width=16, key=key)
-    metric = ContractionMetric(system, width=16, key=jax.random.fold_in(key, 1))
-    xs = jax.random.uniform(key, (32, 2), DTYPE, -1.0, 1.0)
-    dz = sample_ball(jax.random.fold_in(key, 2), (32,), 2, 0.1)
-    z_ref = scaling.to_scaled(jnp.zeros(2, DTYPE))
+    b = _double_integrator_batch(4)
+    model, scaling, policy, metric, xs, dz, z_ref = b.model, b.scaling, b.policy, b.metric, b.xs, b.dz, b.z_ref
     x0s = np.asarray(xs[:5], np.float64)
     errors = []  # errors[t][i]: start i after t + 1 steps, in scaled units (half-widths 2)
     x = x0s
@@ -304,16 +313,9 @@ def test_focus_points_add_the_rate_hinge_at_exactly_those_points():
     from contractlearn.contraction import (PolicyConfig, RateLoss, closed_loop, contraction_rate,
                                            policy_losses)
 
-    system = _DoubleIntegrator()
-    model = _LinearModel(jnp.asarray(A_DI, DTYPE), jnp.asarray(B_DI, DTYPE))
-    scaling = StateScaling.from_box(system.state_box)
-    key = jax.random.PRNGKey(5)
-    policy = Policy(system, width=16, key=key)
-    metric = ContractionMetric(system, width=16, key=jax.random.fold_in(key, 1))
-    xs = jax.random.uniform(key, (32, 2), DTYPE, -1.0, 1.0)
-    dz = sample_ball(jax.random.fold_in(key, 2), (32,), 2, 0.1)
-    z_ref = scaling.to_scaled(jnp.zeros(2, DTYPE))
-    focus = jax.random.uniform(jax.random.fold_in(key, 3), (6, 2), DTYPE, -1.5, 1.5)
+    b = _double_integrator_batch(5)
+    model, scaling, policy, metric, xs, dz, z_ref = b.model, b.scaling, b.policy, b.metric, b.xs, b.dz, b.z_ref
+    focus = jax.random.uniform(jax.random.fold_in(jax.random.PRNGKey(5), 3), (6, 2), DTYPE, -1.5, 1.5)
     cfg = PolicyConfig(objective=RateLoss(margin=0.02), k=4)
     base, _ = policy_losses((policy, metric), model, scaling, z_ref, xs, xs[:5], dz, cfg)
     with_focus, info = policy_losses((policy, metric), model, scaling, z_ref, xs, xs[:5], dz, cfg, focus)

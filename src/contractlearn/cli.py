@@ -197,6 +197,15 @@ def train(
                        tracking=tracking.value if tracking else default_tracking(sys_.name))
     if steps is not None:
         cfg = cfg.replace(steps=steps)
+    if verifier_every is not None:
+        from .contraction import RateLoss
+
+        if not isinstance(cfg.objective, RateLoss):
+            raise typer.BadParameter(f"the verifier feeds the rate hinge; {chosen.name} has none (try "
+                                     f"{CONTRACTION_CEGIS.name})", param_hint="--verifier-every")
+        if verifier_every >= cfg.steps:
+            raise typer.BadParameter(f"{verifier_every} leaves no round boundary before the last of {cfg.steps} "
+                                     "steps; expected fewer steps a round", param_hint="--verifier-every")
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "config.json", cfg.to_json())
     from .equilibrium import data_view
@@ -206,12 +215,8 @@ def train(
                   f"(residual {estimate.residual:.3g})")
     refocus, rounds = None, []
     if verifier_every is not None:
-        from .contraction import RateLoss
         from .verify.feedback import verifier_focus
 
-        if not isinstance(cfg.objective, RateLoss):
-            raise typer.BadParameter(f"the verifier feeds the rate hinge; {chosen.name} has none (try "
-                                     f"{CONTRACTION_CEGIS.name})", param_hint="--verifier-every")
         refocus = verifier_focus(view, model, budget_s=verifier_budget_s, seed=seed, reports=rounds)
     with _progress() as bar:
         task = bar.add_task(f"{chosen.name} policy", total=cfg.steps, info="")

@@ -452,7 +452,8 @@ def train_policy(
     steps. Before each round ``refocus(policy, metric)`` gives the focus set, points in the system's
     units (:func:`contractlearn.verify.feedback.verifier_focus`: the centres of the boxes the verifier
     could not verify), and every step of the round adds the rate hinge at ``focus_points`` of them. The
-    first round's set is drawn uniformly from X0. A checkpoint is written at the end of each round, and
+    first round's set is drawn uniformly from X0. Rounds end between logging chunks, so ``refocus_every``
+    is rounded up to a whole number of ``log_every`` chunks. A checkpoint is written at the end of each round, and
     a resumed run recomputes the set from the checkpointed networks. The time spent in ``refocus``
     counts in ``train_time_s``, so that runs compare at equal time.
     """
