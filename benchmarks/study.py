@@ -1,4 +1,4 @@
-"""Wall time of the whole study, recorded: ``python -m benchmarks.study [--quick] [--system all]``.
+"""Wall time of the whole study, recorded: ``python -m benchmarks.study [--quick] [--system all] [--seeds K]``.
 
 Runs ``contractlearn reproduce`` in a fresh output folder and appends its wall time, the per-stage
 timings from metrics.json and the machine to ``benchmarks/study_times.json``.
@@ -30,6 +30,7 @@ if __name__ == "__main__":
     p.add_argument("--quick", action="store_true")
     p.add_argument("--out", type=Path, default=None, help="study folder (default: a fresh temporary one)")
     p.add_argument("--workers", type=int, default=None, help="passed to reproduce (default: its own)")
+    p.add_argument("--seeds", type=int, default=1, help="passed to reproduce: full replicates, seeds 0 onwards")
     p.add_argument("--xla-cache", choices=("cold", "warm", "off"), default="cold",
                    help="JAX's compilation cache: new and empty (default), the user's as it is, or none")
     a = p.parse_args()
@@ -44,7 +45,7 @@ if __name__ == "__main__":
     cached_before = len(list(cache.glob("*"))) if cache is not None and cache.exists() else 0
     cmd = [sys.executable, "-c", "from contractlearn.cli import main; main()", "reproduce", "--system", a.system,
            "--out", str(out)] + (["--quick"] if a.quick else []) + (
-        ["--workers", str(a.workers)] if a.workers else [])
+        ["--workers", str(a.workers)] if a.workers else []) + (["--seeds", str(a.seeds)] if a.seeds > 1 else [])
     t0 = time.perf_counter()
     rc = subprocess.run(cmd, env=env).returncode
     wall = time.perf_counter() - t0
@@ -53,11 +54,16 @@ if __name__ == "__main__":
              "xla_cache": {"state": a.xla_cache, "programs_before": cached_before}}
     if os.environ.get("XLA_FLAGS"):
         entry["xla_flags"] = os.environ["XLA_FLAGS"]
-    metrics = out / "metrics.json"
-    if metrics.exists():
+    def timings(metrics: Path) -> dict:
         doc = json.loads(metrics.read_text())
         systems = doc.get("systems", {doc.get("system", a.system): doc})
-        entry["timings_s"] = {name: s.get("timings_s", {}) for name, s in systems.items()}
+        return {name: s.get("timings_s", {}) for name, s in systems.items()}
+
+    if a.seeds > 1:  # each replicate's stages, by seed
+        entry["timings_s"] = {f"seed_{k}": timings(out / f"seed_{k}" / "metrics.json") for k in range(a.seeds)
+                              if (out / f"seed_{k}" / "metrics.json").exists()}
+    elif (out / "metrics.json").exists():
+        entry["timings_s"] = timings(out / "metrics.json")
     path = ROOT / "study_times.json"
     history = json.loads(path.read_text()) if path.exists() else []
     path.write_text(json.dumps(history + [entry], indent=2) + "\n")

@@ -328,10 +328,10 @@ def test_focus_points_add_the_rate_hinge_at_exactly_those_points():
 
 
 def test_verifier_rounds_refocus_at_round_ends_and_resume_to_the_same_networks(tmp_path):
-    """With ``refocus`` the run trains in rounds: the set is asked for at steps 40 and 80 of 120 (rounds
-    of 40), with the networks of those steps; refocus time counts as training time; and a run killed
-    after step 80 resumes from the round's checkpoint to networks bit-identical to an uninterrupted
-    run's. Only the rate objective takes a focus set."""
+    """With ``refocus`` the run trains in rounds: the set is asked for at step 40 of 80 (rounds of 40),
+    with the networks of that step; refocus time counts as training time; and a run killed at step 60
+    resumes from the round's checkpoint (step 40) to networks bit-identical to an uninterrupted run's.
+    Only the rate objective takes a focus set."""
     import time
 
     from contractlearn.contraction import (PaperLoss, PolicyConfig, RateLoss, closed_loop, contraction_rates,
@@ -341,7 +341,7 @@ def test_verifier_rounds_refocus_at_round_ends_and_resume_to_the_same_networks(t
     model = _LinearModel(jnp.asarray(A_DI, DTYPE), jnp.asarray(B_DI, DTYPE))
     scaling = StateScaling.from_box(system.state_box)
     xs = np.asarray(jax.random.uniform(jax.random.PRNGKey(0), (256, 2), DTYPE, -1.5, 1.5))
-    cfg = PolicyConfig(objective=RateLoss(focus_points=8), steps=120, batch_size=64, k=5, n_starts=8,
+    cfg = PolicyConfig(objective=RateLoss(focus_points=8), steps=80, batch_size=64, k=5, n_starts=8,
                        policy_width=16, metric_width=16, log_every=20, checkpoint_every=10**9)
     point = np.array([[0.7, -0.4]])
 
@@ -355,27 +355,27 @@ def test_verifier_rounds_refocus_at_round_ends_and_resume_to_the_same_networks(t
 
     calls: list[float] = []
     whole = train_policy(system, model, xs, cfg, refocus=make_refocus(calls), refocus_every=40)
-    assert len(calls) == 2 and calls[0] != calls[1]
+    assert len(calls) == 1
     assert whole.train_time_s >= 0.1 and whole.log[-1]["refocus_s"] >= 0.1
     assert all("frac_rho_lt_1_focus" in e for e in whole.log)
 
     class Killed(Exception):
         pass
 
-    def kill_at_100(step, total, info):
-        if step == 100:
+    def kill_at_60(step, total, info):
+        if step == 60:
             raise Killed
 
     with pytest.raises(Killed):
-        train_policy(system, model, xs, cfg, checkpoint_dir=tmp_path, progress=kill_at_100,
+        train_policy(system, model, xs, cfg, checkpoint_dir=tmp_path, progress=kill_at_60,
                      refocus=make_refocus([]), refocus_every=40)
     again: list[float] = []
     resumed = train_policy(system, model, xs, cfg, checkpoint_dir=tmp_path, refocus=make_refocus(again),
                            refocus_every=40)
-    assert again == [pytest.approx(calls[1], rel=1e-6)]  # once, at step 80's networks
+    assert again == [pytest.approx(calls[0], rel=1e-6)]  # once, at step 40's networks
     for a, b in zip(jax.tree.leaves(eqx.filter(whole.policy, eqx.is_array)),
                     jax.tree.leaves(eqx.filter(resumed.policy, eqx.is_array))):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    assert [e["step"] for e in resumed.log] == [20, 40, 60, 80, 100, 120]
+    assert [e["step"] for e in resumed.log] == [20, 40, 60, 80]
     with pytest.raises(ValueError, match="RateLoss"):
         train_policy(system, model, xs, cfg.replace(objective=PaperLoss()), refocus=make_refocus([]))

@@ -227,7 +227,8 @@ def test_the_car_admits_no_verified_box_at_its_reference():
     np.testing.assert_allclose(jac[lateral], np.eye(system.n)[lateral], atol=1e-9)
     assert float(exact(z_ref)) >= 1 - 1e-6
     assert float(rate_bound(loop, z_ref, jnp.full(system.n, 1e-4)).bound) >= 1.0
-    part, _ = search(bounder(loop, exact), np.asarray(z_ref) - 0.05, np.asarray(z_ref) + 0.05,
+    # the first-order bound: any sound bound is at least rho(x_r) >= 1, and this one compiles in seconds
+    part, _ = search(bounder(loop, exact, taylor=False), np.asarray(z_ref) - 0.05, np.asarray(z_ref) + 0.05,
                      SearchSettings(budget_s=20.0, max_boxes=256, batch=64))
     assert part.verdict[part.locate(np.asarray(z_ref)[None])[0]] != VERIFIED
 
