@@ -38,7 +38,7 @@ from .dynamics import DTYPE, LearnedDynamics
 from .policy import ContractionMetric, Policy
 from .scaling import StateScaling, ball_point, scaled_error
 from .scaling import safe_norm as _norm
-from .training import run_training
+from .training import chunk_length, run_training
 
 
 def sample_ball(key, shape: tuple[int, ...], n: int, radius: float) -> jax.Array:
@@ -415,6 +415,13 @@ def _step_function(system, config: PolicyConfig, opt, batch: int):
 
 def _chunk_runner(step, static_args):
     """``run_chunk(state, n_steps)`` for :func:`run_training`: ``n_steps`` of ``step`` in one lax.scan."""
+    run_chunk = _chunk_function(step)
+    return lambda state, n_steps: run_chunk(state, n_steps, static_args)
+
+
+def _chunk_function(step):
+    """``run_chunk(state, n_steps, args)``, jitted once: calls with new ``args`` of the same shapes (a new
+    focus set each round) reuse its compilation."""
 
     @eqx.filter_jit
     def run_chunk(state, n_steps: int, args):
@@ -427,7 +434,7 @@ def _chunk_runner(step, static_args):
         dynamic, infos = jax.lax.scan(body, dynamic, None, length=n_steps)
         return eqx.combine(dynamic, static), jax.tree.map(jnp.mean, infos)
 
-    return lambda state, n_steps: run_chunk(state, n_steps, static_args)
+    return run_chunk
 
 
 def train_policy(
@@ -476,12 +483,11 @@ def train_policy(
     metric = state.metric
     rate_points = data[jax.random.choice(jax.random.PRNGKey(config.seed + 1), n_data, (min(256, n_data),), replace=False)]
     checkpoint = Path(checkpoint_dir) / "policy_train" if checkpoint_dir is not None else None
+    run_chunk = _chunk_function(step)
 
-    def train(state, focus, stop=None, checkpoint_every=config.checkpoint_every):
+    def train(state, focus, config_json, stop=None, checkpoint_every=config.checkpoint_every):
         args = (dynamics, data, n_data, kloop) + (() if focus is None else (jnp.asarray(focus, DTYPE),))
-        # a verifier-guided run resumes only its own kind of checkpoint
-        config_json = config.to_json() if focus is None else {**config.to_json(), "refocus_every": every}
-        return run_training(state, _chunk_runner(step, args), name="policy", config_json=config_json,
+        return run_training(state, lambda st, n: run_chunk(st, n, args), name="policy", config_json=config_json,
                             total=config.steps, inputs=(dynamics, data, system.initial_box.low,
                                                         system.initial_box.high),
                             chunk=config.log_every, checkpoint_every=checkpoint_every, checkpoint=checkpoint,
@@ -490,18 +496,19 @@ def train_policy(
                                 "frac_rho_lt_1_sampled": float(sampled_rate(st.policy, st.metric, rate_points))})
 
     if refocus is None:
-        run = train(state, None)
+        run = train(state, None, config.to_json())
         return PolicyTrainingResult(run.state.policy, run.state.metric, run.log, run.elapsed_s, config)
 
     # rounds end on chunk boundaries (run_training stops between chunks), each with a checkpoint
-    chunk = math.ceil(config.steps / math.ceil(config.steps / max(config.log_every, 1)))
+    chunk = chunk_length(config.steps, config.log_every)
     every = max(chunk, math.ceil(refocus_every / chunk) * chunk)
+    round_json = {**config.to_json(), "refocus_every": every}  # resumes only a verifier-guided run
     focus = np.asarray(system.initial_box.sample(jax.random.PRNGKey(config.seed + 2), 256))
     log: list[dict[str, float]] = []
     elapsed = refocus_s = 0.0
     while True:
         end = (int(state.step) // every + 1) * every
-        run = train(state, focus, stop=lambda st, end=end: int(st.step) >= end, checkpoint_every=every)
+        run = train(state, focus, round_json, stop=lambda st, end=end: int(st.step) >= end, checkpoint_every=every)
         state = run.state
         # a checkpointed run's log and time are the whole run's; an unsaved one's are this round's
         log, elapsed = (run.log, run.elapsed_s) if checkpoint is not None else (log + run.log, elapsed + run.elapsed_s)

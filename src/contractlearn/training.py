@@ -48,6 +48,12 @@ def inputs_digest(*trees) -> str:
     return h.hexdigest()[:16]
 
 
+def chunk_length(total: int, chunk: int) -> int:
+    """The steps per call of :func:`run_training`'s ``run_chunk``: ``total`` split into chunks of one
+    length, at most ``chunk`` each (a shorter last chunk would compile the chunk function a second time)."""
+    return math.ceil(total / math.ceil(total / max(chunk, 1)))
+
+
 def run_training(
     state: Any,
     run_chunk: Callable[[Any, int], tuple[Any, dict[str, Any]]],
@@ -85,9 +91,8 @@ def run_training(
                 state = load_checkpoint(checkpoint, state)
                 elapsed_before = float(header.get("elapsed_s", 0.0))
                 log = list(header.get("log", []))
-    # chunks of one length: a shorter last chunk would compile the chunk function a second time
     if total > 0:
-        chunk = math.ceil(total / math.ceil(total / max(chunk, 1)))
+        chunk = chunk_length(total, chunk)
     t0 = time.perf_counter()
     while _step_of(state) < total and not (stop is not None and stop(state)):
         before = _step_of(state)

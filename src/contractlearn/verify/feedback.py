@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .branch import FALSIFIED, UNDECIDED, VERIFIED, SearchSettings, bounder, search
-from .verify import closed_loop_of, default_batch
+from .verify import closed_loop_of, default_batch, scaled_region
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,8 +62,7 @@ def verifier_focus(system, model, *, budget_s: float = 20.0, points: int = 256, 
     def refocus(policy, metric) -> np.ndarray:
         t0 = time.perf_counter()
         scaling = metric.scaling
-        lo = np.asarray(scaling.to_scaled(jnp.asarray(region.low, jnp.float64)), np.float64)
-        hi = np.asarray(scaling.to_scaled(jnp.asarray(region.high, jnp.float64)), np.float64)
+        lo, hi = scaled_region(scaling, region)
         loop, exact = closed_loop_of(system, model, policy, metric, "learned")
         settings = SearchSettings(beta=beta, budget_s=budget_s, max_boxes=2_000_000,
                                   batch=default_batch(system.n, taylor))

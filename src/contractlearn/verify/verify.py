@@ -79,6 +79,12 @@ def default_batch(n: int, taylor: bool) -> int:
     return 4 if taylor and n > 6 else 64
 
 
+def scaled_region(scaling, region) -> tuple[np.ndarray, np.ndarray]:
+    """The corners of ``region`` (a Box in the system's units) in scaled coordinates, float64."""
+    return tuple(np.asarray(scaling.to_scaled(jnp.asarray(v, jnp.float64)), np.float64)
+                 for v in (region.low, region.high))
+
+
 def closed_loop_of(system, model, policy, metric, dynamics: str) -> tuple[ClosedLoop, Callable]:
     """The closed loop to verify, and rho at a scaled state (exact, for falsification)."""
     scaling = metric.scaling
@@ -104,8 +110,7 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
     t0 = time.perf_counter()
     region = region or system.initial_box
     scaling = metric.scaling
-    lo = np.asarray(scaling.to_scaled(jnp.asarray(region.low, jnp.float64)), np.float64)
-    hi = np.asarray(scaling.to_scaled(jnp.asarray(region.high, jnp.float64)), np.float64)
+    lo, hi = scaled_region(scaling, region)
     loop, exact = closed_loop_of(system, model, policy, metric, dynamics)
     taylor = config.taylor if config.taylor is not None else dynamics == "learned"
     batch = config.batch or default_batch(system.n, taylor)
