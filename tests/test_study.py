@@ -102,6 +102,7 @@ def test_a_reduced_study_says_so_in_its_report():
     assert _budget_note(StudyConfig(seed=3)) == []  # another seed is not a smaller budget
     note = " ".join(_budget_note(StudyConfig.quick()))
     assert "policy_steps 200 (full study: 2000)" in note and "cql_steps 20 (full study: 5000)" in note
+    assert "baselines ['mpc'] (full study: ['mpc', 'cql'])" in note
     assert "policy_batch 256 (full study: 1024)" in note  # a default left to the training config, shown
     assert "methods ['contraction', 'no_contraction']" in note
 

@@ -294,7 +294,8 @@ def reproduce(
     family: bool = typer.Option(True, help="train the graded model family (the drone's model-mismatch study)"),
     methods: Optional[str] = typer.Option(None, help="comma-separated policies, contraction among them (default: "
                                                      "all three; with --quick, no contraction_rate)"),
-    baselines: str = typer.Option("mpc,cql", help="comma-separated baselines: mpc, cql (empty for none)"),
+    baselines: Optional[str] = typer.Option(None, help="comma-separated baselines: mpc, cql, or empty for none "
+                                                       "(default: both; with --quick, mpc)"),
     scenarios: Optional[str] = typer.Option(None, help="comma-separated perturbation scenarios: noise, shift, gain, "
                                                        "delay, wide, or none (default: all; with --quick, "
                                                        "delay); see docs/robustness.md"),
@@ -338,8 +339,10 @@ def reproduce(
         raise typer.BadParameter(exc.problem, param_hint="--executor") from None
     cfg = StudyConfig.smoke(seed=seed) if smoke else StudyConfig.quick(seed=seed) if quick else StudyConfig(seed=seed)
     try:  # StudyConfig checks the names (the registry's)
-        cfg = cfg.replace(baselines=tuple(b for b in (x.strip() for x in baselines.split(",")) if b),
-                          **({} if family else {"family_systems": ()}))
+        if baselines is not None:
+            cfg = cfg.replace(baselines=tuple(b for b in (x.strip() for x in baselines.split(",")) if b))
+        if not family:
+            cfg = cfg.replace(family_systems=())
         cfg = cfg.replace(tracking=tracking.value if tracking else None)
         if methods is not None:
             cfg = cfg.replace(methods=tuple(registry.from_cli(x).name for x in methods.split(",") if x.strip()))

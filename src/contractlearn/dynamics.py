@@ -384,9 +384,12 @@ def fit_dynamics_seeds(
     return out
 
 
-def family_configs(base: DynamicsConfig, count: int = 5) -> list[DynamicsConfig]:
+def family_configs(base: DynamicsConfig, count: int = 5, *, shared_network: bool = False) -> list[DynamicsConfig]:
     """A graded family for the model-mismatch study: each member has less data, fewer steps and a
-    smaller network than the one before (documented in docs/dynamics.md)."""
+    smaller network than the one before (documented in docs/dynamics.md). With ``shared_network``
+    every member keeps ``base``'s network and is graded by data and steps alone, so that the policies,
+    MPC and rollouts on each member run the programs compiled for the first (the quick study's
+    choice: there compilation, not training, is most of the cost)."""
     grades = [
         dict(),
         dict(width=128, depth=2, steps=base.steps // 2, data_fraction=0.5),
@@ -397,4 +400,6 @@ def family_configs(base: DynamicsConfig, count: int = 5) -> list[DynamicsConfig]
     ]
     if not 1 <= count <= len(grades):
         raise ValueError(f"family size must be between 1 and {len(grades)}, got {count}")
+    if shared_network:
+        grades = [{k: v for k, v in g.items() if k not in ("width", "depth")} for g in grades]
     return [base.replace(**g, patience=10**6) if g else base for g in grades[:count]]

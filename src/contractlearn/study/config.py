@@ -32,6 +32,9 @@ class StudyConfig(FrozenConfig):
     tracking: Tracking | None = None
     family_size: int = 5
     family_systems: tuple[str, ...] = ("drone",)
+    #: Whether the family's members keep the first member's network, graded by data and steps alone
+    #: (:func:`~contractlearn.dynamics.family_configs`); the full study grades the network too.
+    family_shared_network: bool = False
     n_starts: int = 256
     #: Baselines, among the registry's: "mpc" (on each learned model) and "cql" (needs the cql extra;
     #: skipped, with a note, without it).
@@ -92,8 +95,11 @@ class StudyConfig(FrozenConfig):
 
     @classmethod
     def quick(cls, seed: int = 0) -> "StudyConfig":
-        """A first look in about three minutes: less data and training, 64 starts, no rate variant."""
+        """A first look in about three minutes: less data and training, 64 starts, no rate variant, and
+        MPC the only baseline. CQL learns nothing in the few steps such a budget allows (0% stabilised
+        after 20 or 60 steps), so a quick CQL row would read as a verdict on CQL that no run supports;
+        ``cql_steps`` is kept for ``--baselines mpc,cql``."""
         return cls(episodes=24, data_max_iter=40, dynamics_steps=400, dynamics_batch=256, policy_steps=200,
-                   policy_batch=256, policy_starts=16, family_size=2, n_starts=64,
-                   cql_steps=20, methods=(registry.CONTRACTION.name, registry.NO_CONTRACTION.name),
-                   scenarios=("delay",), seed=seed)
+                   policy_batch=256, policy_starts=16, family_size=2, family_shared_network=True, n_starts=64,
+                   baselines=(registry.MPC.name,), cql_steps=20,
+                   methods=(registry.CONTRACTION.name, registry.NO_CONTRACTION.name), scenarios=("delay",), seed=seed)

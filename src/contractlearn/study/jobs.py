@@ -142,7 +142,7 @@ def dynamics_stages(system, config: StudyConfig, run: RunFolder) -> list[Dynamic
     sizes = {"batch_size": config.dynamics_batch} if config.dynamics_batch else {}
     base = DynamicsConfig(steps=config.dynamics_steps, seed=config.seed, **sizes)
     n_models = config.family_size_of(system.name)
-    dyn_cfgs = family_configs(base, n_models) if n_models > 1 else [base]
+    dyn_cfgs = family_configs(base, n_models, shared_network=config.family_shared_network) if n_models > 1 else [base]
     return [DynamicsStage(system, ds, data_key, cfg, run, i, len(dyn_cfgs)) for i, cfg in enumerate(dyn_cfgs)]
 
 
