@@ -64,6 +64,9 @@ if __name__ == "__main__":
                               if (out / f"seed_{k}" / "metrics.json").exists()}
     elif (out / "metrics.json").exists():
         entry["timings_s"] = timings(out / "metrics.json")
+    if (out / "timeline.json").exists():  # when each job started and ended, seconds from the study's start
+        jobs = json.loads((out / "timeline.json").read_text())["jobs"]
+        entry["timeline_s"] = {k: [round(v.get("start_s", -1), 1), round(v.get("end_s", -1), 1)] for k, v in jobs.items()}
     path = ROOT / "study_times.json"
     history = json.loads(path.read_text()) if path.exists() else []
     path.write_text(json.dumps(history + [entry], indent=2) + "\n")

@@ -38,7 +38,7 @@ def _tell(n):
 def test_events_reach_the_caller_in_order_and_each_job_finishes(executor):
     events = []
     executor.run([Job("tell", _tell, (3,))], lambda name, event: events.append((name, event)))
-    assert events == [("tell", ("say", "step 0")), ("tell", ("say", "step 1")), ("tell", ("say", "step 2")),
+    assert events == [("tell", ("started", None)), ("tell", ("say", "step 0")), ("tell", ("say", "step 1")), ("tell", ("say", "step 2")),
                       ("tell", ("finished", None))]
 
 

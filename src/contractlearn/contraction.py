@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import functools
 import math
 import time
 from pathlib import Path
@@ -41,8 +42,10 @@ from .scaling import safe_norm as _norm
 from .training import chunk_length, run_training
 
 
+@functools.partial(jax.jit, static_argnums=(1, 2))
 def sample_ball(key, shape: tuple[int, ...], n: int, radius: float) -> jax.Array:
-    """Uniform samples in the open n-ball of ``radius``: isotropic direction, radial CDF (r / radius)^n."""
+    """Uniform samples in the open n-ball of ``radius``: isotropic direction, radial CDF (r / radius)^n.
+    Jitted, since callers outside a jit would otherwise compile each of its operations."""
     k1, k2 = jax.random.split(key)
     direction = jax.random.normal(k1, (*shape, n), DTYPE)
     direction = direction / jnp.linalg.norm(direction, axis=-1, keepdims=True)

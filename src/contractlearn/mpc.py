@@ -55,8 +55,8 @@ class LQRTerminal(TerminalCost):
         import numpy as np
 
         q_diag, r_diag = mpc._weights()
-        f = lambda x, v: mpc.model(x, mpc._to_input(v)).astype(jnp.float64)  # noqa: E731
-        a, b = (np.asarray(j, np.float64) for j in jax.jacfwd(f, argnums=(0, 1))(mpc.x_ref, mpc.v_ref))
+        jacobians = _jacobians(mpc.model, mpc.control_box, mpc.config.constraint == "squash", mpc.x_ref, mpc.v_ref)
+        a, b = (np.asarray(j, np.float64) for j in jacobians)
         q, r = np.diag(np.asarray(q_diag)), np.diag(np.asarray(r_diag))
         p = q
         for _ in range(self.steps):
@@ -67,6 +67,17 @@ class LQRTerminal(TerminalCost):
             raise ValueError("MPC LQRTerminal: the Riccati recursion of the linearised model overflowed; "
                              "use WeightTerminal")
         return jnp.asarray(p)
+
+
+@eqx.filter_jit
+def _jacobians(model, control_box: Box, squash: bool, x, v):
+    """(df/dx, df/dv) of the model at (x, v), v the unsquashed input. Jitted: run op by op, the
+    Jacobian of an MLP compiled a program for each operation, about 2 s per controller."""
+
+    def f(x, v):
+        return model(x, control_box.squash(v) if squash else v).astype(jnp.float64)
+
+    return jax.jacfwd(f, argnums=(0, 1))(x, v)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -84,19 +84,26 @@ def run_study(systems: list, config: StudyConfig, out: Path, *, force: bool = Fa
         total += stage_count(system, config)
 
     state = {"done": 0, "running": {}}
+    timeline: dict[str, dict[str, float]] = {}
 
     def on_event(job: str, event) -> None:
         kind, value = event
+        if kind == "started":
+            timeline[job] = {"start_s": time.perf_counter() - t_start}
+            return
         if kind == "advance":
             state["done"] += value
         elif kind == "finished":
             state["running"].pop(job, None)
+            timeline.setdefault(job, {})["end_s"] = time.perf_counter() - t_start
         else:
             state["running"][job] = value
         if progress_fn is not None:
             progress_fn(StudyProgress(min(state["done"], total), total, dict(state["running"])))
 
     executor.run(jobs, on_event, results)
+    # when each job ran, from this process's clock: where the workers waited (docs/design.md)
+    write_json(out / "timeline.json", {"workers": getattr(executor, "workers", 1), "jobs": timeline})
     result = StudyResult({n: results[f"{n} summary"] for n in names},
                          {"total": time.perf_counter() - t_start})
     write_json(out / "metrics.json", result.to_json())

@@ -71,8 +71,8 @@ def _call(name: str, fn: Callable, args: tuple):
 
 
 class Executor(abc.ABC):
-    """Runs a job graph; ``on_event(job_name, event)`` gets what jobs :func:`emit`, in this process,
-    and ``("finished", None)`` when a job is done."""
+    """Runs a job graph; ``on_event(job_name, event)`` gets ``("started", None)`` when a job starts,
+    what it :func:`emit`\ s, in this process, and ``("finished", None)`` when it is done."""
 
     @abc.abstractmethod
     def run(self, jobs: list[Job], on_event: Callable[[str, Any], None] | None = None,
@@ -93,6 +93,8 @@ def _run_local(job: Job, on_event, results: dict[str, Any]) -> None:
     global _emit
     previous = _emit
     _emit = (lambda event: on_event(job.name, event)) if on_event is not None else None
+    if on_event is not None:
+        on_event(job.name, ("started", None))
     try:
         results[job.name] = job.fn(*job.args)
     finally:
@@ -162,6 +164,8 @@ class _Pool(Executor):
                     elif len(running) < self.workers:
                         pending.remove(job)
                         running[job.name] = self._submit(job)
+                        if on_event is not None:
+                            on_event(job.name, ("started", None))
                 if pending and not running and not ready:
                     raise ValueError(f"jobs {[j.name for j in pending]} wait on each other")
                 self._relay(self._events(0.2), on_event)

@@ -1,7 +1,8 @@
 """The study's jobs for one system, and the graph they form.
 
-``data`` -> ``models`` (dynamics and family, the policies, MPC, each evaluated) and ``CQL`` side by
-side -> ``summary`` (CQL's evaluation, the figures, the :class:`SystemResult`) in the calling process.
+``data`` -> ``models`` (learned model 0) -> ``policies`` and ``MPC`` on it, each evaluated -> the rest
+of the graded ``family``; beside them, after ``data``, ``CQL``; then ``summary`` (CQL's evaluation, the
+figures, the :class:`SystemResult`) in the calling process.
 A job takes plain arguments (a system spec, the config as JSON, a folder) so that it runs unchanged
 in this process, on a worker process or as a Ray task; it finds its inputs in the run folder.
 """
@@ -11,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import jax
 import numpy as np
@@ -98,35 +99,43 @@ def eval_setup(system, config: StudyConfig, ds: Dataset, model0) -> tuple[dict[s
 
 @dataclasses.dataclass(frozen=True)
 class ModelsOutput:
-    """What the ``models`` job hands to the summary (plain values: it crosses processes)."""
+    """What the ``models`` job (learned model 0) hands to the summary (plain values: it crosses processes)."""
 
     timings_s: dict[str, float]
     criterion: dict[str, Any]
     evaluated_on: str
     eval_id: str
     dynamics: dict[str, Any]
-    methods: dict[str, MethodResult]
-    curves: dict[str, dict[str, Any]]
-    model_family: list[FamilyRow]
-    traces: dict[str, np.ndarray] | None
     equilibrium: dict[str, Any]
-    #: scenario name -> method -> result (every method but CQL), and method -> tube
-    robustness: dict[str, dict[str, MethodResult]]
-    tubes: dict[str, dict[str, Any]]
+
+
+@dataclasses.dataclass(frozen=True)
+class PartOutput:
+    """What the ``policies``, ``MPC`` and ``family`` jobs hand to the summary: each fills its part."""
+
+    timings_s: dict[str, float]
+    methods: dict[str, MethodResult] = dataclasses.field(default_factory=dict)
+    curves: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
+    #: scenario name -> method -> result, and method -> tube
+    robustness: dict[str, dict[str, MethodResult]] = dataclasses.field(default_factory=dict)
+    tubes: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
+    traces: dict[str, np.ndarray] | None = None
+    #: the family's rows from member 1 on (member 0's is the nominal results)
+    family: list[FamilyRow] = dataclasses.field(default_factory=list)
 
 
 @dataclasses.dataclass(frozen=True)
 class PolicyInputs:
-    """What the policies of one system train on: the learned models (the family), their stage keys and
-    data views (u_r estimated from each), and the states of D."""
+    """What the policies of one system train on: learned models of the family by member index, their
+    stage keys and data views (u_r estimated from each), and the states of D."""
 
     ds: Dataset
     data_key: str
-    models: list
-    dyn_reports: list[dict[str, Any]]
-    dyn_keys: list[str]
-    views: list
-    estimates: list
+    models: dict[int, Any]
+    dyn_reports: dict[int, dict[str, Any]]
+    dyn_keys: dict[int, str]
+    views: dict[int, Any]
+    estimates: dict[int, Any]
     states: np.ndarray
 
     def stage(self, method: PolicyMethod, i: int, config: StudyConfig, run: RunFolder) -> PolicyStage:
@@ -146,19 +155,23 @@ def dynamics_stages(system, config: StudyConfig, run: RunFolder) -> list[Dynamic
     return [DynamicsStage(system, ds, data_key, cfg, run, i, len(dyn_cfgs)) for i, cfg in enumerate(dyn_cfgs)]
 
 
-def policy_inputs(system, config: StudyConfig, ctx: Context) -> PolicyInputs:
-    """Fit (or load) the dynamics models of one system, and build the data views the policies see."""
+def policy_inputs(system, config: StudyConfig, ctx: Context, members: Sequence[int] | None = None, *,
+                  fitted: bool = False) -> PolicyInputs:
+    """Fit (or load) the family ``members`` of one system (all by default), and build the data views
+    the policies see. With ``fitted`` the members are ones another job has fitted: only loaded."""
     dyn_stages = dynamics_stages(system, config, ctx.folder)
+    members = range(len(dyn_stages)) if members is None else members
     ds, data_key, base = dyn_stages[0].ds, dyn_stages[0].data_key, dyn_stages[0].config
-    fitted = [s.get(ctx) for s in dyn_stages]
-    models = [m for m, _ in fitted]
+    got = {i: dyn_stages[i].finished() if fitted else dyn_stages[i].get(ctx) for i in members}
+    models = {i: model for i, (model, _) in got.items()}
     # what training and MPC see of the system: its card, and u_r estimated from each learned model
-    views, estimates = zip(*(data_view(system, model, seed=config.seed) for model in models))
+    viewed = {i: data_view(system, model, seed=config.seed) for i, model in models.items()}
     # the states of D: in dataset-only mode only the training episodes, since the evaluation starts are
     # the first states of the held-out ones
     states = ds.states if system.has_true_dynamics else ds.split(seed=base.split_seed)[0].states
-    return PolicyInputs(ds, data_key, models, [r for _, r in fitted], [s.key for s in dyn_stages], list(views),
-                        list(estimates), states)
+    return PolicyInputs(ds, data_key, models, {i: r for i, (_, r) in got.items()},
+                        {i: dyn_stages[i].key for i in members}, {i: v for i, (v, _) in viewed.items()},
+                        {i: e for i, (_, e) in viewed.items()}, states)
 
 
 def planned_policies(config: StudyConfig, n_models: int) -> list[tuple[PolicyMethod, int]]:
@@ -167,116 +180,145 @@ def planned_policies(config: StudyConfig, n_models: int) -> list[tuple[PolicyMet
                                                 if m.in_family]
 
 
-def models_job(ref, config_json, folder, force) -> ModelsOutput:
-    """Dynamics (and family), the policies and MPC, each evaluated: everything but CQL."""
-    system, config, ctx = _context(ref, config_json, folder, force)
-    run = ctx.folder
-    name, criterion, timings = system.name, Criterion(), {}
-    t = time.perf_counter()
-    inputs = policy_inputs(system, config, ctx)
-    ds, data_key, models, dyn_reports, dyn_keys = (inputs.ds, inputs.data_key, inputs.models, inputs.dyn_reports,
-                                                   inputs.dyn_keys)
-    views, estimates, states = inputs.views, inputs.estimates, inputs.states
-    timings["dynamics"] = time.perf_counter() - t
-    eval_kw, evaluated_on = eval_setup(system, config, ds, models[0])
-    eval_id = key_of(config.n_starts, config.seed, criterion.to_json(), evaluated_on, data_key)
+class _Evaluator:
+    """Trains (or finds) each method on the learned models of ``inputs`` and evaluates it, for one job.
 
-    def run_eval(ctrl):
-        return evaluate(system, ctrl, criterion=criterion, **eval_kw)
+    Every job evaluates from the same starts, under the same criterion (``eval_id``), so an evaluation
+    is cached by the same key whichever job runs it."""
 
-    trained: dict[tuple[str, int], Any] = {}
+    def __init__(self, system, config: StudyConfig, ctx: Context, inputs: PolicyInputs, model0):
+        self.system, self.config, self.ctx, self.inputs = system, config, ctx, inputs
+        self.criterion = Criterion()
+        self.eval_kw, self.evaluated_on = eval_setup(system, config, inputs.ds, model0)
+        self.eval_id = key_of(config.n_starts, config.seed, self.criterion.to_json(), self.evaluated_on,
+                              inputs.data_key)
+        self._trained: dict[tuple[str, int], Any] = {}
 
-    policy_lambda = PolicyConfig().lambda_
+    def _evaluate(self, ctrl):
+        return evaluate(self.system, ctrl, criterion=self.criterion, **self.eval_kw)
 
-    def policy(method: PolicyMethod, i: int):
-        if (method.name, i) not in trained:
-            trained[method.name, i] = inputs.stage(method, i, config, run).get(ctx)
-        return trained[method.name, i]
+    def policy(self, method: PolicyMethod, i: int):
+        if (method.name, i) not in self._trained:
+            self._trained[method.name, i] = self.inputs.stage(method, i, self.config, self.ctx.folder).get(self.ctx)
+        return self._trained[method.name, i]
 
-    def evaluate_policy(method: PolicyMethod, i: int) -> tuple[MethodResult, dict]:
-        tp = policy(method, i)
+    def evaluate_policy(self, method: PolicyMethod, i: int) -> tuple[MethodResult, dict]:
+        tp, name = self.policy(method, i), self.system.name
         with_rate = i == 0 and tp.metric is not None
 
         def go():
-            ev, traj = run_eval(PolicyController(tp.policy))
+            ev, traj = self._evaluate(PolicyController(tp.policy))
             summary = ev.summary()
             if with_rate:
-                summary.update(rate_on_data(system, models[i], tp.policy, tp.metric, states, config.seed,
-                                            lambda_=policy_lambda))
+                summary.update(rate_on_data(self.system, self.inputs.models[i], tp.policy, tp.metric,
+                                            self.inputs.states, self.config.seed, lambda_=PolicyConfig().lambda_))
             return summary, curves_of(ev, traj)
 
-        summary, curve = EvaluationStage(run.evaluation(method.name, i), key_of(tp.key, eval_id),
-                                         f"{name}: evaluating {method.name} on model {i + 1}", go).get(ctx)
+        summary, curve = EvaluationStage(self.ctx.folder.evaluation(method.name, i), key_of(tp.key, self.eval_id),
+                                         f"{name}: evaluating {method.name} on model {i + 1}", go).get(self.ctx)
         return MethodResult(**summary, train_time_s=tp.train_time_s), curve
 
-    def evaluate_mpc(i: int) -> tuple[MethodResult, dict]:
-        def go():
-            ev, traj = run_eval(MPCController.for_system(views[i], models[i], config.mpc))
-            return {**ev.summary(), "config": config.mpc.to_json()}, curves_of(ev, traj)
+    def mpc(self, i: int) -> MPCController:
+        return MPCController.for_system(self.inputs.views[i], self.inputs.models[i], self.config.mpc)
 
-        summary, curve = EvaluationStage(run.mpc(i), key_of(dyn_keys[i], views[i].describe(), config.mpc.to_json(),
-                                                            eval_id),
-                                         f"{name}: MPC on model {i + 1}", go).get(ctx)
+    def mpc_key(self, i: int) -> str:
+        return key_of(self.inputs.dyn_keys[i], self.inputs.views[i].describe(), self.config.mpc.to_json(),
+                      self.eval_id)
+
+    def evaluate_mpc(self, i: int) -> tuple[MethodResult, dict]:
+        def go():
+            ev, traj = self._evaluate(self.mpc(i))
+            return {**ev.summary(), "config": self.config.mpc.to_json()}, curves_of(ev, traj)
+
+        summary, curve = EvaluationStage(self.ctx.folder.mpc(i), self.mpc_key(i),
+                                         f"{self.system.name}: MPC on model {i + 1}", go).get(self.ctx)
         return MethodResult(**summary), curve
 
-    methods: dict[str, MethodResult] = {}
-    curves: dict[str, dict] = {}
+
+def _model0(system, config: StudyConfig, ctx: Context):
+    """Learned model 0 where evaluation runs on it (dataset-only mode), else None."""
+    return None if system.has_true_dynamics else ctx.folder.load_dynamics(system)
+
+
+def models_job(ref, config_json, folder, force) -> ModelsOutput:
+    """Learned model 0, fitted (or found), and what every evaluation on the system shares."""
+    system, config, ctx = _context(ref, config_json, folder, force)
+    t = time.perf_counter()
+    inputs = policy_inputs(system, config, ctx, [0])
+    ev = _Evaluator(system, config, ctx, inputs, inputs.models[0])
+    return ModelsOutput({"dynamics": time.perf_counter() - t}, ev.criterion.to_json(), ev.evaluated_on, ev.eval_id,
+                        inputs.dyn_reports[0], inputs.estimates[0].to_json())
+
+
+def policies_job(ref, config_json, folder, force) -> PartOutput:
+    """The policies on model 0, each evaluated nominally and under every scenario, and the traces."""
+    system, config, ctx = _context(ref, config_json, folder, force)
+    inputs = policy_inputs(system, config, ctx, [0], fitted=True)
+    ev = _Evaluator(system, config, ctx, inputs, inputs.models[0])
+    timings, methods, curves = {}, {}, {}
     t = time.perf_counter()
     for method in config.policies:
-        methods[method.name], curves[method.name] = evaluate_policy(method, 0)
+        methods[method.name], curves[method.name] = ev.evaluate_policy(method, 0)
     timings["policies_and_evaluation"] = time.perf_counter() - t
-    mpc = config.mpc_method
-    if mpc is not None:
-        t = time.perf_counter()
-        methods[mpc.name], curves[mpc.name] = evaluate_mpc(0)
-        timings["mpc"] = time.perf_counter() - t
-
     robustness: dict[str, dict[str, MethodResult]] = {}
     tubes: dict[str, dict[str, Any]] = {}
-    scenarios = scenarios_of(system, config)
-    if scenarios:
-        t = time.perf_counter()
-        for sc in scenarios:
-            row = robustness.setdefault(sc.name, {})
-            for method in config.policies:
-                tp = policy(method, 0)
-                stage = scenario_stage(system, config, criterion, run.policy(method.name, 0), key_of(tp.key, eval_id),
-                                       f"{name}: {method.name}", sc, lambda tp=tp: PolicyController(tp.policy),
-                                       None if tp.metric is None else lambda tp=tp: (tp.policy, tp.metric))
-                summary = dict(stage.get(ctx)[0])
-                if "tube" in summary:
-                    tubes[method.name] = summary.pop("tube")
-                row[method.name] = MethodResult(**summary)
-            if mpc is not None:
-                stage = scenario_stage(system, config, criterion, run.mpc(0),
-                                       key_of(dyn_keys[0], views[0].describe(), config.mpc.to_json(), eval_id),
-                                       f"{name}: MPC", sc,
-                                       lambda: MPCController.for_system(views[0], models[0], config.mpc))
-                row[mpc.name] = MethodResult(**stage.get(ctx)[0])
+    t = time.perf_counter()
+    for sc in scenarios_of(system, config):
+        row = robustness.setdefault(sc.name, {})
+        for method in config.policies:
+            tp = ev.policy(method, 0)
+            stage = scenario_stage(system, config, ev.criterion, ctx.folder.policy(method.name, 0),
+                                   key_of(tp.key, ev.eval_id), f"{system.name}: {method.name}", sc,
+                                   lambda tp=tp: PolicyController(tp.policy),
+                                   None if tp.metric is None else lambda tp=tp: (tp.policy, tp.metric))
+            summary = dict(stage.get(ctx)[0])
+            if "tube" in summary:
+                tubes[method.name] = summary.pop("tube")
+            row[method.name] = MethodResult(**summary)
+    if robustness:
         timings["robustness"] = time.perf_counter() - t
-
-    family: list[FamilyRow] = []
-    if len(models) > 1:
-        t = time.perf_counter()
-        in_family = [m for m in config.policies if m.in_family] + ([mpc] if mpc is not None and mpc.in_family else [])
-        for i in range(len(models)):
-            row = {}
-            for method in in_family:
-                if i == 0:
-                    row[method.name] = methods[method.name]
-                elif isinstance(method, PolicyMethod):
-                    row[method.name] = evaluate_policy(method, i)[0].replace(train_time_s=None)
-                else:
-                    row[method.name] = evaluate_mpc(i)[0]
-            family.append(FamilyRow(dyn_reports[i]["test_mse"], row))
-        timings["family"] = time.perf_counter() - t
-
     traces = None
     if system.trace_groups:
-        traces = _traces(system, models[0], policy(CONTRACTION, 0).policy, config.seed)
-    return ModelsOutput(timings, criterion.to_json(), evaluated_on, eval_id, dyn_reports[0], methods, curves, family,
-                        traces, estimates[0].to_json(), robustness, tubes)
+        traces = _traces(system, inputs.models[0], ev.policy(CONTRACTION, 0).policy, config.seed)
+    return PartOutput(timings, methods, curves, robustness, tubes, traces)
 
+
+def mpc_job(ref, config_json, folder, force) -> PartOutput:
+    """MPC on model 0, evaluated nominally and under every scenario."""
+    system, config, ctx = _context(ref, config_json, folder, force)
+    inputs = policy_inputs(system, config, ctx, [0], fitted=True)
+    ev = _Evaluator(system, config, ctx, inputs, inputs.models[0])
+    name = config.mpc_method.name
+    t = time.perf_counter()
+    result, curve = ev.evaluate_mpc(0)
+    timings = {"mpc": time.perf_counter() - t}
+    robustness = {}
+    t = time.perf_counter()
+    for sc in scenarios_of(system, config):
+        stage = scenario_stage(system, config, ev.criterion, ctx.folder.mpc(0), ev.mpc_key(0), f"{system.name}: MPC",
+                               sc, lambda: ev.mpc(0))
+        robustness[sc.name] = {name: MethodResult(**stage.get(ctx)[0])}
+    if robustness:
+        timings["robustness"] = time.perf_counter() - t
+    return PartOutput(timings, {name: result}, {name: curve}, robustness)
+
+
+def family_job(ref, config_json, folder, force) -> PartOutput:
+    """The graded family from member 1 on: each model fitted, and the in-family methods on it evaluated."""
+    system, config, ctx = _context(ref, config_json, folder, force)
+    t = time.perf_counter()
+    members = range(1, config.family_size_of(system.name))
+    inputs = policy_inputs(system, config, ctx, members)
+    ev = _Evaluator(system, config, ctx, inputs, _model0(system, config, ctx))
+    mpc = config.mpc_method
+    rows = []
+    for i in members:
+        row = {m.name: ev.evaluate_policy(m, i)[0].replace(train_time_s=None) for m in config.policies
+               if m.in_family}
+        if mpc is not None and mpc.in_family:
+            row[mpc.name] = ev.evaluate_mpc(i)[0]
+        rows.append(FamilyRow(inputs.dyn_reports[i]["test_mse"], row))
+    return PartOutput({"family": time.perf_counter() - t}, family=rows)
 
 def _traces(system, model, policy, seed) -> dict[str, np.ndarray]:
     """Two starts, the controlled learned model against the controlled true dynamics (paper Fig. 4)."""
@@ -320,8 +362,28 @@ def summary_job(ref, config_json, folder, force, results: dict[str, Any]) -> Sys
     run, name = ctx.folder, system.name
     ds = run.load_dataset(system)
     core: ModelsOutput = results[f"{name} models"]
+    parts: list[PartOutput] = [results[f"{name} {p}"] for p in ("policies", "MPC", "family")
+                               if f"{name} {p}" in results]
     timings = {"data": results[f"{name} data"], **core.timings_s}
-    methods, curves, skipped = dict(core.methods), dict(core.curves), []
+    methods, curves, skipped = {}, {}, []
+    robustness: dict[str, dict[str, MethodResult]] = {}
+    tubes: dict[str, dict[str, Any]] = {}
+    traces = None
+    for part in parts:
+        for k, v in part.timings_s.items():
+            timings[k] = timings.get(k, 0.0) + v
+        methods.update(part.methods)
+        curves.update(part.curves)
+        for sc, row in part.robustness.items():
+            robustness.setdefault(sc, {}).update(row)
+        tubes.update(part.tubes)
+        traces = part.traces if part.traces is not None else traces
+    model_family: list[FamilyRow] = []
+    if config.family_size_of(name) > 1:
+        mpc = config.mpc_method
+        in_family = [m for m in config.policies if m.in_family] + ([mpc] if mpc is not None and mpc.in_family else [])
+        model_family = [FamilyRow(core.dynamics["test_mse"], {m.name: methods[m.name] for m in in_family})]
+        model_family += results[f"{name} family"].family
     cql = results.get(f"{name} CQL")
     if isinstance(cql, Skipped):
         skipped.append(cql)
@@ -342,7 +404,6 @@ def summary_job(ref, config_json, folder, force, results: dict[str, Any]) -> Sys
         methods[CQL.name] = MethodResult(**summary, train_time_s=cql.train_time_s, config=cql.config)
         timings["cql"] = cql.stage_time_s + time.perf_counter() - t
     scenarios = scenarios_of(system, config)
-    robustness = {s: dict(row) for s, row in core.robustness.items()}
     if scenarios and cql is not None and not isinstance(cql, Skipped):
         from ..cql import CQLController, load_cql
 
@@ -355,35 +416,51 @@ def summary_job(ref, config_json, folder, force, results: dict[str, Any]) -> Sys
         timings["robustness"] = timings.get("robustness", 0.0) + time.perf_counter() - t
     from ..report import system_figures
 
-    robust = (Robustness({s.name: s.describe(system) for s in scenarios}, robustness, core.tubes) if scenarios
+    robust = (Robustness({s.name: s.describe(system) for s in scenarios}, robustness, tubes) if scenarios
               else None)
-    figures = system_figures(run.figures, system, curves, core.model_family, core.traces,
+    figures = system_figures(run.figures, system, curves, model_family, traces,
                              Criterion.from_json(core.criterion), robustness=robust, nominal=methods)
     return SystemResult(
         system=name, settings={**system.describe(), "tracking": config.tracking_of(name)},
         data={"episodes": ds.num_episodes, "transitions": len(ds),
               **{k: v for k, v in ds.info.items() if k not in ("generator_settings", "system_card")}},
         dynamics=core.dynamics, equilibrium=core.equilibrium, criterion=core.criterion, evaluated_on=core.evaluated_on,
-        has_true_dynamics=bool(system.has_true_dynamics), methods=methods, model_family=core.model_family,
+        has_true_dynamics=bool(system.has_true_dynamics), methods=methods, model_family=model_family,
         figures=figures, notes=[], timings_s=timings, skipped=tuple(skipped), robustness=robust)
 
 
 def system_jobs(ref, config: StudyConfig, folder: Path, force: bool, *, spec=None, given=None,
                 results: dict[str, Any]) -> list[Job]:
-    """The jobs of one system's study; the summary reads the others' results from ``results``."""
+    """The jobs of one system's study; the summary reads the others' results from ``results``.
+
+    Model 0's policies and its MPC are separate jobs, and so is the rest of the family, so that two
+    workers share one system's work instead of one worker running it in a chain. A job's ``cost`` is
+    a rough estimate, in seconds, of the longest chain of work from its start to the summary (the
+    measured stage times, docs/design.md), so that the jobs others wait on start first."""
     from ..systems import make_system
 
     system = make_system(ref) if isinstance(ref, str) else ref
     name, cfg, where = system.name, config.to_json(), str(folder)
+    args = (ref, cfg, where, force)
     n_models = config.family_size_of(name)
-    jobs = [Job(f"{name} data", data_job, (ref, cfg, where, force, spec, given), cost=1e9, local=given is not None),
-            # rough costs in seconds, so that the longest jobs start first
-            Job(f"{name} models", models_job, (ref, cfg, where, force), after=(f"{name} data",),
-                cost=config.policy_steps * (3 + 2 * (n_models - 1)) * 0.05)]
-    after = (f"{name} data", f"{name} models")
+    n_scenarios = len(scenarios_of(system, config))
+    policies = len(config.policies) * (8 + 0.06 * config.policy_steps) * (1 + 0.1 * n_scenarios)
+    mpc = 10 + 0.05 * config.n_starts * (1 + n_scenarios) if config.mpc_method is not None else 0.0
+    models = 5 + 0.025 * config.dynamics_steps
+    family = (n_models - 1) * (10 + 0.15 * policies)
+    data = f"{name} data"
+    jobs = [Job(data, data_job, (ref, cfg, where, force, spec, given), cost=1e9, local=given is not None),
+            Job(f"{name} models", models_job, args, after=(data,), cost=models + max(policies, mpc) + family),
+            Job(f"{name} policies", policies_job, args, after=(f"{name} models",), cost=policies + family)]
+    if config.mpc_method is not None:
+        jobs.append(Job(f"{name} MPC", mpc_job, args, after=(f"{name} models",), cost=mpc + family))
+    if n_models > 1:
+        # after model 0's policies and MPC: with the quick study's shared network the family runs their
+        # compiled programs, which two jobs side by side would each compile
+        jobs.append(Job(f"{name} family", family_job, args, cost=family,
+                        after=tuple(j.name for j in jobs if j.name != data)))
     if config.cql_method is not None:
-        jobs.append(Job(f"{name} CQL", cql_job, (ref, cfg, where, force), after=(f"{name} data",),
-                        cost=config.cql_steps * 0.09))
-        after += (f"{name} CQL",)
-    jobs.append(Job(f"{name} summary", summary_job, (ref, cfg, where, force, results), after=after, local=True))
+        jobs.append(Job(f"{name} CQL", cql_job, args, after=(data,), cost=config.cql_steps * 0.09))
+    jobs.append(Job(f"{name} summary", summary_job, (ref, cfg, where, force, results),
+                    after=tuple(j.name for j in jobs), local=True))
     return jobs

@@ -69,6 +69,15 @@ class Stage(abc.ABC):
         marker = self.folder / "stage.json"
         return marker.exists() and json.loads(marker.read_text()).get("key") == self.key
 
+    def finished(self) -> Any:
+        """The output of this stage, which another job has run: loaded, never run (``--force`` included),
+        and not counted again in the progress."""
+        marker = self.folder / "stage.json"
+        doc = json.loads(marker.read_text()) if marker.exists() else {}
+        if doc.get("key") != self.key:
+            raise RuntimeError(f"{self.label}: expected its finished result in {self.folder}")
+        return self.load(doc)
+
     def get(self, ctx: Context) -> Any:
         marker = self.folder / "stage.json"
         doc = json.loads(marker.read_text()) if marker.exists() else {}
