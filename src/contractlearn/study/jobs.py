@@ -1,8 +1,9 @@
 """The study's jobs for one system, and the graph they form.
 
 ``data`` -> ``models`` (learned model 0) -> ``policies`` and ``MPC`` on it, each evaluated -> the rest
-of the graded ``family``; beside them, after ``data``, ``CQL``; then ``summary`` (CQL's evaluation, the
-figures, the :class:`SystemResult`) in the calling process.
+of the graded ``family``, whose models ``family models`` fits beside them; beside them too, after
+``data``, ``CQL``; then ``summary`` (CQL's evaluation, the figures, the :class:`SystemResult`) in the
+calling process.
 A job takes plain arguments (a system spec, the config as JSON, a folder) so that it runs unchanged
 in this process, on a worker process or as a Ray task; it finds its inputs in the run folder.
 """
@@ -303,12 +304,20 @@ def mpc_job(ref, config_json, folder, force) -> PartOutput:
     return PartOutput(timings, {name: result}, {name: curve}, robustness)
 
 
+def family_models_job(ref, config_json, folder, force) -> dict[str, float]:
+    """The graded family's models from member 1 on, fitted (or found)."""
+    system, config, ctx = _context(ref, config_json, folder, force)
+    t = time.perf_counter()
+    policy_inputs(system, config, ctx, range(1, config.family_size_of(system.name)))
+    return {"family": time.perf_counter() - t}
+
+
 def family_job(ref, config_json, folder, force) -> PartOutput:
-    """The graded family from member 1 on: each model fitted, and the in-family methods on it evaluated."""
+    """The graded family from member 1 on: the in-family methods on each model, evaluated."""
     system, config, ctx = _context(ref, config_json, folder, force)
     t = time.perf_counter()
     members = range(1, config.family_size_of(system.name))
-    inputs = policy_inputs(system, config, ctx, members)
+    inputs = policy_inputs(system, config, ctx, members, fitted=True)
     ev = _Evaluator(system, config, ctx, inputs, _model0(system, config, ctx))
     mpc = config.mpc_method
     rows = []
@@ -364,7 +373,7 @@ def summary_job(ref, config_json, folder, force, results: dict[str, Any]) -> Sys
     core: ModelsOutput = results[f"{name} models"]
     parts: list[PartOutput] = [results[f"{name} {p}"] for p in ("policies", "MPC", "family")
                                if f"{name} {p}" in results]
-    timings = {"data": results[f"{name} data"], **core.timings_s}
+    timings = {"data": results[f"{name} data"], **core.timings_s, **results.get(f"{name} family models", {})}
     methods, curves, skipped = {}, {}, []
     robustness: dict[str, dict[str, MethodResult]] = {}
     tubes: dict[str, dict[str, Any]] = {}
@@ -447,7 +456,8 @@ def system_jobs(ref, config: StudyConfig, folder: Path, force: bool, *, spec=Non
     policies = len(config.policies) * (8 + 0.06 * config.policy_steps) * (1 + 0.1 * n_scenarios)
     mpc = 10 + 0.05 * config.n_starts * (1 + n_scenarios) if config.mpc_method is not None else 0.0
     models = 5 + 0.025 * config.dynamics_steps
-    family = (n_models - 1) * (10 + 0.15 * policies)
+    family = (n_models - 1) * (10 + 0.3 * policies)
+    family_models = (n_models - 1) * 0.7 * models
     data = f"{name} data"
     jobs = [Job(data, data_job, (ref, cfg, where, force, spec, given), cost=1e9, local=given is not None),
             Job(f"{name} models", models_job, args, after=(data,), cost=models + max(policies, mpc) + family),
@@ -455,10 +465,11 @@ def system_jobs(ref, config: StudyConfig, folder: Path, force: bool, *, spec=Non
     if config.mpc_method is not None:
         jobs.append(Job(f"{name} MPC", mpc_job, args, after=(f"{name} models",), cost=mpc + family))
     if n_models > 1:
-        # after model 0's policies and MPC: with the quick study's shared network the family runs their
+        # its methods after model 0's: with the quick study's shared network the family runs their
         # compiled programs, which two jobs side by side would each compile
-        jobs.append(Job(f"{name} family", family_job, args, cost=family,
-                        after=tuple(j.name for j in jobs if j.name != data)))
+        after = tuple(j.name for j in jobs if j.name != data) + (f"{name} family models",)
+        jobs += [Job(f"{name} family models", family_models_job, args, after=(data,), cost=family_models + family),
+                 Job(f"{name} family", family_job, args, cost=family, after=after)]
     if config.cql_method is not None:
         jobs.append(Job(f"{name} CQL", cql_job, args, after=(data,), cost=config.cql_steps * 0.09))
     jobs.append(Job(f"{name} summary", summary_job, (ref, cfg, where, force, results),
