@@ -67,20 +67,26 @@ def test_replicates_are_full_studies_and_their_claims_are_written(tmp_path, monk
     import contractlearn.study as study
     from contractlearn.study import StudyConfig, run_replicates
 
-    seen = []
+    seen, runs = [], []
 
-    def fake_run_study(systems, config, out, **kwargs):
-        seen.append((config.seed, out.name))
-        s = config.seed
-        return StudyResult({"toy": _system(_m(1.0 + 0.1 * s), _m(2.0 + 0.1 * s))}, {"total": 1.0})
+    def fake_plan_study(systems, config, out, *, tag, **kwargs):
+        seen.append((config.seed, out.name, tag))
+        return config.seed
+
+    def fake_run_plans(plans, executor, results, progress_fn=None):
+        runs.append(list(plans))
+        return [StudyResult({"toy": _system(_m(1.0 + 0.1 * s), _m(2.0 + 0.1 * s))}, {"total": 1.0}) for s in plans]
 
     import contractlearn.study.replicates as replicates
 
-    monkeypatch.setattr(study, "run_study", fake_run_study)
+    monkeypatch.setattr(study, "plan_study", fake_plan_study)
+    monkeypatch.setattr(study, "run_plans", fake_run_plans)
     batched = []  # the batch training of the seeds is test_a_batch_of_* above, and the slow test below
     monkeypatch.setattr(replicates, "_train_seeds_together", lambda *args: batched.append(args[3]))
     result = run_replicates(["car"], StudyConfig.smoke(seed=3), tmp_path, 4)
-    assert seen == [(3, "seed_3"), (4, "seed_4"), (5, "seed_5"), (6, "seed_6")]
+    # each seed is its own study in its own folder, its jobs tagged with the seed, and all four run as one graph
+    assert seen == [(s, f"seed_{s}", f"seed {s}: ") for s in (3, 4, 5, 6)]
+    assert runs == [[3, 4, 5, 6]]
     assert batched == [(3, 4, 5, 6)]
     doc = json.loads((tmp_path / "seeds.json").read_text())
     assert doc["seeds"] == [3, 4, 5, 6]
@@ -126,6 +132,9 @@ def test_replicated_smoke_study_trains_the_seeds_together(tmp_path):
         marker = json.loads((tmp_path / f"seed_{s}" / "car" / "policy_contraction_0" / "stage.json").read_text())
         assert marker["trained_with_seeds"] == 2  # the replicate's study found it done and kept it
         assert (tmp_path / f"seed_{s}" / "metrics.json").exists()
+        # one job graph: each replicate's timeline holds its own jobs, by their tagged names
+        jobs = json.loads((tmp_path / f"seed_{s}" / "timeline.json").read_text())["jobs"]
+        assert f"seed {s}: car summary" in jobs and all(k.startswith(f"seed {s}: ") for k in jobs)
     assert [t.claim for t in result.claims["car"]][0] == "lower tracking RMSE than no contraction"
 
 

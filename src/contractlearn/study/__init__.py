@@ -42,6 +42,93 @@ class StudyProgress:
         return " | ".join(self.running.values()) or "study"
 
 
+@dataclasses.dataclass
+class StudyPlan:
+    """One study's jobs (its systems', into ``out``), ready to run alone or beside other studies'."""
+
+    out: Path
+    config: StudyConfig
+    jobs: list
+    names: list[str]
+    notes: dict[str, Any]
+    total: int
+    tag: str = ""
+
+
+def plan_study(systems: list, config: StudyConfig, out: Path, *, force: bool = False,
+               dataset: Dataset | None = None, spec: str | None = None, tag: str = "",
+               results: dict[str, Any]) -> StudyPlan:
+    """The job graph of one study; ``tag`` prefixes its job names, so that several studies' graphs
+    (the replicates of ``--seeds``) run as one. Each summary reads the results from ``results``."""
+    from ..systems import make_system
+
+    out = Path(out)
+    if dataset is not None and len(systems) != 1:
+        raise ValueError("a given dataset belongs to one system")
+    jobs, names, total, notes = [], [], 0, {}
+    for item in systems:
+        system = make_system(item) if isinstance(item, str) else item
+        folder = RunFolder(out / system.name)
+        ref = item if isinstance(item, str) and dataset is None else system
+        system_spec = spec if spec is not None else (item if isinstance(item, str) else None)
+        written = folder.write_system(system_spec, system)
+        jobs += system_jobs(ref, config, folder.path, force, spec=written, given=dataset, results=results, tag=tag)
+        names.append(system.name)
+        notes[system.name] = system.report_note
+        total += stage_count(system, config)
+    return StudyPlan(out, config, jobs, names, notes, total, tag)
+
+
+def run_plans(plans: list[StudyPlan], executor: Executor, results: dict[str, Any],
+              progress_fn: Callable[[StudyProgress], None] | None = None) -> list[StudyResult]:
+    """Run the plans' jobs as one graph, then write each study's ``metrics.json``, ``report.md`` and
+    ``timeline.json`` (when each job started and ended, from this process's clock)."""
+    t_start = time.perf_counter()
+    state = {"done": 0, "running": {}}
+    total = sum(p.total for p in plans)
+    timeline: dict[str, dict[str, float]] = {}
+
+    def on_event(job: str, event) -> None:
+        kind, value = event
+        if kind == "started":
+            timeline[job] = {"start_s": time.perf_counter() - t_start}
+            return
+        if kind == "advance":
+            state["done"] += value
+        elif kind == "finished":
+            state["running"].pop(job, None)
+            timeline.setdefault(job, {})["end_s"] = time.perf_counter() - t_start
+        else:
+            state["running"][job] = value
+        if progress_fn is not None:
+            progress_fn(StudyProgress(min(state["done"], total), total, dict(state["running"])))
+
+    executor.run([job for p in plans for job in p.jobs], on_event, results)
+    elapsed = time.perf_counter() - t_start
+    from ..report import write_report
+
+    out = []
+    for p in plans:
+        own = {j.name for j in p.jobs}
+        write_json(p.out / "timeline.json", {"workers": getattr(executor, "workers", 1),
+                                              "jobs": {k: v for k, v in timeline.items() if k in own}})
+        result = StudyResult({n: results[f"{p.tag}{n} summary"] for n in p.names}, {"total": elapsed})
+        write_json(p.out / "metrics.json", result.to_json())
+        write_report(p.out, result, p.config, p.notes)
+        out.append(result)
+    return out
+
+
+def study_executor(systems: list, *, dataset: Dataset | None = None, executor: Executor | None = None,
+                   workers: int | None = 1) -> Executor:
+    """``executor``, or the default for these systems: systems given as objects, and a given dataset,
+    run in this process; otherwise ``workers`` picks (1: this process, None: :func:`default_workers`)."""
+    in_process = dataset is not None or not all(isinstance(item, str) for item in systems)
+    if executor is None or in_process:
+        executor = LocalExecutor() if in_process else make_executor(default_workers() if workers is None else workers)
+    return executor
+
+
 def run_study(systems: list, config: StudyConfig, out: Path, *, force: bool = False,
               progress_fn: Callable[[StudyProgress], None] | None = None, dataset: Dataset | None = None,
               spec: str | None = None, executor: Executor | None = None,
@@ -61,56 +148,10 @@ def run_study(systems: list, config: StudyConfig, out: Path, *, force: bool = Fa
     them must call this under ``if __name__ == "__main__":``. Systems given as objects, and a given
     dataset, always run in this process.
     """
-    out = Path(out)
-    if dataset is not None and len(systems) != 1:
-        raise ValueError("a given dataset belongs to one system")
-    t_start = time.perf_counter()
-    in_process = dataset is not None or not all(isinstance(item, str) for item in systems)
-    if executor is None or in_process:
-        executor = LocalExecutor() if in_process else make_executor(default_workers() if workers is None else workers)
-    from ..systems import make_system
-
     results: dict[str, Any] = {}
-    jobs, names, total, notes = [], [], 0, {}
-    for item in systems:
-        system = make_system(item) if isinstance(item, str) else item
-        folder = RunFolder(out / system.name)
-        ref = item if isinstance(item, str) and dataset is None else system
-        system_spec = spec if spec is not None else (item if isinstance(item, str) else None)
-        written = folder.write_system(system_spec, system)
-        jobs += system_jobs(ref, config, folder.path, force, spec=written, given=dataset, results=results)
-        names.append(system.name)
-        notes[system.name] = system.report_note
-        total += stage_count(system, config)
-
-    state = {"done": 0, "running": {}}
-    timeline: dict[str, dict[str, float]] = {}
-
-    def on_event(job: str, event) -> None:
-        kind, value = event
-        if kind == "started":
-            timeline[job] = {"start_s": time.perf_counter() - t_start}
-            return
-        if kind == "advance":
-            state["done"] += value
-        elif kind == "finished":
-            state["running"].pop(job, None)
-            timeline.setdefault(job, {})["end_s"] = time.perf_counter() - t_start
-        else:
-            state["running"][job] = value
-        if progress_fn is not None:
-            progress_fn(StudyProgress(min(state["done"], total), total, dict(state["running"])))
-
-    executor.run(jobs, on_event, results)
-    # when each job ran, from this process's clock: where the workers waited (docs/design.md)
-    write_json(out / "timeline.json", {"workers": getattr(executor, "workers", 1), "jobs": timeline})
-    result = StudyResult({n: results[f"{n} summary"] for n in names},
-                         {"total": time.perf_counter() - t_start})
-    write_json(out / "metrics.json", result.to_json())
-    from ..report import write_report
-
-    write_report(out, result, config, notes)
-    return result
+    plan = plan_study(systems, config, out, force=force, dataset=dataset, spec=spec, results=results)
+    runner = study_executor(systems, dataset=dataset, executor=executor, workers=workers)
+    return run_plans([plan], runner, results, progress_fn)[0]
 
 
 from .replicates import ReplicatedStudy, run_replicates  # noqa: E402  (it runs run_study)

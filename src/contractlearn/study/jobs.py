@@ -365,10 +365,12 @@ def cql_job(ref, config_json, folder, force) -> CQLOutput | Skipped:
     return CQLOutput(train_time, cfg.to_json(), time.perf_counter() - t, stage.key)
 
 
-def summary_job(ref, config_json, folder, force, results: dict[str, Any]) -> SystemResult:
-    """Evaluate CQL, draw the figures and assemble the system's result, from the other jobs' results."""
+def summary_job(ref, config_json, folder, force, results: dict[str, Any], tag: str = "") -> SystemResult:
+    """Evaluate CQL, draw the figures and assemble the system's result, from the other jobs' results
+    (named with ``tag``, :func:`system_jobs`)."""
     system, config, ctx = _context(ref, config_json, folder, force)
     run, name = ctx.folder, system.name
+    results = {k[len(tag):]: v for k, v in results.items() if k.startswith(tag)}
     ds = run.load_dataset(system)
     core: ModelsOutput = results[f"{name} models"]
     parts: list[PartOutput] = [results[f"{name} {p}"] for p in ("policies", "MPC", "family")
@@ -439,8 +441,9 @@ def summary_job(ref, config_json, folder, force, results: dict[str, Any]) -> Sys
 
 
 def system_jobs(ref, config: StudyConfig, folder: Path, force: bool, *, spec=None, given=None,
-                results: dict[str, Any]) -> list[Job]:
-    """The jobs of one system's study; the summary reads the others' results from ``results``.
+                results: dict[str, Any], tag: str = "") -> list[Job]:
+    """The jobs of one system's study, each name prefixed by ``tag``; the summary reads the others'
+    results from ``results``.
 
     Model 0's policies and its MPC are separate jobs, and so is the rest of the family, so that two
     workers share one system's work instead of one worker running it in a chain. A job's ``cost`` is
@@ -458,20 +461,20 @@ def system_jobs(ref, config: StudyConfig, folder: Path, force: bool, *, spec=Non
     models = 5 + 0.025 * config.dynamics_steps
     family = (n_models - 1) * (10 + 0.3 * policies)
     family_models = (n_models - 1) * 0.7 * models
-    data = f"{name} data"
+    data = f"{tag}{name} data"
     jobs = [Job(data, data_job, (ref, cfg, where, force, spec, given), cost=1e9, local=given is not None),
-            Job(f"{name} models", models_job, args, after=(data,), cost=models + max(policies, mpc) + family),
-            Job(f"{name} policies", policies_job, args, after=(f"{name} models",), cost=policies + family)]
+            Job(f"{tag}{name} models", models_job, args, after=(data,), cost=models + max(policies, mpc) + family),
+            Job(f"{tag}{name} policies", policies_job, args, after=(f"{tag}{name} models",), cost=policies + family)]
     if config.mpc_method is not None:
-        jobs.append(Job(f"{name} MPC", mpc_job, args, after=(f"{name} models",), cost=mpc + family))
+        jobs.append(Job(f"{tag}{name} MPC", mpc_job, args, after=(f"{tag}{name} models",), cost=mpc + family))
     if n_models > 1:
         # its methods after model 0's: with the quick study's shared network the family runs their
         # compiled programs, which two jobs side by side would each compile
-        after = tuple(j.name for j in jobs if j.name != data) + (f"{name} family models",)
-        jobs += [Job(f"{name} family models", family_models_job, args, after=(data,), cost=family_models + family),
-                 Job(f"{name} family", family_job, args, cost=family, after=after)]
+        after = tuple(j.name for j in jobs if j.name != data) + (f"{tag}{name} family models",)
+        jobs += [Job(f"{tag}{name} family models", family_models_job, args, after=(data,), cost=family_models + family),
+                 Job(f"{tag}{name} family", family_job, args, cost=family, after=after)]
     if config.cql_method is not None:
-        jobs.append(Job(f"{name} CQL", cql_job, args, after=(data,), cost=config.cql_steps * 0.09))
-    jobs.append(Job(f"{name} summary", summary_job, (ref, cfg, where, force, results),
+        jobs.append(Job(f"{tag}{name} CQL", cql_job, args, after=(data,), cost=config.cql_steps * 0.09))
+    jobs.append(Job(f"{tag}{name} summary", summary_job, (ref, cfg, where, force, results, tag),
                     after=tuple(j.name for j in jobs), local=True))
     return jobs

@@ -9,8 +9,9 @@ for each system and model of the family, the K seeds' dynamics models fit togeth
 (:func:`~contractlearn.study.stages.fit_together`); and for each policy method and model, the K seeds'
 policies train together (:func:`~contractlearn.study.stages.train_together`): each batch is vmapped in
 one jitted step, and each result is written into its replicate as that replicate's own stage would
-write it. Each replicate's study then finds its policies done and
-runs the rest: MPC, CQL, the evaluations and its report. With ``force`` every replicate redoes every
+write it. The replicates' studies then run as one job graph (each job's name tagged with its seed):
+each finds its policies done and runs the rest, MPC, CQL, the evaluations and its report, beside the
+others' jobs. With ``force`` every replicate redoes every
 stage on its own, unbatched.
 """
 
@@ -43,19 +44,20 @@ class ReplicatedStudy:
 def run_replicates(systems: list, config: StudyConfig, out: Path, seeds: int, *,
                    progress_fn: Callable | None = None, **kwargs) -> ReplicatedStudy:
     """Run ``seeds`` replicates, seeds ``config.seed`` onwards, then test the claims across them."""
-    from . import StudyProgress, run_study
+    from . import plan_study, run_plans, study_executor
 
     out = Path(out)
     chosen = tuple(range(config.seed, config.seed + seeds))
-    if seeds > 1 and not kwargs.get("force", False):
-        _train_seeds_together(systems, config, out, chosen, kwargs.get("dataset"), kwargs.get("spec"))
-    replicates: dict[int, StudyResult] = {}
-    for i, s in enumerate(chosen):
-        def tagged(p, i=i, s=s):
-            if progress_fn is not None:
-                progress_fn(StudyProgress(p.done, p.total, {"seed": f"seed {s} ({i + 1} of {seeds})", **p.running}))
-
-        replicates[s] = run_study(systems, config.replace(seed=s), out / f"seed_{s}", progress_fn=tagged, **kwargs)
+    force, dataset, spec = kwargs.get("force", False), kwargs.get("dataset"), kwargs.get("spec")
+    if seeds > 1 and not force:
+        _train_seeds_together(systems, config, out, chosen, dataset, spec)
+    # one job graph for every replicate, so that one replicate's CQL runs beside another's evaluations
+    # instead of each replicate waiting on its own
+    results: dict[str, Any] = {}
+    plans = [plan_study(systems, config.replace(seed=s), out / f"seed_{s}", force=force, dataset=dataset, spec=spec,
+                        tag=f"seed {s}: " if seeds > 1 else "", results=results) for s in chosen]
+    runner = study_executor(systems, dataset=dataset, executor=kwargs.get("executor"), workers=kwargs.get("workers", 1))
+    replicates = dict(zip(chosen, run_plans(plans, runner, results, progress_fn)))
     names = list(replicates[chosen[0]].systems)
     claims = {n: seed_claims([replicates[s].systems[n] for s in chosen]) for n in names}
     result = ReplicatedStudy(chosen, replicates, claims)
