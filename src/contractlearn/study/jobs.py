@@ -308,7 +308,8 @@ def family_models_job(ref, config_json, folder, force) -> dict[str, float]:
     """The graded family's models from member 1 on, fitted (or found)."""
     system, config, ctx = _context(ref, config_json, folder, force)
     t = time.perf_counter()
-    policy_inputs(system, config, ctx, range(1, config.family_size_of(system.name)))
+    for stage in dynamics_stages(system, config, ctx.folder)[1:]:
+        stage.get(ctx)
     return {"family": time.perf_counter() - t}
 
 
