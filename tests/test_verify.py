@@ -258,3 +258,30 @@ def test_a_substep_loop_is_enclosed_as_its_unrolled_steps():
 
     with pytest.raises(UnsupportedOperation, match="scan over sequences"):
         enclose(lambda z: jax.lax.scan(lambda c, x: (c + x * z, c), z, jnp.ones((3, 2)))[0], centre, radius)
+
+
+def test_verifier_focus_compiles_its_bound_once_for_every_round(caplog):
+    """The networks are arguments of the compiled bound: a second round, with new weights, reuses the
+    first round's compilation, and each round's points are centres inside X0."""
+    import logging
+
+    from contractlearn.dynamics import LearnedDynamics
+    from contractlearn.policy import ContractionMetric, Policy
+    from contractlearn.systems import make_system
+    from contractlearn.verify.feedback import verifier_focus
+
+    system = make_system("car")
+    model = LearnedDynamics(system.n, system.m, width=8, depth=1, key=jax.random.PRNGKey(0))
+    reports = []
+    refocus = verifier_focus(system, model, budget_s=0.5, points=16, taylor=False, reports=reports)
+    rounds = [(Policy(system, width=8, depth=1, key=jax.random.PRNGKey(k)),
+               ContractionMetric(system, width=8, depth=1, key=jax.random.PRNGKey(10 + k))) for k in range(2)]
+    caplog.set_level(logging.WARNING)
+    with jax.log_compiles():
+        points = [refocus(p, m) for p, m in rounds]
+    compiled = [r.getMessage() for r in caplog.records if "Compiling" in r.getMessage() and "bound_batch" in r.getMessage()]
+    assert len(compiled) == 1, compiled
+    lo, hi = np.asarray(system.initial_box.low), np.asarray(system.initial_box.high)
+    for z in points:
+        assert z.shape == (16, system.n) and np.all((z >= lo - 1e-9) & (z <= hi + 1e-9))
+    assert len(reports) == 2 and all(r.boxes >= 1 for r in reports)

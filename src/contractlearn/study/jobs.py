@@ -1,9 +1,9 @@
 """The study's jobs for one system, and the graph they form.
 
-``data`` -> ``models`` (learned model 0) -> ``policies`` and ``MPC`` on it, each evaluated -> the rest
-of the graded ``family``, whose models ``family models`` fits beside them; beside them too, after
-``data``, ``CQL``; then ``summary`` (CQL's evaluation, the figures, the :class:`SystemResult`) in the
-calling process.
+``data`` -> ``models`` (learned model 0) -> a ``policy`` job per method, and ``MPC``, on it, each
+evaluated -> the rest of the graded ``family``, whose models ``family models`` fits beside them;
+beside them too, after ``data``, ``CQL``; then ``summary`` (CQL's evaluation, the figures, the
+:class:`SystemResult`) in the calling process.
 A job takes plain arguments (a system spec, the config as JSON, a folder) so that it runs unchanged
 in this process, on a worker process or as a Ray task; it finds its inputs in the run folder.
 """
@@ -112,7 +112,7 @@ class ModelsOutput:
 
 @dataclasses.dataclass(frozen=True)
 class PartOutput:
-    """What the ``policies``, ``MPC`` and ``family`` jobs hand to the summary: each fills its part."""
+    """What the ``policy``, ``MPC`` and ``family`` jobs hand to the summary: each fills its part."""
 
     timings_s: dict[str, float]
     methods: dict[str, MethodResult] = dataclasses.field(default_factory=dict)
@@ -251,37 +251,35 @@ def models_job(ref, config_json, folder, force) -> ModelsOutput:
                         inputs.dyn_reports[0], inputs.estimates[0].to_json())
 
 
-def policies_job(ref, config_json, folder, force) -> PartOutput:
-    """The policies on model 0, each evaluated nominally and under every scenario, and the traces."""
+def policy_job(ref, config_json, folder, force, method_name: str) -> PartOutput:
+    """One policy method on model 0, evaluated nominally and under every scenario (and, for the
+    paper's contraction policy, the traces of the double-pendulum figure)."""
     system, config, ctx = _context(ref, config_json, folder, force)
+    method = next(m for m in config.policies if m.name == method_name)
     inputs = policy_inputs(system, config, ctx, [0], fitted=True)
     ev = _Evaluator(system, config, ctx, inputs, inputs.models[0])
-    timings, methods, curves = {}, {}, {}
     t = time.perf_counter()
-    for method in config.policies:
-        methods[method.name], curves[method.name] = ev.evaluate_policy(method, 0)
-    timings["policies_and_evaluation"] = time.perf_counter() - t
+    result, curve = ev.evaluate_policy(method, 0)
+    timings = {"policies_and_evaluation": time.perf_counter() - t}
     robustness: dict[str, dict[str, MethodResult]] = {}
     tubes: dict[str, dict[str, Any]] = {}
     t = time.perf_counter()
+    tp = ev.policy(method, 0)
     for sc in scenarios_of(system, config):
-        row = robustness.setdefault(sc.name, {})
-        for method in config.policies:
-            tp = ev.policy(method, 0)
-            stage = scenario_stage(system, config, ev.criterion, ctx.folder.policy(method.name, 0),
-                                   key_of(tp.key, ev.eval_id), f"{system.name}: {method.name}", sc,
-                                   lambda tp=tp: PolicyController(tp.policy),
-                                   None if tp.metric is None else lambda tp=tp: (tp.policy, tp.metric))
-            summary = dict(stage.get(ctx)[0])
-            if "tube" in summary:
-                tubes[method.name] = summary.pop("tube")
-            row[method.name] = MethodResult(**summary)
+        stage = scenario_stage(system, config, ev.criterion, ctx.folder.policy(method.name, 0),
+                               key_of(tp.key, ev.eval_id), f"{system.name}: {method.name}", sc,
+                               lambda: PolicyController(tp.policy),
+                               None if tp.metric is None else lambda: (tp.policy, tp.metric))
+        summary = dict(stage.get(ctx)[0])
+        if "tube" in summary:
+            tubes[method.name] = summary.pop("tube")
+        robustness[sc.name] = {method.name: MethodResult(**summary)}
     if robustness:
         timings["robustness"] = time.perf_counter() - t
     traces = None
-    if system.trace_groups:
-        traces = _traces(system, inputs.models[0], ev.policy(CONTRACTION, 0).policy, config.seed)
-    return PartOutput(timings, methods, curves, robustness, tubes, traces)
+    if system.trace_groups and method.name == CONTRACTION.name:
+        traces = _traces(system, inputs.models[0], tp.policy, config.seed)
+    return PartOutput(timings, {method.name: result}, {method.name: curve}, robustness, tubes, traces)
 
 
 def mpc_job(ref, config_json, folder, force) -> PartOutput:
@@ -374,8 +372,9 @@ def summary_job(ref, config_json, folder, force, results: dict[str, Any], tag: s
     results = {k[len(tag):]: v for k, v in results.items() if k.startswith(tag)}
     ds = run.load_dataset(system)
     core: ModelsOutput = results[f"{name} models"]
-    parts: list[PartOutput] = [results[f"{name} {p}"] for p in ("policies", "MPC", "family")
-                               if f"{name} {p}" in results]
+    # in the order of the report's tables: the policies as configured, then MPC
+    parts: list[PartOutput] = [results[f"{name} {p}"] for p in [f"policy {m.name}" for m in config.policies]
+                               + ["MPC", "family"] if f"{name} {p}" in results]
     timings = {"data": results[f"{name} data"], **core.timings_s, **results.get(f"{name} family models", {})}
     methods, curves, skipped = {}, {}, []
     robustness: dict[str, dict[str, MethodResult]] = {}
@@ -446,8 +445,8 @@ def system_jobs(ref, config: StudyConfig, folder: Path, force: bool, *, spec=Non
     """The jobs of one system's study, each name prefixed by ``tag``; the summary reads the others'
     results from ``results``.
 
-    Model 0's policies and its MPC are separate jobs, and so is the rest of the family, so that two
-    workers share one system's work instead of one worker running it in a chain. A job's ``cost`` is
+    Each policy method on model 0 and its MPC are separate jobs, and so is the rest of the family, so
+    that two workers share one system's work instead of one worker running it in a chain. A job's ``cost`` is
     a rough estimate, in seconds, of the longest chain of work from its start to the summary (the
     measured stage times, docs/design.md), so that the jobs others wait on start first."""
     from ..systems import make_system
@@ -457,15 +456,17 @@ def system_jobs(ref, config: StudyConfig, folder: Path, force: bool, *, spec=Non
     args = (ref, cfg, where, force)
     n_models = config.family_size_of(name)
     n_scenarios = len(scenarios_of(system, config))
-    policies = len(config.policies) * (8 + 0.06 * config.policy_steps) * (1 + 0.1 * n_scenarios)
+    policy = (8 + 0.06 * config.policy_steps) * (1 + 0.1 * n_scenarios)
+    policies = len(config.policies) * policy
     mpc = 10 + 0.05 * config.n_starts * (1 + n_scenarios) if config.mpc_method is not None else 0.0
     models = 5 + 0.025 * config.dynamics_steps
     family = (n_models - 1) * (10 + 0.3 * policies)
     family_models = (n_models - 1) * 0.7 * models
     data = f"{tag}{name} data"
     jobs = [Job(data, data_job, (ref, cfg, where, force, spec, given), cost=1e9, local=given is not None),
-            Job(f"{tag}{name} models", models_job, args, after=(data,), cost=models + max(policies, mpc) + family),
-            Job(f"{tag}{name} policies", policies_job, args, after=(f"{tag}{name} models",), cost=policies + family)]
+            Job(f"{tag}{name} models", models_job, args, after=(data,), cost=models + max(policy, mpc) + family),
+            *(Job(f"{tag}{name} policy {m.name}", policy_job, args + (m.name,), after=(f"{tag}{name} models",),
+                  cost=policy + family) for m in config.policies)]
     if config.mpc_method is not None:
         jobs.append(Job(f"{tag}{name} MPC", mpc_job, args, after=(f"{tag}{name} models",), cost=mpc + family))
     if n_models > 1:
@@ -475,7 +476,9 @@ def system_jobs(ref, config: StudyConfig, folder: Path, force: bool, *, spec=Non
         jobs += [Job(f"{tag}{name} family models", family_models_job, args, after=(data,), cost=family_models + family),
                  Job(f"{tag}{name} family", family_job, args, cost=family, after=after)]
     if config.cql_method is not None:
-        jobs.append(Job(f"{tag}{name} CQL", cql_job, args, after=(data,), cost=config.cql_steps * 0.09))
+        # 0.16 s a step beside another worker (the full study here, session 15: 5000 steps in 790 s), so
+        # it starts before the policy jobs rather than three of them making the study's tail
+        jobs.append(Job(f"{tag}{name} CQL", cql_job, args, after=(data,), cost=config.cql_steps * 0.15))
     jobs.append(Job(f"{tag}{name} summary", summary_job, (ref, cfg, where, force, results, tag),
                     after=tuple(j.name for j in jobs), local=True))
     return jobs

@@ -8,8 +8,9 @@ undecided ones, worst rho at the centre first. The next round adds the rate hing
 the falsifier's points of :class:`~contractlearn.contraction.RateLoss`. It runs on the learned model only:
 training never touches the true dynamics.
 
-Each call compiles the bound anew (the networks enter it as constants), so a round costs the compile
-(about 25 s for the second-order form on the double pendulum here) plus ``budget_s``.
+The networks enter the compiled bound as arguments, not constants, so the bound compiles once, in
+the first round (about 25 s for the second-order form on the double pendulum here), and each later
+round costs ``budget_s`` and the search's own overhead.
 """
 
 from __future__ import annotations
@@ -18,11 +19,13 @@ import dataclasses
 import time
 from typing import Callable
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .branch import FALSIFIED, UNDECIDED, VERIFIED, SearchSettings, bounder, search
+from .branch import FALSIFIED, UNDECIDED, VERIFIED, SearchSettings, search
+from .rate import rate_bound
 from .verify import closed_loop_of, default_batch, scaled_region
 
 
@@ -59,14 +62,20 @@ def verifier_focus(system, model, *, budget_s: float = 20.0, points: int = 256, 
     rng = np.random.default_rng(seed)
     region = system.initial_box
 
+    @eqx.filter_jit
+    def bound_batch(policy, metric, c, r):
+        # the batch step of branch.bounder, with the networks as arguments: one compilation for every round
+        loop, exact = closed_loop_of(system, model, policy, metric, "learned")
+        out = jax.vmap(lambda cc, rr: rate_bound(loop, cc, rr, taylor=taylor))(c, r)
+        return out, jax.vmap(exact)(c)
+
     def refocus(policy, metric) -> np.ndarray:
         t0 = time.perf_counter()
         scaling = metric.scaling
         lo, hi = scaled_region(scaling, region)
-        loop, exact = closed_loop_of(system, model, policy, metric, "learned")
         settings = SearchSettings(beta=beta, budget_s=budget_s, max_boxes=2_000_000,
                                   batch=default_batch(system.n, taylor))
-        part, _ = search(bounder(loop, exact, taylor=taylor), lo, hi, settings)
+        part, _ = search(lambda c, r: bound_batch(policy, metric, c, r), lo, hi, settings)
         z = focus_points(part, lo, hi, points, rng)
         if reports is not None:
             verdicts = part.verdict[part.leaves]
