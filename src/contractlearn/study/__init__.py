@@ -49,7 +49,7 @@ class StudyPlan:
     out: Path
     config: StudyConfig
     jobs: list
-    names: list[str]
+    #: each system's report note, by system name, in the order of the systems
     notes: dict[str, Any]
     total: int
     tag: str = ""
@@ -65,7 +65,7 @@ def plan_study(systems: list, config: StudyConfig, out: Path, *, force: bool = F
     out = Path(out)
     if dataset is not None and len(systems) != 1:
         raise ValueError("a given dataset belongs to one system")
-    jobs, names, total, notes = [], [], 0, {}
+    jobs, total, notes = [], 0, {}
     for item in systems:
         system = make_system(item) if isinstance(item, str) else item
         folder = RunFolder(out / system.name)
@@ -73,10 +73,9 @@ def plan_study(systems: list, config: StudyConfig, out: Path, *, force: bool = F
         system_spec = spec if spec is not None else (item if isinstance(item, str) else None)
         written = folder.write_system(system_spec, system)
         jobs += system_jobs(ref, config, folder.path, force, spec=written, given=dataset, results=results, tag=tag)
-        names.append(system.name)
         notes[system.name] = system.report_note
         total += stage_count(system, config)
-    return StudyPlan(out, config, jobs, names, notes, total, tag)
+    return StudyPlan(out, config, jobs, notes, total, tag)
 
 
 def run_plans(plans: list[StudyPlan], executor: Executor, results: dict[str, Any],
@@ -107,16 +106,16 @@ def run_plans(plans: list[StudyPlan], executor: Executor, results: dict[str, Any
     elapsed = time.perf_counter() - t_start
     from ..report import write_report
 
-    out = []
+    studies = []
     for p in plans:
         own = {j.name for j in p.jobs}
         write_json(p.out / "timeline.json", {"workers": getattr(executor, "workers", 1),
                                               "jobs": {k: v for k, v in timeline.items() if k in own}})
-        result = StudyResult({n: results[f"{p.tag}{n} summary"] for n in p.names}, {"total": elapsed})
+        result = StudyResult({n: results[f"{p.tag}{n} summary"] for n in p.notes}, {"total": elapsed})
         write_json(p.out / "metrics.json", result.to_json())
         write_report(p.out, result, p.config, p.notes)
-        out.append(result)
-    return out
+        studies.append(result)
+    return studies
 
 
 def study_executor(systems: list, *, dataset: Dataset | None = None, executor: Executor | None = None,

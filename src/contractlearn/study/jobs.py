@@ -194,6 +194,7 @@ class _Evaluator:
         self.eval_id = key_of(config.n_starts, config.seed, self.criterion.to_json(), self.evaluated_on,
                               inputs.data_key)
         self._trained: dict[tuple[str, int], Any] = {}
+        self._mpc: dict[int, MPCController] = {}
 
     def _evaluate(self, ctrl):
         return evaluate(self.system, ctrl, criterion=self.criterion, **self.eval_kw)
@@ -220,7 +221,10 @@ class _Evaluator:
         return MethodResult(**summary, train_time_s=tp.train_time_s), curve
 
     def mpc(self, i: int) -> MPCController:
-        return MPCController.for_system(self.inputs.views[i], self.inputs.models[i], self.config.mpc)
+        # one per model: the nominal run and every scenario share it (its terminal cost solves a Riccati recursion)
+        if i not in self._mpc:
+            self._mpc[i] = MPCController.for_system(self.inputs.views[i], self.inputs.models[i], self.config.mpc)
+        return self._mpc[i]
 
     def mpc_key(self, i: int) -> str:
         return key_of(self.inputs.dyn_keys[i], self.inputs.views[i].describe(), self.config.mpc.to_json(),
