@@ -285,3 +285,95 @@ def test_verifier_focus_compiles_its_bound_once_for_every_round(caplog):
     for z in points:
         assert z.shape == (16, system.n) and np.all((z >= lo - 1e-9) & (z <= hi + 1e-9))
     assert len(reports) == 2 and all(r.boxes >= 1 for r in reports)
+
+
+def _verified_box(loop, exact, lo, hi, beta=0.999):
+    part, _ = search(bounder(loop, exact), np.asarray(lo, float), np.asarray(hi, float),
+                     SearchSettings(beta=beta, budget_s=60.0, max_boxes=4000, batch=16))
+    assert np.all(part.verdict[part.leaves] == VERIFIED)
+    return part
+
+
+def test_guaranteed_ball_of_an_affine_contraction_is_the_largest_metric_ball_about_its_fixed_point():
+    """x+ = A x + c with a constant Theta, verified on a box S: a = b = 1 in the metric's own norm, the
+    fixed point z* = (I - A)^-1 c, and the ball of guaranteed starts is the largest metric ball about z*
+    inside S: radius min_i dist_i(z*, edge of S) / ||row i of L^-T||."""
+    from contractlearn.verify.basin import guaranteed_starts
+    a = np.array([[0.6, 0.2], [-0.1, 0.5]])
+    c = np.array([0.05, -0.02])
+    theta = np.concatenate([np.array([[1.0, 0.3], [0.0, 0.8]]), 0.2 * np.eye(2)])
+    loop = ClosedLoop(lambda z: jnp.asarray(a) @ z + jnp.asarray(c), _theta_const(theta), 2)
+    lt = np.linalg.cholesky(theta.T @ theta).T
+    rho = np.linalg.svd(lt @ a @ np.linalg.inv(lt), compute_uv=False)[0]
+    lo, hi = np.array([-0.5, -0.4]), np.array([0.7, 0.3])
+    part = _verified_box(loop, lambda z: rho + 0.0 * z[0], lo, hi)
+    basin = guaranteed_starts(loop, part, np.zeros(2), lo, hi)
+    fixed = np.linalg.solve(np.eye(2) - a, c)
+    np.testing.assert_allclose(basin.centre, fixed, atol=1e-12)
+    assert basin.metric_low == pytest.approx(1.0, rel=1e-8) and basin.metric_high == pytest.approx(1.0, rel=1e-8)
+    assert basin.rate == pytest.approx(rho, rel=1e-8)
+    reach = np.linalg.norm(np.linalg.inv(lt), axis=1)
+    expected = np.min(np.minimum(fixed - lo, hi - fixed) / reach)
+    assert basin.radius == pytest.approx(expected, rel=1e-6)
+    assert basin.fixed_point_within < 1e-12
+    assert not basin.contains_region  # S's corners lie outside the ball
+
+
+def test_guaranteed_starts_converge_and_stay_where_rho_is_verified():
+    """The cubic map, verified on |z1| <= 0.6 (rho <= 0.932 there): every start sampled in the guaranteed
+    ball converges to 0 and never leaves S; the ball is inside S, and the box at 0 inside the ball."""
+    from contractlearn.verify.basin import guaranteed_starts
+    loop, exact = _partly_contracting()
+    lo, hi = np.array([-0.6, -0.6]), np.array([0.6, 0.6])
+    part = _verified_box(loop, exact, lo, hi, beta=0.99)
+    basin = guaranteed_starts(loop, part, np.zeros(2), lo, hi)
+    assert basin is not None and basin.rate <= 0.99
+    # Theta's top block is I, so the E-norm is sqrt(1.01) times the 2-norm: the ball is the disc of radius 0.6
+    assert basin.radius == pytest.approx(0.6 * np.sqrt(1.01), rel=1e-8)
+    assert basin.box_fraction == pytest.approx(1 / np.sqrt(2), rel=1e-8)  # the square inscribed in it
+    rng = np.random.default_rng(0)
+    u = rng.normal(size=(2000, 2))
+    z = u / np.linalg.norm(u, axis=1, keepdims=True) * rng.uniform(0, 1, (2000, 1)) * basin.radius / np.sqrt(1.01)
+    for _ in range(60):
+        assert np.all(np.abs(z) <= 0.6)
+        z = np.stack([0.5 * z[:, 0] + 0.4 * z[:, 0] ** 3, 0.5 * z[:, 1]], axis=1)
+    assert np.max(np.abs(z)) < 1e-12
+
+
+def test_no_ball_is_guaranteed_where_the_fixed_point_lies_outside_the_verified_box():
+    from contractlearn.verify.basin import guaranteed_starts
+    theta = np.concatenate([np.eye(2), 0.1 * np.eye(2)])
+    loop = ClosedLoop(lambda z: 0.5 * z + jnp.asarray([0.4, 0.0]), _theta_const(theta), 2)  # z* = (0.8, 0)
+    lo, hi = np.array([-0.5, -0.5]), np.array([0.5, 0.5])
+    part = _verified_box(loop, lambda z: 0.5 + 0.0 * z[0], lo, hi)
+    assert guaranteed_starts(loop, part, np.zeros(2), lo, hi) is None
+
+
+def test_a_constant_metric_is_the_same_everywhere_and_its_linear_rate_is_bounded_exactly(tmp_path):
+    """ContractionMetric(constant=True): Theta(x) is one matrix, it survives saving, and on a linear closed
+    loop the verifier's bound over a wide box is sigma_max(Theta A Theta^+) exactly, A the map in scaled
+    coordinates (no spread from Theta(x) or Theta(g(x)))."""
+    from contractlearn.policy import ContractionMetric, Policy, load_policy, save_policy
+    from contractlearn.systems import DoublePendulum
+    system = DoublePendulum()
+    metric = ContractionMetric(system, constant=True, key=jax.random.PRNGKey(3))
+    xs = system.state_box.sample(jax.random.PRNGKey(0), 8)
+    thetas = np.asarray(jax.vmap(metric)(xs.astype(jnp.float32)))
+    np.testing.assert_array_equal(thetas, np.broadcast_to(thetas[0], thetas.shape))
+    policy = Policy(system, key=jax.random.PRNGKey(1))
+    save_policy(tmp_path / "policy", policy, metric, system)
+    _, loaded, header = load_policy(tmp_path / "policy", system)
+    assert header["metric"]["constant"] is True
+    np.testing.assert_array_equal(np.asarray(loaded(xs[0].astype(jnp.float32))), thetas[0])
+
+    rng = np.random.default_rng(2)
+    a_x = np.eye(4) + 0.1 * rng.normal(size=(4, 4))
+    x_ref = np.asarray(system.x_ref)
+    step = lambda x: jnp.asarray(x_ref) + jnp.asarray(a_x) @ (x - jnp.asarray(x_ref))  # noqa: E731
+    loop = ClosedLoop.of(metric.scaling, step, metric, 4)
+    h = np.asarray(metric.scaling.half_width, np.float64)
+    a_z = np.diag(1 / h) @ a_x @ np.diag(h)
+    theta = thetas[0].astype(np.float64)
+    exact = np.linalg.svd(theta @ a_z @ np.linalg.pinv(theta), compute_uv=False)[0]
+    out = rate_bound(loop, jnp.zeros(4), jnp.full(4, 0.5), taylor=False)
+    assert float(out.bound) == pytest.approx(exact, rel=1e-6)

@@ -302,6 +302,9 @@ class PolicyConfig(FrozenConfig):
     policy_depth: int = 2
     metric_width: int = 128
     metric_depth: int = 2
+    #: Theta constant over the states (a learned matrix): far easier to verify soundly, since neither
+    #: Theta(x) nor Theta(g(x)) then widens the bound (docs/certificate.md)
+    metric_constant: bool = False
     gamma: float = 1.0
     w_lb: float = 0.1
     exact_equilibrium: bool = True
@@ -358,6 +361,7 @@ def _initial_state(system, config: PolicyConfig, opt) -> tuple[_State, jax.Array
     metric = None
     if config.objective.uses_metric:
         metric = ContractionMetric(system, width=config.metric_width, depth=config.metric_depth,
+                                   constant=config.metric_constant,
                                    gamma=config.gamma, w_lb=config.w_lb, key=km)
     return _State(policy, metric, opt.init(eqx.filter(_trainable(policy, metric), eqx.is_array)), jnp.array(0)), kloop
 

@@ -69,19 +69,24 @@ class ContractionMetric(eqx.Module):
     w_lb: float = eqx.field(static=True)
     width: int = eqx.field(static=True)
     depth: int = eqx.field(static=True)
+    constant: bool = eqx.field(static=True)
 
-    def __init__(self, system, *, width=128, depth=2, gamma=1.0, w_lb=0.1, key: PRNGKeyArray):
+    def __init__(self, system, *, width=128, depth=2, gamma=1.0, w_lb=0.1, constant=False, key: PRNGKeyArray):
         if not 0 < w_lb <= gamma:
             raise ValueError(f"need 0 < w_lb <= gamma, got w_lb={w_lb}, gamma={gamma}")
         self.n = system.n
         self.gamma, self.w_lb = float(gamma), float(w_lb)
-        self.width, self.depth = int(width), int(depth)
+        self.constant = bool(constant)
+        # a constant metric is the bias of one linear layer (its input is held at zero)
+        self.width, self.depth = (0, 0) if self.constant else (int(width), int(depth))
         self.scaling = StateScaling.from_box(system.state_box)
-        self.mlp = mlp(system.n, system.n * system.n, width, depth, activation=jnp.tanh, key=key, dtype=DTYPE)
+        self.mlp = mlp(system.n, system.n * system.n, max(self.width, 1), self.depth, activation=jnp.tanh,
+                       key=key, dtype=DTYPE)
 
     def __call__(self, x: Float[Array, " n"]) -> Float[Array, "2n n"]:
         dtype = self.scaling.center.dtype  # the networks' dtype (DTYPE)
-        a = self.mlp(self.scaling.to_scaled(x.astype(dtype))).reshape(self.n, self.n)
+        z = self.scaling.to_scaled(x.astype(dtype))
+        a = self.mlp(jnp.zeros_like(z) if self.constant else z).reshape(self.n, self.n)
         return jnp.concatenate([self.gamma * jnp.tanh(a), self.w_lb * jnp.eye(self.n, dtype=dtype)], axis=0)
 
 
@@ -95,7 +100,8 @@ def save_policy(path, policy: Policy, metric: ContractionMetric | None, system, 
     header = {"kind": "policy", "n": system.n, "m": system.m, "system": system.name,
               "policy": {"width": policy.width, "depth": policy.depth, "exact_equilibrium": policy.exact_equilibrium},
               "metric": None if metric is None else {"width": metric.width, "depth": metric.depth,
-                                                     "gamma": metric.gamma, "w_lb": metric.w_lb},
+                                                     "gamma": metric.gamma, "w_lb": metric.w_lb,
+                                                     "constant": metric.constant},
               **(extra or {})}
     save_checkpoint(path, (policy, metric), header)
 

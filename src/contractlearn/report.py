@@ -204,13 +204,18 @@ def verified_section(folder: Path) -> list[str]:
                         "rates above are sampled.", ""]
     doc = json.loads(path.read_text())
     lines += ["| policy / closed loop | verified | falsified | undecided | largest verified box at x_r | "
-              "visited states in verified boxes | guarantee |", "|---|---|---|---|---|---|---|"]
+              "guaranteed starts: box at x_r | visited states in verified boxes | guarantee |",
+              "|---|---|---|---|---|---|---|---|"]
     for key, v in doc.items():
         visited = "-" if v.get("visited_in_verified") is None else f"{v['visited_in_verified']:.1%}"
+        basin = v.get("guaranteed_starts")
+        starts = "none" if basin is None else ("all of X0" if basin["contains_region"] else f"{basin['box_fraction']:.3g}")
         lines.append(f"| {key} | {v['verified_fraction']:.2%} | {v['falsified_fraction']:.2%} | "
-                     f"{v['undecided_fraction']:.2%} | {v['largest_centred_box']:.3g} | {visited} | "
+                     f"{v['undecided_fraction']:.2%} | {v['largest_centred_box']:.3g} | {starts} | {visited} | "
                      f"{v['guarantee'] or 'none'} |")
-    return lines + ["", "Shares are of X0's volume; the centred box is a fraction of X0's half-widths.", ""]
+    return lines + ["", "Shares are of X0's volume; the boxes at x_r are fractions of X0's half-widths. The guaranteed "
+                    "starts are a ball inside a verified box from which every trajectory provably converges "
+                    "(docs/certificate.md).", ""]
 
 
 def _equilibrium_text(eq: dict) -> list[str]:

@@ -3,16 +3,18 @@
 * :mod:`.enclosure`: enclosures of a JAX function and its Jacobian over a box (the mean-value form);
 * :mod:`.rate`: the bound on rho over one box;
 * :mod:`.branch`: branch and bound over a region;
+* :mod:`.basin`: the ball of starts a verified box guarantees to converge;
 * :mod:`.verify`: the command's driver and its typed result;
 * :mod:`.feedback`: the verifier's unverified boxes as a focus set for training.
 """
 
+from .basin import Basin, guaranteed_starts
 from .branch import Partition, SearchSettings, bounder, search
 from .enclosure import Enclosure, UnsupportedOperation, enclose
 from .feedback import FocusReport, verifier_focus
 from .rate import BoxBound, ClosedLoop, rate_bound, taylor_rate_bound
 from .verify import Verification, VerifyConfig, verify_policy
 
-__all__ = ["BoxBound", "ClosedLoop", "Enclosure", "FocusReport", "Partition", "SearchSettings",
-           "UnsupportedOperation", "Verification", "VerifyConfig", "bounder", "enclose", "rate_bound", "search",
-           "taylor_rate_bound", "verifier_focus", "verify_policy"]
+__all__ = ["Basin", "BoxBound", "ClosedLoop", "Enclosure", "FocusReport", "Partition", "SearchSettings",
+           "UnsupportedOperation", "Verification", "VerifyConfig", "bounder", "enclose", "guaranteed_starts",
+           "rate_bound", "search", "taylor_rate_bound", "verifier_focus", "verify_policy"]

@@ -88,5 +88,6 @@ def verify(
         console.print(f"true closed-loop states (starts in X0, every step) in verified boxes: "
                       f"{result.visited_in_verified:.1%}")
     console.print(f"guarantee: {result.guarantee}" if result.guarantee else
-                  "no guarantee: the region is not all verified and mapped into itself")
+                  "no guarantee: no verified box about x_r holds a ball of starts that provably converge "
+                  "(docs/certificate.md)")
     console.print(f"wrote {folder.verification} and {fig}")

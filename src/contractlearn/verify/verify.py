@@ -5,11 +5,11 @@ f'(x, u(x)), or the true system's step where it has one) over a region (X0 by de
 :class:`Verification`: the verified, falsified and undecided shares of the region's volume, the
 largest verified box centred at x_r, the counterexamples, and where the true closed loop goes.
 
-The guarantee is printed only when it holds: every box of the region verified (rho <= beta) and the
-region mapped into itself by the closed loop (checked soundly, with the same enclosures of g). Then,
-for the box S = region: any curve in S maps into S, its length in the metric shrinks by beta each step,
-so all trajectories from S converge to one fixed point in S, exponentially at rate beta
-(docs/certificate.md).
+The guarantee is printed only when it holds. When every box of the region is verified and the region
+maps into itself (checked soundly, with the same enclosures of g), every trajectory from the region
+converges. Otherwise :mod:`.basin` looks for a ball of starts inside a wholly verified box (the region, or
+the largest verified box centred at x_r) whose trajectories provably stay in that box, and so converge to
+the closed loop's one fixed point there, exponentially (docs/certificate.md).
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ import numpy as np
 
 from ..config import FrozenConfig
 from ..contraction import contraction_rate
+from .basin import Basin, guaranteed_starts
 from .branch import FALSIFIED, UNDECIDED, VERIFIED, Partition, SearchSettings, bounder, search
 from .enclosure import UnsupportedOperation
 from .rate import ClosedLoop
@@ -64,6 +65,7 @@ class Verification:
     counterexamples: list[dict[str, Any]]
     forward_invariant: bool | None      # None: not checked (some box not verified)
     guarantee: str | None
+    guaranteed_starts: dict[str, Any] | None  # the ball of starts that provably converge (verify/basin.py)
     visited_in_verified: float | None   # true closed loop from X0, every step; None without true dynamics
     time_s: dict[str, float]
     config: dict[str, Any]
@@ -123,8 +125,8 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
     leaves = part.leaves
     verdicts = part.verdict[leaves]
     z_ref = np.asarray(scaling.to_scaled(jnp.asarray(system.x_ref, jnp.float64)), np.float64)
-    centred = max(part.largest_centred(z_ref),
-                  largest_centred_box(step, z_ref, lo, hi, settings, config.centred_budget_s))
+    searched, centred_part = largest_centred_box(step, z_ref, lo, hi, settings, config.centred_budget_s)
+    centred = max(part.largest_centred(z_ref), searched)
 
     all_verified = bool(np.all(verdicts == VERIFIED))
     invariant = None
@@ -135,6 +137,10 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
         worst = float(np.max(part.bound[leaves]))
         guarantee = (f"every start in the region converges, on the {dynamics} closed loop, to its one fixed point "
                      f"in the region, exponentially: distances in the metric shrink by at least {worst:.4f} each step")
+    t_basin = time.perf_counter()
+    basin = _best_basin(loop, [part if all_verified else None, centred_part], z_ref, lo, hi, step, batch)
+    if guarantee is None and basin is not None:
+        guarantee = basin_statement(basin, dynamics)
 
     bad = leaves[verdicts == FALSIFIED]
     worst_bad = bad[np.argsort(-part.rho_center[bad])][: config.counterexamples]
@@ -142,6 +148,7 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
     counter = [{"x": np.asarray(scaling.from_scaled(jnp.asarray(c))).tolist(), "rho": float(r)}
                for c, r in zip(centres, part.rho_center[worst_bad])]
 
+    timing = {**timing, "basin_s": time.perf_counter() - t_basin}
     visited = None
     if getattr(system, "has_true_dynamics", True) and hasattr(system, "step"):
         visited = _visited_in_verified(system, policy, part, scaling, config)
@@ -152,39 +159,60 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
         undecided_fraction=part.fraction(UNDECIDED), largest_centred_box=centred,
         boxes={"verified": int(np.sum(verdicts == VERIFIED)), "falsified": int(np.sum(verdicts == FALSIFIED)),
                "undecided": int(np.sum(verdicts == UNDECIDED))},
-        counterexamples=counter, forward_invariant=invariant, guarantee=guarantee, visited_in_verified=visited,
+        counterexamples=counter, forward_invariant=invariant, guarantee=guarantee,
+        guaranteed_starts=None if basin is None else basin.to_json(), visited_in_verified=visited,
         time_s={**timing, "total_s": time.perf_counter() - t0},
         config=config.replace(taylor=taylor, batch=batch).to_json())  # as run: the defaults resolved
     return result, part
 
 
 def largest_centred_box(step, z_ref, lo, hi, settings: SearchSettings, budget_s: float,
-                        steps: int = 12) -> float:
+                        steps: int = 12) -> tuple[float, Partition | None]:
     """The largest s (found by bisection on s) such that the box z_ref +- s h, h the region's half-widths,
-    is verified whole by its own branch and bound within a share of ``budget_s``."""
+    is verified whole by its own branch and bound within a share of ``budget_s``; and that box's partition
+    (None where no box was verified)."""
     h = 0.5 * (hi - lo)
     edge = float(np.min(np.minimum(z_ref - lo, hi - z_ref) / h))
     if edge <= 0:
-        return 0.0
+        return 0.0, None
     each = dataclasses.replace(settings, budget_s=budget_s / steps, max_boxes=4096)
-    good, s = 0.0, edge
+    good, s, kept = 0.0, edge, None
     for _ in range(steps):
         part, _ = search(step, z_ref - s * h, z_ref + s * h, each)
         if np.all(part.verdict[part.leaves] == VERIFIED):
-            good = s
+            good, kept = s, part
             break
         s *= 0.25
     if good == 0.0:
-        return 0.0
+        return 0.0, None
     top = min(edge, 4 * good)
     for _ in range(4):  # refine between what held and what did not
         mid = 0.5 * (good + top)
         part, _ = search(step, z_ref - mid * h, z_ref + mid * h, each)
         if np.all(part.verdict[part.leaves] == VERIFIED):
-            good = mid
+            good, kept = mid, part
         else:
             top = mid
-    return float(good)
+    return float(good), kept
+
+
+def _best_basin(loop, parts, z_ref, lo, hi, step, batch: int) -> Basin | None:
+    """The largest guaranteed ball of starts over the candidate boxes S (wholly verified partitions)."""
+    def point_map(z):  # g(z) as the compiled bound encloses it, at zero radius: no second compilation
+        out, _ = step(jnp.asarray(np.repeat(np.asarray(z)[None], batch, 0)), jnp.zeros((batch, len(z))))
+        return np.asarray(out.g_hi[0])
+    found = [guaranteed_starts(loop, p, z_ref, lo, hi, point_map=point_map) for p in parts if p is not None]
+    found = [b for b in found if b is not None]
+    return max(found, key=lambda b: b.radius) if found else None
+
+
+def basin_statement(basin: Basin, dynamics: str) -> str:
+    """The guarantee a :class:`Basin` carries, in words."""
+    where = ("every start in the region" if basin.contains_region else
+             f"every start in the box x_r +- {basin.box_fraction:.3g} of the region's half-widths")
+    return (f"{where} (and in the metric ball of radius {basin.radius:.3g} about the fixed point) converges, on "
+            f"the {dynamics} closed loop, to its one fixed point there, exponentially at rate {basin.rate:.4f} "
+            f"per step; the union of those trajectories is a forward-invariant set on which rho <= {basin.rate:.4f}")
 
 
 def _visited_in_verified(system, policy, part: Partition, scaling, config: VerifyConfig) -> float:

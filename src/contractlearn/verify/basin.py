@@ -1,0 +1,154 @@
+"""The starts a verified box guarantees: a ball about the closed loop's fixed point whose every start converges.
+
+A box S (scaled coordinates) on which rho <= beta is verified does not by itself say where trajectories
+go: they may leave S. A box is rarely forward invariant for a mechanical system (at a corner where the
+position is largest and the velocity points out, the next state lies outside), so the check "S maps
+into S" fails even where the closed loop converges. What does hold is a ball inside S:
+
+Norms. ``||v||_E = ||L^T v||`` with ``Theta(z_r)^T Theta(z_r) = L L^T``, the metric at the reference.
+On S the metric is bounded in it, ``a ||v||_E <= ||Theta(z) v|| <= b ||v||_E`` (``a``, ``b`` enclosed over
+the leaves of S, like B in :mod:`.rate`). The length of a curve in the metric, ``l(gamma) = int
+||Theta(gamma) gamma'||``, shrinks under the closed loop g by beta wherever the curve lies in S, since
+``||Theta(g(z)) J(z) v|| <= rho(z) ||Theta(z) v||``.
+
+The argument. Take any point p (here g^K(z_r), close to the fixed point), e = ||g(p) - p||_E, and R_p the
+radius of the largest E-ball about p inside S. Let ``D = (b / a) e / (1 - beta)`` and suppose D < R_p.
+
+1. The segment from p to g(p) has length at most b e; its k-th image joins g^k(p) to g^(k+1)(p) and has
+   length at most beta^k b e while it stays in S. A curve that left the ball of radius R_p would have
+   E-length, inside S, at least the distance to the ball's edge, and length at least a times that. By
+   induction every image stays inside, so ``||g^k(p) - p||_E <= D``, and g^k(p) converges to a fixed point
+   z* with ``||z* - p||_E <= D``.
+2. A start z0 with ``||z0 - p||_E <= r = (a / b) (R_p - D)``: the segment from p to z0 has length at most
+   b r, its k-th image joins g^k(p) to g^k(z0) with length at most beta^k b r, hence E-length at most
+   ``(b / a) r = R_p - D`` while in S, so it stays inside S by the same first-exit argument. Then
+   ``||g^k(z0) - z*||_E <= beta^k (b / a) (r + e / (1 - beta))``: exponential convergence at rate beta.
+
+So every start in the E-ball of radius r about p converges to z*, and the union of their trajectories is a
+forward-invariant set inside S on which rho <= beta. Nothing needs x_r to be an exact fixed point: the
+policy pins u(x_r) to an input estimated from the learned model, so on the true dynamics x_r moves a
+little (docs/certificate.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .branch import VERIFIED, Partition
+from .enclosure import F64, enclose
+from .rate import ROUNDING, ClosedLoop
+
+#: vertices visited for the box inscribed in the ball (above it, the triangle inequality per axis)
+MAX_VERTEX_DIM = 12
+
+
+@dataclasses.dataclass(frozen=True)
+class Basin:
+    """A guaranteed ball of starts (module docstring), all lengths in the E-norm of scaled coordinates."""
+
+    rate: float               # beta: rho <= beta at every state of S (the largest bound over its leaves)
+    metric_low: float         # a
+    metric_high: float        # b
+    centre: list[float]       # p, in scaled coordinates
+    centre_offset: float      # ||p - z_r||_E
+    step_at_centre: float     # e = ||g(p) - p||_E
+    fixed_point_within: float  # D: ||z* - p||_E <= D
+    radius: float             # r: every start with ||z0 - p||_E <= r converges to z*
+    box_fraction: float       # the largest box z_r +- t h inside that ball: t (h, the region's half-widths)
+    contains_region: bool     # every vertex of the region (hence the region) lies in the ball
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def e_norm_factor(loop: ClosedLoop, z_ref) -> np.ndarray:
+    """``L^T`` of the metric at the reference: ``||v||_E = ||L^T v||``."""
+    theta = np.asarray(enclose(loop.theta, jnp.asarray(z_ref, F64), jnp.zeros(loop.n, F64)).c, np.float64)
+    return np.linalg.cholesky(theta.T @ theta).T
+
+
+def metric_bounds(loop: ClosedLoop, lt: np.ndarray, lo: np.ndarray, hi: np.ndarray, batch: int = 64):
+    """Sound (a, b) with ``a ||v||_E <= ||Theta(z) v|| <= b ||v||_E`` for z in every box ``[lo_i, hi_i]``."""
+    t = jnp.asarray(np.linalg.inv(lt), F64)  # L^-T
+
+    @jax.jit
+    def one_batch(c, r):
+        def one(cc, rr):
+            e = enclose(loop.theta, cc, rr)
+            bm, br = e.mid @ t, e.rad @ jnp.abs(t)
+            s = jnp.linalg.svd(bm, compute_uv=False)
+            spread = jnp.linalg.svd(br, compute_uv=False)[0]
+            return s[-1] * (1 - ROUNDING) - spread * (1 + ROUNDING), (s[0] + spread) * (1 + ROUNDING)
+        return jax.vmap(one)(c, r)
+
+    c, r = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    lows, highs = [], []
+    for s in range(0, len(c), batch):
+        cb, rb = c[s:s + batch], r[s:s + batch]
+        pad = batch - len(cb)
+        if pad:
+            cb, rb = np.concatenate([cb, np.repeat(cb[:1], pad, 0)]), np.concatenate([rb, np.repeat(rb[:1], pad, 0)])
+        a, b = jax.device_get(one_batch(jnp.asarray(cb, F64), jnp.asarray(rb, F64)))
+        lows.append(a[:len(c[s:s + batch])])
+        highs.append(b[:len(c[s:s + batch])])
+    return float(np.min(np.concatenate(lows))), float(np.max(np.concatenate(highs)))
+
+
+def _vertices(n: int) -> np.ndarray:
+    return np.array(list(itertools.product((-1.0, 1.0), repeat=n)))
+
+
+def _max_norm_over_box(lt, offset, half) -> float:
+    """max over the box ``offset +- half`` of ``||L^T v||`` (convex: at a vertex)."""
+    if len(half) > MAX_VERTEX_DIM:
+        return float(np.linalg.norm(lt @ offset) + np.sum(np.linalg.norm(lt, axis=0) * half))
+    return float(np.max(np.linalg.norm((offset + _vertices(len(half)) * half) @ lt.T, axis=1)))
+
+
+def guaranteed_starts(loop: ClosedLoop, part: Partition, z_ref, region_lo, region_hi, point_map=None,
+                      iterations: int = 200) -> Basin | None:
+    """The ball of guaranteed starts inside ``part``'s root box S, every leaf of which must be verified
+    (``part.bound`` holds each leaf's bound on rho). None where the argument does not close (D >= R_p).
+
+    ``point_map(z)``: g at a point as the bounds see it (the float64 function of the stored weights); by
+    default the enclosure at zero radius, compiled here. The centre p is found by iterating ``loop.g``
+    as compiled, which may run networks in float32: p need only be near the fixed point, while e is
+    taken from ``point_map``."""
+    leaves = part.leaves
+    if leaves.size == 0 or not np.all(part.verdict[leaves] == VERIFIED):
+        raise ValueError("every box of S must be verified")
+    z_ref = np.asarray(z_ref, np.float64)
+    s_lo, s_hi = part.lo[0], part.hi[0]
+    if np.any(z_ref <= s_lo) or np.any(z_ref >= s_hi):
+        return None
+    beta = float(np.max(part.bound[leaves]))
+    lt = e_norm_factor(loop, z_ref)
+    a, b = metric_bounds(loop, lt, part.lo[leaves], part.hi[leaves])
+    if not (a > 0 and np.isfinite(b)):
+        return None
+
+    point = point_map or jax.jit(lambda z: enclose(loop.g, z, jnp.zeros_like(z)).c)
+    p = np.asarray(jax.jit(lambda z: jax.lax.fori_loop(0, iterations, lambda _, x: loop.g(x), z))(
+        jnp.asarray(z_ref, F64)), np.float64)
+    if not np.all(np.isfinite(p)) or np.any(p <= s_lo) or np.any(p >= s_hi):
+        return None
+    e = float(np.linalg.norm(lt @ (np.asarray(point(p), np.float64) - p))) * (1 + ROUNDING)
+    reach = np.linalg.norm(np.linalg.inv(lt), axis=1)  # the E-ball of radius 1 reaches +- reach_i along axis i
+    r_p = float(np.min(np.minimum(p - s_lo, s_hi - p) / reach))
+    d = (b / a) * e / (1.0 - beta)
+    if d >= r_p:
+        return None
+    r = (a / b) * (r_p - d) * (1 - 1e-9)
+    h = 0.5 * (np.asarray(region_hi) - np.asarray(region_lo))
+    unit = _max_norm_over_box(lt, np.zeros_like(h), h)
+    t = max(0.0, (r - float(np.linalg.norm(lt @ (z_ref - p)))) / unit)
+    centre_r = 0.5 * (np.asarray(region_hi) + np.asarray(region_lo))
+    contains = _max_norm_over_box(lt, centre_r - p, h) <= r
+    return Basin(rate=beta, metric_low=a, metric_high=b, centre=p.tolist(),
+                 centre_offset=float(np.linalg.norm(lt @ (p - z_ref))), step_at_centre=e, fixed_point_within=d,
+                 radius=r, box_fraction=float(t), contains_region=bool(contains))
