@@ -331,6 +331,7 @@ def test_guaranteed_starts_converge_and_stay_where_rho_is_verified():
     # Theta's top block is I, so the E-norm is sqrt(1.01) times the 2-norm: the ball is the disc of radius 0.6
     assert basin.radius == pytest.approx(0.6 * np.sqrt(1.01), rel=1e-8)
     assert basin.box_fraction == pytest.approx(1 / np.sqrt(2), rel=1e-8)  # the square inscribed in it
+    assert basin.volume_fraction == pytest.approx(np.pi * 0.36 / 1.44, rel=1e-8)  # the disc over the square S
     rng = np.random.default_rng(0)
     u = rng.normal(size=(2000, 2))
     z = u / np.linalg.norm(u, axis=1, keepdims=True) * rng.uniform(0, 1, (2000, 1)) * basin.radius / np.sqrt(1.01)
@@ -377,3 +378,53 @@ def test_a_constant_metric_is_the_same_everywhere_and_its_linear_rate_is_bounded
     exact = np.linalg.svd(theta @ a_z @ np.linalg.pinv(theta), compute_uv=False)[0]
     out = rate_bound(loop, jnp.zeros(4), jnp.full(4, 0.5), taylor=False)
     assert float(out.bound) == pytest.approx(exact, rel=1e-6)
+
+
+def test_the_report_shows_the_guaranteed_starts_or_none(tmp_path):
+    from contractlearn.report import verified_section
+    row = {"verified_fraction": 0.0, "falsified_fraction": 0.028, "undecided_fraction": 0.972,
+           "largest_centred_box": 0.0759, "visited_in_verified": 0.0, "guarantee": None, "guaranteed_starts": None}
+    basin = {"volume_fraction": 2.5e-9, "box_fraction": 0.0119, "contains_region": False}
+    doc = {"a/true": {**row, "guarantee": "every start ...", "guaranteed_starts": basin}, "b/learned": row}
+    (tmp_path / "verification.json").write_text(json.dumps(doc))
+    lines = verified_section(tmp_path)
+    a_row = next(line for line in lines if line.startswith("| a/true"))
+    b_row = next(line for line in lines if line.startswith("| b/learned"))
+    assert "| 2.5e-09 / 0.0119 |" in a_row and "every start ..." in a_row
+    assert b_row.count("| none |") == 2  # no guaranteed starts, no guarantee
+
+
+def test_the_largest_verified_ball_reaches_where_rho_stays_below_beta():
+    """The cubic map: rho = 0.5 + 1.2 z1^2, and the E-norm is sqrt(1.01) times the 2-norm, so the E-ball
+    of radius R keeps rho <= beta exactly while R <= sqrt(1.01) sqrt((beta - 0.5) / 1.2). Boxes that miss
+    the ball are left out, not bounded; the search finds R within its bisection's reach."""
+    from contractlearn.verify.basin import guaranteed_starts, largest_verified_ball
+    from contractlearn.verify.branch import OUTSIDE
+    loop, exact = _partly_contracting()
+    beta = 0.9
+    lo, hi = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
+    settings = SearchSettings(beta=beta, budget_s=60.0, max_boxes=4000, batch=16)
+    radius, part = largest_verified_ball(bounder(loop, exact), loop, np.zeros(2), lo, hi, settings, 60.0)
+    best = np.sqrt(1.01) * np.sqrt((beta - 0.5) / 1.2)
+    assert 0.85 * best < radius <= best + 1e-12
+    assert np.all(np.isin(part.verdict[part.leaves], (VERIFIED, OUTSIDE)))
+    basin = guaranteed_starts(loop, part, np.zeros(2), lo, hi, ball=radius)
+    assert basin.radius == pytest.approx(radius, rel=1e-6) and basin.rate <= beta
+
+
+def test_boxes_are_dropped_only_when_they_miss_the_ball():
+    """meets_ball on 2000 random boxes about an anisotropic ellipse: every dropped box has no point in the
+    ball (its nearest point, found by a dense grid, lies outside), and most boxes that miss it are dropped."""
+    from contractlearn.verify.basin import meets_ball
+    lt = np.array([[2.0, 0.7], [0.0, 0.5]])
+    keep = meets_ball(lt, np.zeros(2), 1.0)
+    rng = np.random.default_rng(0)
+    c = rng.uniform(-4, 4, (2000, 2))
+    r = rng.uniform(0.05, 0.8, (2000, 2))
+    kept = keep(c - r, c + r)
+    g = np.linspace(-1, 1, 41)
+    grid = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    pts = c[:, None, :] + r[:, None, :] * grid[None]
+    hits = np.min(np.linalg.norm(pts @ lt.T, axis=-1), axis=1) <= 1.0
+    assert not np.any(hits & ~kept)
+    assert np.sum(~kept) > 0.95 * np.sum(~hits) - 20

@@ -204,12 +204,13 @@ def verified_section(folder: Path) -> list[str]:
                         "rates above are sampled.", ""]
     doc = json.loads(path.read_text())
     lines += ["| policy / closed loop | verified | falsified | undecided | largest verified box at x_r | "
-              "guaranteed starts: box at x_r | visited states in verified boxes | guarantee |",
+              "guaranteed starts: share of X0 / box at x_r | visited states in verified boxes | guarantee |",
               "|---|---|---|---|---|---|---|---|"]
     for key, v in doc.items():
         visited = "-" if v.get("visited_in_verified") is None else f"{v['visited_in_verified']:.1%}"
         basin = v.get("guaranteed_starts")
-        starts = "none" if basin is None else ("all of X0" if basin["contains_region"] else f"{basin['box_fraction']:.3g}")
+        starts = "none" if basin is None else ("all of X0" if basin["contains_region"] else
+                                                f"{basin.get('volume_fraction', float('nan')):.3g} / {basin['box_fraction']:.3g}")
         lines.append(f"| {key} | {v['verified_fraction']:.2%} | {v['falsified_fraction']:.2%} | "
                      f"{v['undecided_fraction']:.2%} | {v['largest_centred_box']:.3g} | {starts} | {visited} | "
                      f"{v['guarantee'] or 'none'} |")

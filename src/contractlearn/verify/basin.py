@@ -34,12 +34,14 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from scipy.special import gammaln
 
-from .branch import VERIFIED, Partition
+from .branch import OUTSIDE, VERIFIED, Partition
 from .enclosure import F64, enclose
 from .rate import ROUNDING, ClosedLoop
 
@@ -60,6 +62,7 @@ class Basin:
     fixed_point_within: float  # D: ||z* - p||_E <= D
     radius: float             # r: every start with ||z0 - p||_E <= r converges to z*
     box_fraction: float       # the largest box z_r +- t h inside that ball: t (h, the region's half-widths)
+    volume_fraction: float    # the ball's volume over the region's (the ball lies inside S, S inside the region)
     contains_region: bool     # every vertex of the region (hence the region) lies in the ball
 
     def to_json(self) -> dict:
@@ -110,16 +113,82 @@ def _max_norm_over_box(lt, offset, half) -> float:
     return float(np.max(np.linalg.norm((offset + _vertices(len(half)) * half) @ lt.T, axis=1)))
 
 
+def meets_ball(lt: np.ndarray, z_ref, radius: float) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """``keep(lo, hi)`` for :func:`~contractlearn.verify.branch.search`: False only for boxes that certainly
+    miss the E-ball ``||L^T (z - z_ref)|| <= radius``. A box is dropped when a hyperplane separates it: for
+    any d, min over the box of d.(z - z_ref) > radius ||L^-1 d|| (the ball's support). d is the ball's
+    outward normal at the box's nearest point, found by projected gradient steps (any d is sound)."""
+    m = lt.T @ lt
+    l_inv = np.linalg.inv(lt.T)
+    step = 1.0 / np.linalg.eigvalsh(m)[-1]
+    z_ref = np.asarray(z_ref, np.float64)
+
+    def keep(lo, hi):
+        q = np.clip(z_ref, lo, hi)
+        for _ in range(30):
+            q = np.clip(q - step * (q - z_ref) @ m, lo, hi)
+        d = (q - z_ref) @ m
+        nearest = np.sum(np.minimum(d * (lo - z_ref), d * (hi - z_ref)), axis=1)
+        support = radius * np.linalg.norm(d @ l_inv.T, axis=1)
+        return ~(nearest > support * (1 + 1e-9) + 1e-300)
+    return keep
+
+
+def largest_verified_ball(step, loop: ClosedLoop, z_ref, lo, hi, settings, budget_s: float,
+                          steps: int = 12) -> tuple[float, Partition | None]:
+    """The largest E-ball about ``z_ref`` inside ``[lo, hi]`` that branch and bound verifies whole (bisection
+    on its radius, like the centred box), and its partition (the boxes meeting the ball verified, the
+    rest :data:`~contractlearn.verify.branch.OUTSIDE`)."""
+    from .branch import search
+
+    lt = e_norm_factor(loop, z_ref)
+    reach = np.linalg.norm(np.linalg.inv(lt), axis=1)
+    z_ref = np.asarray(z_ref, np.float64)
+    edge = float(np.min(np.minimum(z_ref - lo, hi - z_ref) / reach))
+    if edge <= 0:
+        return 0.0, None
+    each = dataclasses.replace(settings, budget_s=budget_s / steps, max_boxes=4096)
+
+    def attempt(radius):
+        part, _ = search(step, z_ref - radius * reach, z_ref + radius * reach, each, keep=meets_ball(lt, z_ref, radius))
+        leaves = part.leaves
+        inside = leaves[part.verdict[leaves] != OUTSIDE]
+        return part if np.all(part.verdict[inside] == VERIFIED) else None
+
+    good, radius, kept = 0.0, edge, None
+    for _ in range(steps):
+        kept = attempt(radius)
+        if kept is not None:
+            good = radius
+            break
+        radius *= 0.25
+    if kept is None:
+        return 0.0, None
+    top = min(edge, 4 * good)
+    for _ in range(4):
+        mid = 0.5 * (good + top)
+        part = attempt(mid)
+        if part is not None:
+            good, kept = mid, part
+        else:
+            top = mid
+    return float(good), kept
+
+
 def guaranteed_starts(loop: ClosedLoop, part: Partition, z_ref, region_lo, region_hi, point_map=None,
-                      iterations: int = 200) -> Basin | None:
-    """The ball of guaranteed starts inside ``part``'s root box S, every leaf of which must be verified
-    (``part.bound`` holds each leaf's bound on rho). None where the argument does not close (D >= R_p).
+                      iterations: int = 200, ball: float | None = None) -> Basin | None:
+    """The ball of guaranteed starts inside S, every box of which must be verified (``part.bound`` holds
+    each leaf's bound on rho). S is ``part``'s root box, or with ``ball`` the E-ball of that radius about
+    ``z_ref`` (the leaves that meet it, as :func:`largest_verified_ball` leaves them). None where the
+    argument does not close (D >= R_p).
 
     ``point_map(z)``: g at a point as the bounds see it (the float64 function of the stored weights); by
     default the enclosure at zero radius, compiled here. The centre p is found by iterating ``loop.g``
     as compiled, which may run networks in float32: p need only be near the fixed point, while e is
     taken from ``point_map``."""
     leaves = part.leaves
+    if ball is not None:
+        leaves = leaves[part.verdict[leaves] != OUTSIDE]
     if leaves.size == 0 or not np.all(part.verdict[leaves] == VERIFIED):
         raise ValueError("every box of S must be verified")
     z_ref = np.asarray(z_ref, np.float64)
@@ -139,7 +208,10 @@ def guaranteed_starts(loop: ClosedLoop, part: Partition, z_ref, region_lo, regio
         return None
     e = float(np.linalg.norm(lt @ (np.asarray(point(p), np.float64) - p))) * (1 + ROUNDING)
     reach = np.linalg.norm(np.linalg.inv(lt), axis=1)  # the E-ball of radius 1 reaches +- reach_i along axis i
-    r_p = float(np.min(np.minimum(p - s_lo, s_hi - p) / reach))
+    if ball is None:
+        r_p = float(np.min(np.minimum(p - s_lo, s_hi - p) / reach))
+    else:
+        r_p = ball - float(np.linalg.norm(lt @ (p - z_ref)))
     d = (b / a) * e / (1.0 - beta)
     if d >= r_p:
         return None
@@ -149,6 +221,10 @@ def guaranteed_starts(loop: ClosedLoop, part: Partition, z_ref, region_lo, regio
     t = max(0.0, (r - float(np.linalg.norm(lt @ (z_ref - p)))) / unit)
     centre_r = 0.5 * (np.asarray(region_hi) + np.asarray(region_lo))
     contains = _max_norm_over_box(lt, centre_r - p, h) <= r
+    n = len(h)
+    log_ball = n * np.log(r) + 0.5 * n * np.log(np.pi) - gammaln(0.5 * n + 1) - np.linalg.slogdet(lt)[1]
+    volume = float(np.exp(log_ball - np.sum(np.log(2 * h))))
     return Basin(rate=beta, metric_low=a, metric_high=b, centre=p.tolist(),
                  centre_offset=float(np.linalg.norm(lt @ (p - z_ref))), step_at_centre=e, fixed_point_within=d,
-                 radius=r, box_fraction=float(t), contains_region=bool(contains))
+                 radius=r, box_fraction=float(t), volume_fraction=min(volume, 1.0),
+                 contains_region=bool(contains))

@@ -25,6 +25,8 @@ from .enclosure import F64
 from .rate import ClosedLoop, rate_bound
 
 VERIFIED, FALSIFIED, UNDECIDED = 1, -1, 0
+#: a box that lies wholly outside the set being verified (``search(..., keep=)``): neither bounded nor split
+OUTSIDE = 2
 
 
 @dataclasses.dataclass
@@ -137,9 +139,11 @@ def bounder(loop: ClosedLoop, exact_rate: Callable, taylor: bool = True) -> Call
 
 
 def search(bound_batch: Callable, lo, hi, settings: SearchSettings,
-           progress: Callable[[dict], None] | None = None) -> tuple[Partition, dict]:
+           progress: Callable[[dict], None] | None = None,
+           keep: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None) -> tuple[Partition, dict]:
     """Branch and bound over the box ``[lo, hi]`` (scaled), with the batch step of :func:`bounder`.
-    Returns the partition and timing counts."""
+    ``keep(lo, hi)``: False for boxes that lie wholly outside the set to verify (a sound test); those
+    become :data:`OUTSIDE`. Returns the partition and timing counts."""
     part = Partition.root(lo, hi)
     batch = int(settings.batch)
 
@@ -147,6 +151,13 @@ def search(bound_batch: Callable, lo, hi, settings: SearchSettings,
     todo = np.array([0])
     rounds = compile_s = 0.0
     while todo.size:
+        if keep is not None:
+            inside = np.asarray(keep(part.lo[todo], part.hi[todo]), bool)
+            part.verdict[todo[~inside]] = OUTSIDE
+            todo = todo[inside]
+            if not todo.size:
+                todo = _next_round(part, settings, time.perf_counter() - t0 - compile_s)
+                continue
         c_all = 0.5 * (part.lo[todo] + part.hi[todo])
         r_all = 0.5 * (part.hi[todo] - part.lo[todo])
         bounds, rho_c, sens, g_lo, g_hi = [], [], [], [], []
@@ -176,16 +187,21 @@ def search(bound_batch: Callable, lo, hi, settings: SearchSettings,
             progress({"round": rounds, "boxes": int(part.leaves.size), "verified": part.fraction(VERIFIED),
                       "elapsed_s": elapsed})
         part.rho_center[todo] = rho_c
-        leaves = part.leaves
-        open_ = leaves[part.verdict[leaves] != VERIFIED]
-        open_ = open_[np.max(part.hi[open_] - part.lo[open_], axis=1) > settings.min_width]
-        room = (settings.max_boxes - part.leaves.size)
-        if elapsed >= settings.budget_s or room <= 0 or open_.size == 0:
-            break
-        # undecided boxes before falsified ones (whose counterexample is already known: splitting them
-        # only finds the verified parts inside), and the largest first where the budget cannot split all
-        key = np.lexsort((-part.volumes(open_), part.verdict[open_] == FALSIFIED))
-        chosen = open_[key[:max(1, room)]]
-        todo = part.split(chosen, np.argmax(part.sensitivity[chosen], axis=1))
+        todo = _next_round(part, settings, elapsed)
     return part, {"rounds": int(rounds), "compile_s": float(compile_s),
                   "search_s": float(time.perf_counter() - t0 - compile_s)}
+
+
+def _next_round(part: Partition, settings: SearchSettings, elapsed: float) -> np.ndarray:
+    """Split the open boxes the budget allows; their children (empty when the search is done)."""
+    leaves = part.leaves
+    open_ = leaves[(part.verdict[leaves] != VERIFIED) & (part.verdict[leaves] != OUTSIDE)]
+    open_ = open_[np.max(part.hi[open_] - part.lo[open_], axis=1) > settings.min_width]
+    room = (settings.max_boxes - part.leaves.size)
+    if elapsed >= settings.budget_s or room <= 0 or open_.size == 0:
+        return np.array([], int)
+    # undecided boxes before falsified ones (whose counterexample is already known: splitting them
+    # only finds the verified parts inside), and the largest first where the budget cannot split all
+    key = np.lexsort((-part.volumes(open_), part.verdict[open_] == FALSIFIED))
+    chosen = open_[key[:max(1, room)]]
+    return part.split(chosen, np.argmax(part.sensitivity[chosen], axis=1))

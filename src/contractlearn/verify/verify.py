@@ -24,7 +24,7 @@ import numpy as np
 
 from ..config import FrozenConfig
 from ..contraction import contraction_rate
-from .basin import Basin, guaranteed_starts
+from .basin import Basin, guaranteed_starts, largest_verified_ball
 from .branch import FALSIFIED, UNDECIDED, VERIFIED, Partition, SearchSettings, bounder, search
 from .enclosure import UnsupportedOperation
 from .rate import ClosedLoop
@@ -42,7 +42,7 @@ class VerifyConfig(FrozenConfig):
     batch: int | None = None
     counterexamples: int = 20   # the worst ones kept (largest rho at a falsified box's centre)
     starts: int = 256           # closed-loop starts in X0 for "where the robot goes" (true dynamics)
-    centred_budget_s: float = 60.0  # the search for the largest verified box centred at x_r
+    centred_budget_s: float = 60.0  # the search for the largest verified box centred at x_r (and again for the ball)
     #: also bound rho by the second-order (Taylor) form, and keep the smaller bound (verify/rate.py).
     #: None: on the learned closed loop only. On the double pendulum's true loop (RK4 substeps, third
     #: derivatives enclosed) it compiled in 513 s against 148 s here, too long for a 15-minute run.
@@ -138,7 +138,9 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
         guarantee = (f"every start in the region converges, on the {dynamics} closed loop, to its one fixed point "
                      f"in the region, exponentially: distances in the metric shrink by at least {worst:.4f} each step")
     t_basin = time.perf_counter()
-    basin = _best_basin(loop, [part if all_verified else None, centred_part], z_ref, lo, hi, step, batch)
+    ball, ball_part = largest_verified_ball(step, loop, z_ref, lo, hi, settings, config.centred_budget_s)
+    basin = _best_basin(loop, [(part if all_verified else None, None), (centred_part, None), (ball_part, ball)],
+                        z_ref, lo, hi, step, batch)
     if guarantee is None and basin is not None:
         guarantee = basin_statement(basin, dynamics)
 
@@ -197,11 +199,13 @@ def largest_centred_box(step, z_ref, lo, hi, settings: SearchSettings, budget_s:
 
 
 def _best_basin(loop, parts, z_ref, lo, hi, step, batch: int) -> Basin | None:
-    """The largest guaranteed ball of starts over the candidate boxes S (wholly verified partitions)."""
+    """The largest guaranteed ball of starts over the candidate sets S: (wholly verified partition, None) for
+    its root box, (partition, radius) for the verified E-ball of that radius about x_r."""
     def point_map(z):  # g(z) as the compiled bound encloses it, at zero radius: no second compilation
         out, _ = step(jnp.asarray(np.repeat(np.asarray(z)[None], batch, 0)), jnp.zeros((batch, len(z))))
         return np.asarray(out.g_hi[0])
-    found = [guaranteed_starts(loop, p, z_ref, lo, hi, point_map=point_map) for p in parts if p is not None]
+    found = [guaranteed_starts(loop, p, z_ref, lo, hi, point_map=point_map, ball=radius)
+             for p, radius in parts if p is not None]
     found = [b for b in found if b is not None]
     return max(found, key=lambda b: b.radius) if found else None
 
@@ -210,7 +214,8 @@ def basin_statement(basin: Basin, dynamics: str) -> str:
     """The guarantee a :class:`Basin` carries, in words."""
     where = ("every start in the region" if basin.contains_region else
              f"every start in the box x_r +- {basin.box_fraction:.3g} of the region's half-widths")
-    return (f"{where} (and in the metric ball of radius {basin.radius:.3g} about the fixed point) converges, on "
+    return (f"{where} (and in the metric ball of radius {basin.radius:.3g} about the fixed point, "
+            f"{basin.volume_fraction:.3g} of the region's volume) converges, on "
             f"the {dynamics} closed loop, to its one fixed point there, exponentially at rate {basin.rate:.4f} "
             f"per step; the union of those trajectories is a forward-invariant set on which rho <= {basin.rate:.4f}")
 
