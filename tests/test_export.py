@@ -82,3 +82,18 @@ def test_export_command_writes_onnx_without_the_metric(tmp_path):
     bad = CliRunner().invoke(app, ["export", "--run", str(tmp_path / "run"), "--format", "onnx",
                                    "--precision", "float16"])
     assert bad.exit_code != 0 and "float32 or float64" in bad.output
+
+
+def test_a_constant_metric_exports_as_the_same_constant(tmp_path):
+    """A constant metric reads no state; exported, both graphs give its one matrix at every state."""
+    from contractlearn.export import export_numpy, verify_numpy
+    system = Drone()
+    policy, _ = _networks(system)
+    metric = ContractionMetric(system, constant=True, key=jax.random.PRNGKey(5))
+    xs = np.asarray(system.state_box.sample(jax.random.PRNGKey(1), 256))
+    _, theta = _run(export_onnx(policy, tmp_path / "p.onnx", metric), xs)
+    want = np.asarray(cast_floats(metric, jnp.float64)(jnp.asarray(xs[0])))
+    np.testing.assert_allclose(theta, np.broadcast_to(want, theta.shape), rtol=0, atol=1e-12)
+    assert np.abs(want[: system.n]).max() > 0.01  # not a trivially zero block
+    check = verify_numpy(export_numpy(policy, tmp_path / "np", metric), policy, metric, xs)
+    assert check["theta_vs_float64_jax"] < 1e-12

@@ -83,6 +83,13 @@ class ContractionMetric(eqx.Module):
         self.mlp = mlp(system.n, system.n * system.n, max(self.width, 1), self.depth, activation=jnp.tanh,
                        key=key, dtype=DTYPE)
 
+    def state_mlp(self) -> eqx.nn.MLP:
+        """The network as a function of the scaled state, for exporters: for a constant metric, its one
+        layer with the input weights zeroed (the same function as feeding it zeros)."""
+        if not self.constant:
+            return self.mlp
+        return eqx.tree_at(lambda net: net.layers[0].weight, self.mlp, jnp.zeros_like(self.mlp.layers[0].weight))
+
     def __call__(self, x: Float[Array, " n"]) -> Float[Array, "2n n"]:
         dtype = self.scaling.center.dtype  # the networks' dtype (DTYPE)
         z = self.scaling.to_scaled(x.astype(dtype))

@@ -39,7 +39,7 @@ def export_numpy(policy, out: str | os.PathLike, metric=None, info: dict | None 
               "u_half": policy.u_half, "x_ref": policy.x_ref, "v_ref": policy.v_ref, **_layers(policy.mlp, "policy")}
     if metric is not None:
         header.update(metric_layers=len(metric.mlp.layers), metric_gamma=metric.gamma, metric_w_lb=metric.w_lb)
-        arrays.update(_layers(metric.mlp, "metric"))
+        arrays.update(_layers(metric.state_mlp(), "metric"))
     arrays = {k: np.asarray(v) for k, v in arrays.items()}
     write_npz(out / "policy.npz", header=np.asarray(json.dumps(header)), **arrays)
     with atomic_path(out / "policy_numpy.py") as tmp:

@@ -137,7 +137,7 @@ def export_onnx(policy, out: str | os.PathLike, metric=None, dtype=np.float64, o
     g.nodes.append(helper.make_node("Identity", [u], ["u"]))
     outputs = [helper.make_tensor_value_info("u", elem, ["batch", m])]
     if metric is not None:
-        a = g.op("Tanh", g.mlp(metric.mlp.layers, z, "metric"))
+        a = g.op("Tanh", g.mlp(metric.state_mlp().layers, z, "metric"))
         a = g.op("Reshape", a, g.const([-1, n, n], "shape_a", np.int64))
         top = g.op("Mul", a, g.const(metric.gamma, "gamma"))
         batch = g.op("Slice", g.op("Shape", "x"), g.const([0], "s0", np.int64), g.const([1], "s1", np.int64))
