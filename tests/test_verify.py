@@ -428,3 +428,32 @@ def test_boxes_are_dropped_only_when_they_miss_the_ball():
     hits = np.min(np.linalg.norm(pts @ lt.T, axis=-1), axis=1) <= 1.0
     assert not np.any(hits & ~kept)
     assert np.sum(~kept) > 0.95 * np.sum(~hits) - 20
+
+
+def test_verify_policy_on_a_linear_true_loop_verifies_the_region_and_guarantees_it():
+    """End to end: a discrete linear system x+ = x_r + A (x - x_r) (the input ignored) with a constant
+    metric. rho = sigma_max(Theta A_z Theta^+) everywhere (A_z: A in scaled coordinates), so the first box,
+    X0 itself, is verified with that bound, X0 maps into itself (|A| has row sums below 1), and every start
+    in X0 is guaranteed; the guaranteed ball about the fixed point x_r has the same rate."""
+    from contractlearn.policy import ContractionMetric, Policy
+    from contractlearn.systems.custom import define_system
+    from contractlearn.verify.verify import VerifyConfig, verify_policy
+    a = np.array([[0.5, 0.2], [-0.1, 0.4]])
+    x_ref = np.array([0.2, -0.1])
+    system = define_system("linear", lambda x, u: jnp.asarray(x_ref) + jnp.asarray(a) @ (x - jnp.asarray(x_ref)),
+                           state_box=([-2.0, -2.0], [2.0, 2.0]), control_box=([-1.0], [1.0]), x_ref=x_ref,
+                           initial_box=([-0.8, -1.1], [1.2, 0.9]), discrete=True, horizon=20)
+    metric = ContractionMetric(system, constant=True, key=jax.random.PRNGKey(0))
+    policy = Policy(system, key=jax.random.PRNGKey(1))
+    result, part = verify_policy(system, None, policy, metric, dynamics="true",
+                                 config=VerifyConfig(budget_s=5.0, centred_budget_s=4.0, starts=16, taylor=False))
+    theta = np.asarray(metric(jnp.zeros(2, jnp.float32)), np.float64)
+    exact = np.linalg.svd(theta @ a @ np.linalg.pinv(theta), compute_uv=False)[0]  # the same A: X is a square
+    assert result.verified_fraction == 1.0 and result.boxes == {"verified": 1, "falsified": 0, "undecided": 0}
+    assert float(part.bound[0]) == pytest.approx(exact, rel=1e-6)
+    assert result.forward_invariant and result.guarantee.startswith("every start in the region converges")
+    assert result.visited_in_verified == 1.0
+    basin = result.guaranteed_starts
+    assert basin["rate"] == pytest.approx(exact, rel=1e-6) and basin["fixed_point_within"] < 1e-12
+    np.testing.assert_allclose(basin["centre"], np.asarray(metric.scaling.to_scaled(jnp.asarray(x_ref))), atol=1e-7)
+    json.dumps(result.to_json())

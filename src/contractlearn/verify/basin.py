@@ -176,16 +176,16 @@ def largest_verified_ball(step, loop: ClosedLoop, z_ref, lo, hi, settings, budge
 
 
 def guaranteed_starts(loop: ClosedLoop, part: Partition, z_ref, region_lo, region_hi, point_map=None,
-                      iterations: int = 200, ball: float | None = None) -> Basin | None:
+                      iterations: int = 200, ball: float | None = None, iterate=None) -> Basin | None:
     """The ball of guaranteed starts inside S, every box of which must be verified (``part.bound`` holds
     each leaf's bound on rho). S is ``part``'s root box, or with ``ball`` the E-ball of that radius about
     ``z_ref`` (the leaves that meet it, as :func:`largest_verified_ball` leaves them). None where the
     argument does not close (D >= R_p).
 
     ``point_map(z)``: g at a point as the bounds see it (the float64 function of the stored weights); by
-    default the enclosure at zero radius, compiled here. The centre p is found by iterating ``loop.g``
-    as compiled, which may run networks in float32: p need only be near the fixed point, while e is
-    taken from ``point_map``."""
+    default the enclosure at zero radius, compiled here. The centre p is found by iterating ``iterate``
+    (default ``loop.g`` as compiled, which may run networks in float32; the closer it is to the float64
+    function, the smaller e): p need only be near the fixed point, while e is taken from ``point_map``."""
     leaves = part.leaves
     if ball is not None:
         leaves = leaves[part.verdict[leaves] != OUTSIDE]
@@ -202,7 +202,8 @@ def guaranteed_starts(loop: ClosedLoop, part: Partition, z_ref, region_lo, regio
         return None
 
     point = point_map or jax.jit(lambda z: enclose(loop.g, z, jnp.zeros_like(z)).c)
-    p = np.asarray(jax.jit(lambda z: jax.lax.fori_loop(0, iterations, lambda _, x: loop.g(x), z))(
+    g_iter = iterate or loop.g
+    p = np.asarray(jax.jit(lambda z: jax.lax.fori_loop(0, iterations, lambda _, x: g_iter(x), z))(
         jnp.asarray(z_ref, F64)), np.float64)
     if not np.all(np.isfinite(p)) or np.any(p <= s_lo) or np.any(p >= s_hi):
         return None

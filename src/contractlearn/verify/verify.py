@@ -24,6 +24,7 @@ import numpy as np
 
 from ..config import FrozenConfig
 from ..contraction import contraction_rate
+from ..policy import cast_floats
 from .basin import Basin, guaranteed_starts, largest_verified_ball
 from .branch import FALSIFIED, UNDECIDED, VERIFIED, Partition, SearchSettings, bounder, search
 from .enclosure import UnsupportedOperation
@@ -139,8 +140,10 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
                      f"in the region, exponentially: distances in the metric shrink by at least {worst:.4f} each step")
     t_basin = time.perf_counter()
     ball, ball_part = largest_verified_ball(step, loop, z_ref, lo, hi, settings, config.centred_budget_s)
+    # the fixed point is sought on the float64 networks: the function the bounds enclose
+    loop64, _ = closed_loop_of(system, *(cast_floats(m, jnp.float64) for m in (model, policy, metric)), dynamics)
     basin = _best_basin(loop, [(part if all_verified else None, None), (centred_part, None), (ball_part, ball)],
-                        z_ref, lo, hi, step, batch)
+                        z_ref, lo, hi, step, batch, loop64.g)
     if guarantee is None and basin is not None:
         guarantee = basin_statement(basin, dynamics)
 
@@ -198,13 +201,13 @@ def largest_centred_box(step, z_ref, lo, hi, settings: SearchSettings, budget_s:
     return float(good), kept
 
 
-def _best_basin(loop, parts, z_ref, lo, hi, step, batch: int) -> Basin | None:
+def _best_basin(loop, parts, z_ref, lo, hi, step, batch: int, iterate) -> Basin | None:
     """The largest guaranteed ball of starts over the candidate sets S: (wholly verified partition, None) for
     its root box, (partition, radius) for the verified E-ball of that radius about x_r."""
     def point_map(z):  # g(z) as the compiled bound encloses it, at zero radius: no second compilation
         out, _ = step(jnp.asarray(np.repeat(np.asarray(z)[None], batch, 0)), jnp.zeros((batch, len(z))))
         return np.asarray(out.g_hi[0])
-    found = [guaranteed_starts(loop, p, z_ref, lo, hi, point_map=point_map, ball=radius)
+    found = [guaranteed_starts(loop, p, z_ref, lo, hi, point_map=point_map, ball=radius, iterate=iterate)
              for p, radius in parts if p is not None]
     found = [b for b in found if b is not None]
     return max(found, key=lambda b: b.radius) if found else None
