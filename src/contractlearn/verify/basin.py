@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+from functools import partial
 from typing import Callable
 
 import jax
@@ -41,7 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.special import gammaln
 
-from .branch import OUTSIDE, VERIFIED, Partition
+from .branch import OUTSIDE, VERIFIED, Partition, largest_whole, padded, search
 from .enclosure import F64, enclose
 from .rate import ROUNDING, ClosedLoop
 
@@ -75,30 +76,28 @@ def e_norm_factor(loop: ClosedLoop, z_ref) -> np.ndarray:
     return np.linalg.cholesky(theta.T @ theta).T
 
 
+@partial(jax.jit, static_argnums=0)
+def _metric_batch(loop: ClosedLoop, t, c, r):
+    def one(cc, rr):
+        e = enclose(loop.theta, cc, rr)
+        bm, br = e.mid @ t, e.rad @ jnp.abs(t)
+        sv = jnp.linalg.svd(bm, compute_uv=False)
+        spread = jnp.linalg.svd(br, compute_uv=False)[0]
+        return sv[-1] * (1 - ROUNDING) - spread * (1 + ROUNDING), (sv[0] + spread) * (1 + ROUNDING)
+    return jax.vmap(one)(c, r)
+
+
 def metric_bounds(loop: ClosedLoop, lt: np.ndarray, lo: np.ndarray, hi: np.ndarray, batch: int = 64):
     """Sound (a, b) with ``a ||v||_E <= ||Theta(z) v|| <= b ||v||_E`` for z in every box ``[lo_i, hi_i]``."""
     t = jnp.asarray(np.linalg.inv(lt), F64)  # L^-T
-
-    @jax.jit
-    def one_batch(c, r):
-        def one(cc, rr):
-            e = enclose(loop.theta, cc, rr)
-            bm, br = e.mid @ t, e.rad @ jnp.abs(t)
-            s = jnp.linalg.svd(bm, compute_uv=False)
-            spread = jnp.linalg.svd(br, compute_uv=False)[0]
-            return s[-1] * (1 - ROUNDING) - spread * (1 + ROUNDING), (s[0] + spread) * (1 + ROUNDING)
-        return jax.vmap(one)(c, r)
-
     c, r = 0.5 * (lo + hi), 0.5 * (hi - lo)
     lows, highs = [], []
     for s in range(0, len(c), batch):
-        cb, rb = c[s:s + batch], r[s:s + batch]
-        pad = batch - len(cb)
-        if pad:
-            cb, rb = np.concatenate([cb, np.repeat(cb[:1], pad, 0)]), np.concatenate([rb, np.repeat(rb[:1], pad, 0)])
-        a, b = jax.device_get(one_batch(jnp.asarray(cb, F64), jnp.asarray(rb, F64)))
-        lows.append(a[:len(c[s:s + batch])])
-        highs.append(b[:len(c[s:s + batch])])
+        k = len(c[s:s + batch])
+        a, b = jax.device_get(_metric_batch(loop, t, jnp.asarray(padded(c[s:s + batch], batch), F64),
+                                            jnp.asarray(padded(r[s:s + batch], batch), F64)))
+        lows.append(a[:k])
+        highs.append(b[:k])
     return float(np.min(np.concatenate(lows))), float(np.max(np.concatenate(highs)))
 
 
@@ -130,23 +129,18 @@ def meets_ball(lt: np.ndarray, z_ref, radius: float) -> Callable[[np.ndarray, np
         d = (q - z_ref) @ m
         nearest = np.sum(np.minimum(d * (lo - z_ref), d * (hi - z_ref)), axis=1)
         support = radius * np.linalg.norm(d @ l_inv.T, axis=1)
-        return ~(nearest > support * (1 + 1e-9) + 1e-300)
+        return ~(nearest > support * (1 + 1e-9))
     return keep
 
 
-def largest_verified_ball(step, loop: ClosedLoop, z_ref, lo, hi, settings, budget_s: float,
-                          steps: int = 12) -> tuple[float, Partition | None]:
+def largest_verified_ball(step, loop: ClosedLoop, z_ref, lo, hi, settings, budget_s: float, steps: int = 12,
+                          lt: np.ndarray | None = None) -> tuple[float, Partition | None]:
     """The largest E-ball about ``z_ref`` inside ``[lo, hi]`` that branch and bound verifies whole (bisection
     on its radius, like the centred box), and its partition (the boxes meeting the ball verified, the
-    rest :data:`~contractlearn.verify.branch.OUTSIDE`)."""
-    from .branch import search
-
-    lt = e_norm_factor(loop, z_ref)
+    rest :data:`~contractlearn.verify.branch.OUTSIDE`). ``lt``: :func:`e_norm_factor`, if already known."""
+    lt = e_norm_factor(loop, z_ref) if lt is None else lt
     reach = np.linalg.norm(np.linalg.inv(lt), axis=1)
     z_ref = np.asarray(z_ref, np.float64)
-    edge = float(np.min(np.minimum(z_ref - lo, hi - z_ref) / reach))
-    if edge <= 0:
-        return 0.0, None
     each = dataclasses.replace(settings, budget_s=budget_s / steps, max_boxes=4096)
 
     def attempt(radius):
@@ -154,38 +148,41 @@ def largest_verified_ball(step, loop: ClosedLoop, z_ref, lo, hi, settings, budge
         leaves = part.leaves
         inside = leaves[part.verdict[leaves] != OUTSIDE]
         return part if np.all(part.verdict[inside] == VERIFIED) else None
-
-    good, radius, kept = 0.0, edge, None
-    for _ in range(steps):
-        kept = attempt(radius)
-        if kept is not None:
-            good = radius
-            break
-        radius *= 0.25
-    if kept is None:
-        return 0.0, None
-    top = min(edge, 4 * good)
-    for _ in range(4):
-        mid = 0.5 * (good + top)
-        part = attempt(mid)
-        if part is not None:
-            good, kept = mid, part
-        else:
-            top = mid
-    return float(good), kept
+    return largest_whole(attempt, float(np.min(np.minimum(z_ref - lo, hi - z_ref) / reach)), steps)
 
 
-def guaranteed_starts(loop: ClosedLoop, part: Partition, z_ref, region_lo, region_hi, point_map=None,
-                      iterations: int = 200, ball: float | None = None, iterate=None) -> Basin | None:
+@dataclasses.dataclass(frozen=True)
+class FixedPointEstimate:
+    """What every candidate set S shares: the E-norm's factor ``lt`` (L^T), the point p near the fixed
+    point, and e = ||g(p) - p||_E."""
+
+    lt: np.ndarray
+    p: np.ndarray
+    e: float
+
+
+def estimate_fixed_point(loop: ClosedLoop, z_ref, point_map=None, iterate=None,
+                         iterations: int = 200) -> FixedPointEstimate:
+    """p: ``iterations`` steps of ``iterate`` from ``z_ref`` (default ``loop.g`` as compiled, which may run
+    networks in float32; the closer it is to the float64 function, the smaller e). p need only be near the
+    fixed point, while e is taken from ``point_map(z)``: g at a point as the bounds see it (the float64
+    function of the stored weights; default the enclosure at zero radius, compiled here)."""
+    lt = e_norm_factor(loop, z_ref)
+    point = point_map or jax.jit(lambda z: enclose(loop.g, z, jnp.zeros_like(z)).c)
+    g_iter = iterate or loop.g
+    p = np.asarray(jax.jit(lambda z: jax.lax.fori_loop(0, iterations, lambda _, x: g_iter(x), z))(
+        jnp.asarray(z_ref, F64)), np.float64)
+    e = float(np.linalg.norm(lt @ (np.asarray(point(p), np.float64) - p))) * (1 + ROUNDING)
+    return FixedPointEstimate(lt, p, e)
+
+
+def guaranteed_starts(loop: ClosedLoop, part: Partition, z_ref, region_lo, region_hi, ball: float | None = None,
+                      estimate: FixedPointEstimate | None = None) -> Basin | None:
     """The ball of guaranteed starts inside S, every box of which must be verified (``part.bound`` holds
     each leaf's bound on rho). S is ``part``'s root box, or with ``ball`` the E-ball of that radius about
     ``z_ref`` (the leaves that meet it, as :func:`largest_verified_ball` leaves them). None where the
-    argument does not close (D >= R_p).
-
-    ``point_map(z)``: g at a point as the bounds see it (the float64 function of the stored weights); by
-    default the enclosure at zero radius, compiled here. The centre p is found by iterating ``iterate``
-    (default ``loop.g`` as compiled, which may run networks in float32; the closer it is to the float64
-    function, the smaller e): p need only be near the fixed point, while e is taken from ``point_map``."""
+    argument does not close (D >= R_p). ``estimate``: :func:`estimate_fixed_point` (computed here by
+    default), the same for every S of one closed loop."""
     leaves = part.leaves
     if ball is not None:
         leaves = leaves[part.verdict[leaves] != OUTSIDE]
@@ -196,18 +193,13 @@ def guaranteed_starts(loop: ClosedLoop, part: Partition, z_ref, region_lo, regio
     if np.any(z_ref <= s_lo) or np.any(z_ref >= s_hi):
         return None
     beta = float(np.max(part.bound[leaves]))
-    lt = e_norm_factor(loop, z_ref)
+    estimate = estimate or estimate_fixed_point(loop, z_ref)
+    lt, p, e = estimate.lt, estimate.p, estimate.e
+    if not np.all(np.isfinite(p)) or np.any(p <= s_lo) or np.any(p >= s_hi):
+        return None
     a, b = metric_bounds(loop, lt, part.lo[leaves], part.hi[leaves])
     if not (a > 0 and np.isfinite(b)):
         return None
-
-    point = point_map or jax.jit(lambda z: enclose(loop.g, z, jnp.zeros_like(z)).c)
-    g_iter = iterate or loop.g
-    p = np.asarray(jax.jit(lambda z: jax.lax.fori_loop(0, iterations, lambda _, x: g_iter(x), z))(
-        jnp.asarray(z_ref, F64)), np.float64)
-    if not np.all(np.isfinite(p)) or np.any(p <= s_lo) or np.any(p >= s_hi):
-        return None
-    e = float(np.linalg.norm(lt @ (np.asarray(point(p), np.float64) - p))) * (1 + ROUNDING)
     reach = np.linalg.norm(np.linalg.inv(lt), axis=1)  # the E-ball of radius 1 reaches +- reach_i along axis i
     if ball is None:
         r_p = float(np.min(np.minimum(p - s_lo, s_hi - p) / reach))

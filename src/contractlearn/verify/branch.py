@@ -163,9 +163,7 @@ def search(bound_batch: Callable, lo, hi, settings: SearchSettings,
         bounds, rho_c, sens, g_lo, g_hi = [], [], [], [], []
         for s in range(0, len(todo), batch):
             c, r = c_all[s:s + batch], r_all[s:s + batch]
-            pad = batch - len(c)
-            cp = np.concatenate([c, np.repeat(c[:1], pad, 0)]) if pad else c
-            rp = np.concatenate([r, np.repeat(r[:1], pad, 0)]) if pad else r
+            cp, rp = padded(c, batch), padded(r, batch)
             t_call = time.perf_counter()
             out, rho = bound_batch(jnp.asarray(cp, F64), jnp.asarray(rp, F64))
             out, rho = jax.device_get((out, rho))
@@ -190,6 +188,39 @@ def search(bound_batch: Callable, lo, hi, settings: SearchSettings,
         todo = _next_round(part, settings, elapsed)
     return part, {"rounds": int(rounds), "compile_s": float(compile_s),
                   "search_s": float(time.perf_counter() - t0 - compile_s)}
+
+
+def padded(rows: np.ndarray, batch: int) -> np.ndarray:
+    """``rows`` filled up to ``batch`` rows with copies of its first: a compiled batch step's fixed shape."""
+    pad = batch - len(rows)
+    return np.concatenate([rows, np.repeat(rows[:1], pad, 0)]) if pad else rows
+
+
+def largest_whole(attempt: Callable[[float], Partition | None], edge: float,
+                  steps: int = 12) -> tuple[float, Partition | None]:
+    """The largest size in (0, edge] at which ``attempt(size)`` gives a wholly verified partition (None where
+    it does not): shrink by 4 from ``edge`` until one holds, then bisect 4 times between what held and what
+    did not. Returns the size and its partition, or (0, None)."""
+    if edge <= 0:
+        return 0.0, None
+    good, kept, size = 0.0, None, edge
+    for _ in range(steps):
+        kept = attempt(size)
+        if kept is not None:
+            good = size
+            break
+        size *= 0.25
+    if kept is None:
+        return 0.0, None
+    top = min(edge, 4 * good)
+    for _ in range(4):
+        mid = 0.5 * (good + top)
+        part = attempt(mid)
+        if part is not None:
+            good, kept = mid, part
+        else:
+            top = mid
+    return float(good), kept
 
 
 def _next_round(part: Partition, settings: SearchSettings, elapsed: float) -> np.ndarray:

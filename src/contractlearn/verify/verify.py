@@ -26,8 +26,8 @@ import numpy as np
 from ..config import FrozenConfig
 from ..contraction import contraction_rate
 from ..policy import cast_floats
-from .basin import Basin, guaranteed_starts, largest_verified_ball
-from .branch import FALSIFIED, UNDECIDED, VERIFIED, Partition, SearchSettings, bounder, search
+from .basin import Basin, estimate_fixed_point, guaranteed_starts, largest_verified_ball
+from .branch import FALSIFIED, UNDECIDED, VERIFIED, Partition, SearchSettings, bounder, largest_whole, padded, search
 from .enclosure import UnsupportedOperation
 from .rate import ClosedLoop
 
@@ -140,11 +140,13 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
         guarantee = (f"every start in the region converges, on the {dynamics} closed loop, to its one fixed point "
                      f"in the region, exponentially: distances in the metric shrink by at least {worst:.4f} each step")
     t_basin = time.perf_counter()
-    ball, ball_part = largest_verified_ball(step, loop, z_ref, lo, hi, settings, config.centred_budget_s)
     # the fixed point is sought on the float64 networks: the function the bounds enclose
     loop64, _ = closed_loop_of(system, *(cast_floats(m, jnp.float64) for m in (model, policy, metric)), dynamics)
+    estimate = estimate_fixed_point(loop, z_ref, point_map=_point_map(step, batch), iterate=loop64.g)
+    ball, ball_part = largest_verified_ball(step, loop, z_ref, lo, hi, settings, config.centred_budget_s,
+                                            lt=estimate.lt)
     basin = _best_basin(loop, [(part if all_verified else None, None), (centred_part, None), (ball_part, ball)],
-                        z_ref, lo, hi, step, batch, loop64.g)
+                        z_ref, lo, hi, estimate)
     if guarantee is None and basin is not None:
         guarantee = basin_statement(basin, dynamics)
 
@@ -178,37 +180,26 @@ def largest_centred_box(step, z_ref, lo, hi, settings: SearchSettings, budget_s:
     is verified whole by its own branch and bound within a share of ``budget_s``; and that box's partition
     (None where no box was verified)."""
     h = 0.5 * (hi - lo)
-    edge = float(np.min(np.minimum(z_ref - lo, hi - z_ref) / h))
-    if edge <= 0:
-        return 0.0, None
     each = dataclasses.replace(settings, budget_s=budget_s / steps, max_boxes=4096)
-    good, s, kept = 0.0, edge, None
-    for _ in range(steps):
+
+    def attempt(s):
         part, _ = search(step, z_ref - s * h, z_ref + s * h, each)
-        if np.all(part.verdict[part.leaves] == VERIFIED):
-            good, kept = s, part
-            break
-        s *= 0.25
-    if good == 0.0:
-        return 0.0, None
-    top = min(edge, 4 * good)
-    for _ in range(4):  # refine between what held and what did not
-        mid = 0.5 * (good + top)
-        part, _ = search(step, z_ref - mid * h, z_ref + mid * h, each)
-        if np.all(part.verdict[part.leaves] == VERIFIED):
-            good, kept = mid, part
-        else:
-            top = mid
-    return float(good), kept
+        return part if np.all(part.verdict[part.leaves] == VERIFIED) else None
+    return largest_whole(attempt, float(np.min(np.minimum(z_ref - lo, hi - z_ref) / h)), steps)
 
 
-def _best_basin(loop, parts, z_ref, lo, hi, step, batch: int, iterate) -> Basin | None:
+def _point_map(step, batch: int):
+    """g at a point as the compiled bound encloses it, at zero radius: no second compilation."""
+    def point_map(z):
+        out, _ = step(jnp.asarray(padded(np.asarray(z)[None], batch)), jnp.zeros((batch, len(z))))
+        return np.asarray(out.g_hi[0])
+    return point_map
+
+
+def _best_basin(loop, parts, z_ref, lo, hi, estimate) -> Basin | None:
     """The largest guaranteed ball of starts over the candidate sets S: (wholly verified partition, None) for
     its root box, (partition, radius) for the verified E-ball of that radius about x_r."""
-    def point_map(z):  # g(z) as the compiled bound encloses it, at zero radius: no second compilation
-        out, _ = step(jnp.asarray(np.repeat(np.asarray(z)[None], batch, 0)), jnp.zeros((batch, len(z))))
-        return np.asarray(out.g_hi[0])
-    found = [guaranteed_starts(loop, p, z_ref, lo, hi, point_map=point_map, ball=radius, iterate=iterate)
+    found = [guaranteed_starts(loop, p, z_ref, lo, hi, ball=radius, estimate=estimate)
              for p, radius in parts if p is not None]
     found = [b for b in found if b is not None]
     return max(found, key=lambda b: b.radius) if found else None
