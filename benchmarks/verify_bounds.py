@@ -1,9 +1,10 @@
 """How tight and how costly ``verify``'s bounds on rho are, recorded: ``python -m benchmarks.verify_bounds
 --run STUDY/SYSTEM [--policy contraction_rate] [--dynamics learned true]``.
 
-For each closed loop, with the first-order bound and with the smaller of it and the second-order
-(Taylor) form: the bound on boxes centred at x_r (half-widths a fraction of X0's), and on 64 random
-boxes in X0 of half-width 0.003 (the median of bound - rho(centre), and how many are verified at
+For each closed loop and each form of the bound (``--forms``: ``first_order``, the mean-value form;
+``taylor``, the smaller of it and the second-order form; ``taylor_model``, what ``verify`` uses): the
+bound on boxes centred at x_r (half-widths a fraction of X0's), and on 64 random boxes in X0 of
+half-width ``--width`` (0.003; the median of bound - rho(centre), and how many are verified at
 rho <= 0.999); the compile time, and the time per box over the random boxes, in the batches
 ``verify`` uses (:func:`contractlearn.verify.verify.default_batch`). Appends to
 ``benchmarks/verify_bounds.json``.
@@ -19,11 +20,12 @@ from pathlib import Path
 from .__main__ import machine
 
 ROOT = Path(__file__).resolve().parent
-CENTRED = (1e-3, 3e-3, 1e-2, 3e-2)
+CENTRED = (1e-3, 3e-3, 1e-2, 3e-2, 5e-2, 1e-1)
+FORMS = ("first_order", "taylor", "taylor_model")
 BOXES = 64
 
 
-def measure(run: Path, policy: str, dynamics: str, taylor: bool) -> dict:
+def measure(run: Path, policy: str, dynamics: str, form: str, width: float = 3e-3) -> dict:
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -40,8 +42,9 @@ def measure(run: Path, policy: str, dynamics: str, taylor: bool) -> dict:
     lo, hi, z_ref = scaled(system.initial_box.low), scaled(system.initial_box.high), scaled(system.x_ref)
     h = 0.5 * (hi - lo)
     loop, exact = closed_loop_of(system, model, pol, met, dynamics)
-    step = bounder(loop, exact, taylor=taylor)
-    batch = default_batch(system.n, taylor)
+    taylor, taylor_model = form == "taylor", form == "taylor_model"
+    step = bounder(loop, exact, taylor=taylor, taylor_model=taylor_model)
+    batch = default_batch(system.n, taylor, taylor_model)
 
     def bound_all(c, r):  # in calls of the batch verify uses, padded with the first box
         bounds, rhos = [], []
@@ -62,11 +65,12 @@ def measure(run: Path, policy: str, dynamics: str, taylor: bool) -> dict:
     rng = np.random.default_rng(0)
     cr = lo + (hi - lo) * rng.uniform(size=(BOXES, len(lo)))
     t0 = time.perf_counter()
-    bound_r, rho_r = bound_all(cr, np.tile(h * 3e-3, (BOXES, 1)))
+    cr = np.clip(cr, lo + h * width, hi - h * width)
+    bound_r, rho_r = bound_all(cr, np.tile(h * width, (BOXES, 1)))
     per_box = (time.perf_counter() - t0) / BOXES
     bound_c, rho_c = bound_all(c, r)
     excess = bound_r - rho_r
-    return {"policy": policy, "dynamics": dynamics, "bound": "taylor" if taylor else "first_order",
+    return {"policy": policy, "dynamics": dynamics, "bound": form, "random_width": width,
             "rho_ref": float(rho_c[0]), "centred": {str(s): float(b) for s, b in zip(CENTRED, bound_c)},
             "random_median_excess": float(np.median(excess)),
             "random_verified": int(np.sum(bound_r <= 0.999)), "random_boxes": BOXES, "batch": batch,
@@ -78,13 +82,15 @@ if __name__ == "__main__":
     p.add_argument("--run", type=Path, required=True, help="a system folder of `reproduce`")
     p.add_argument("--policy", default="contraction_rate")
     p.add_argument("--dynamics", nargs="+", default=["learned", "true"])
+    p.add_argument("--forms", nargs="+", default=list(FORMS), choices=FORMS)
+    p.add_argument("--width", type=float, default=3e-3, help="the random boxes' half-width, a fraction of X0's")
     a = p.parse_args()
     import contractlearn  # noqa: F401  (float64 on)
 
     rows = []
     for dyn in a.dynamics:
-        for taylor in (False, True):
-            rows.append(measure(a.run, a.policy, dyn, taylor))
+        for form in a.forms:
+            rows.append(measure(a.run, a.policy, dyn, form, a.width))
             print(json.dumps(rows[-1]), flush=True)
     path = ROOT / "verify_bounds.json"
     history = json.loads(path.read_text()) if path.exists() else []

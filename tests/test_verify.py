@@ -14,9 +14,11 @@ from hypothesis import strategies as st
 
 import contractlearn  # noqa: F401  (float64 on)
 from contractlearn.contraction import rate_from_parts
-from contractlearn.verify import (ClosedLoop, Partition, SearchSettings, bounder, enclose, rate_bound, search,
-                                  taylor_rate_bound)
+from contractlearn.verify import (ClosedLoop, Partition, SearchSettings, bounder, enclose, mean_value_rate_bound,
+                                  rate_bound, search, taylor_rate_bound)
 from contractlearn.verify.branch import FALSIFIED, UNDECIDED, VERIFIED
+from contractlearn.verify.rate import taylor_model_rate_bound
+from contractlearn.verify.taylor_model import taylor_models
 
 F64 = jnp.float64
 
@@ -37,6 +39,9 @@ def test_linear_closed_loop_bound_is_the_exact_rate_on_any_box():
                            (rng.normal(size=n), rng.uniform(0.1, 3.0, n))]:
         out = rate_bound(loop, jnp.asarray(centre), jnp.asarray(radius))
         assert abs(float(out.bound) - exact) < 1e-6 * exact
+        tm = rate_bound(loop, jnp.asarray(centre), jnp.asarray(radius), taylor_model=True)
+        assert abs(float(tm.bound) - exact) < 1e-6 * exact
+        np.testing.assert_allclose(tm.g_hi, a @ centre + np.abs(a) @ radius, rtol=1e-10, atol=1e-12)
         # the image box of a linear map: A c +- |A| r, exactly
         np.testing.assert_allclose(out.g_hi, a @ centre + np.abs(a) @ radius, rtol=1e-10, atol=1e-12)
 
@@ -65,13 +70,15 @@ def test_bound_is_never_below_the_exact_rate_at_sampled_points(seed, log_r):
     params = tuple(jnp.asarray(p, F64) for p in params)
     centre = jnp.asarray(rng.uniform(-1.5, 1.5, 2), F64)
     radius = jnp.asarray(10 ** log_r * rng.uniform(0.3, 1.0, 2), F64)
-    bound, taylor, enc_g, enc_j = _bound_and_enclosures(params, centre, radius)
+    bound, taylor, mean_value, tm, enc_g, enc_j = _bound_and_enclosures(params, centre, radius)
     signs = jnp.asarray(rng.choice([-1.0, 1.0], size=(1000, 2)), F64)
     u = jnp.asarray(rng.uniform(-1, 1, (1000, 2)), F64)
     zs = centre + radius * jnp.where(jnp.arange(1000)[:, None] < 100, signs, u)
     rho, gs, js = _exact(params, zs)
     assert np.all(np.asarray(rho) <= float(bound) * (1 + 1e-9) + 1e-12)
     assert np.all(np.asarray(rho) <= float(taylor) * (1 + 1e-9) + 1e-12)  # the second-order form on its own
+    assert np.all(np.asarray(rho) <= float(mean_value) * (1 + 1e-9) + 1e-12)  # the mean-value form on its own
+    assert np.all(np.asarray(rho) <= float(tm) * (1 + 1e-9) + 1e-12)  # the Taylor-model form
     for e, v in ((enc_g, gs), (enc_j, js)):
         assert np.all(np.asarray(v) >= np.asarray(e.lo) - 1e-9) and np.all(np.asarray(v) <= np.asarray(e.hi) + 1e-9)
 
@@ -80,7 +87,50 @@ def test_bound_is_never_below_the_exact_rate_at_sampled_points(seed, log_r):
 def _bound_and_enclosures(params, centre, radius):
     loop = ClosedLoop(lambda z: _net(params, z)[0], lambda z: _net(params, z)[1], 2)
     g_enc, j_enc = enclose(lambda z: (loop.g(z), jax.jacfwd(loop.g)(z)), centre, radius)
-    return rate_bound(loop, centre, radius).bound, taylor_rate_bound(loop, centre, radius), g_enc, j_enc
+    return (rate_bound(loop, centre, radius).bound, taylor_rate_bound(loop, centre, radius),
+            mean_value_rate_bound(loop, centre, radius), taylor_model_rate_bound(loop, centre, radius), g_enc, j_enc)
+
+
+@settings(max_examples=N_CASES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31 - 1), log_r=st.floats(-4.0, -0.3))
+def test_taylor_models_hold_their_polynomial_within_the_remainder_at_sampled_points(seed, log_r):
+    """Random small networks and boxes (25 cases): at 1000 points of the box (corners included), every
+    entry of g and of its Jacobian lies within its Taylor model's remainder of the model's polynomial,
+    and within its bounds. The constant term is the exact value at the centre; on boxes small enough
+    that no value falls back to its range alone, the coefficients are the exact Jacobian and Hessian."""
+    rng = np.random.default_rng(seed)
+    params = (rng.normal(size=(6, 2)), rng.normal(size=6), rng.normal(size=(2, 6)) * 0.5, rng.normal(size=(4, 2)))
+    params = tuple(jnp.asarray(p, F64) for p in params)
+    centre = jnp.asarray(rng.uniform(-1.5, 1.5, 2), F64)
+    radius = jnp.asarray(10 ** log_r * rng.uniform(0.3, 1.0, 2), F64)
+    signs = jnp.asarray(rng.choice([-1.0, 1.0], size=(1000, 2)), F64)
+    u = jnp.asarray(rng.uniform(-1, 1, (1000, 2)), F64)
+    zs = centre + radius * jnp.where(jnp.arange(1000)[:, None] < 100, signs, u)
+    models, values, exact_c = _models_and_values(params, centre, radius, zs)
+    delta = zs - centre
+    for t, v, (v0, d1, d2) in zip(models, values, exact_c):
+        poly = (t.c[None] + jnp.einsum("...i,pi->p...", t.g, delta)
+                + 0.5 * jnp.einsum("...ij,pi,pj->p...", t.H, delta, delta))
+        ok = np.isfinite(np.asarray(t.e))
+        assert np.all((np.abs(np.asarray(v - poly)) <= np.asarray(t.e)[None] * (1 + 1e-9) + 1e-10)[:, ok])
+        assert np.all(np.asarray(v) >= np.asarray(t.lo)[None] - 1e-9) and np.all(np.asarray(v) <= np.asarray(t.hi)[None] + 1e-9)
+        np.testing.assert_allclose(t.c, v0, rtol=1e-12, atol=1e-12)
+        if log_r > -2.5:
+            continue
+        np.testing.assert_allclose(np.where(ok[..., None], t.g, 0.0), np.where(ok[..., None], d1, 0.0), rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(np.where(ok[..., None, None], t.H, 0.0), np.where(ok[..., None, None], d2, 0.0),
+                                   rtol=1e-9, atol=1e-9)
+
+
+@jax.jit
+def _models_and_values(params, centre, radius, zs):
+    def fn(z):
+        g = lambda w: _net(params, w)[0]  # noqa: E731
+        return g(z), jax.jacfwd(g)(z)
+    models = taylor_models(fn, centre, radius)
+    values = jax.vmap(fn)(zs)
+    exact_c = [(v0, d1, d2) for v0, d1, d2 in zip(fn(centre), jax.jacfwd(fn)(centre), jax.hessian(fn)(centre))]
+    return models, values, exact_c
 
 
 @jax.jit
@@ -113,6 +163,32 @@ def test_taylor_form_is_exact_where_rho_is_quadratic(centre):
         taylor = float(taylor_rate_bound(loop, c, rad))
         assert taylor == pytest.approx(exact, rel=1e-8)
         assert float(rate_bound(loop, c, rad).bound) == pytest.approx(exact, rel=1e-8)
+
+
+@pytest.mark.parametrize("centre", [0.0, 0.3, -0.45])
+def test_mean_value_form_exceeds_the_exact_rate_by_its_remainder_alone(centre):
+    """The same cubic map: A's Jacobian over z1 in c +- r is 2.4 z1 in 2.4 c +- 2.4 r, enclosed exactly, so
+    the vertices give 0.5 + 1.2 c^2 + 2.4 |c| r and the remainder 2.4 r^2: the bound is the exact
+    supremum 0.5 + 1.2 (|c| + r)^2 plus 1.2 r^2. The midpoint-radius bound of the same enclosure is
+    looser wherever c != 0."""
+    loop, _ = _partly_contracting()
+    for r in (0.01, 0.1, 0.4):
+        c, rad = jnp.asarray([centre, 0.2], F64), jnp.asarray([r, r], F64)
+        exact = 0.5 + 1.2 * (abs(centre) + r) ** 2
+        assert float(mean_value_rate_bound(loop, c, rad)) == pytest.approx(exact + 1.2 * r**2, rel=1e-8)
+        assert float(rate_bound(loop, c, rad, taylor=False).bound) <= exact + 1.2 * r**2 + 1e-12
+
+
+@pytest.mark.parametrize("centre", [0.0, 0.3, -0.45])
+def test_taylor_model_form_is_exact_where_rho_is_quadratic(centre):
+    """The same cubic map: A's entry 0.5 + 1.2 z1^2 is its own second-order Taylor model (remainder 0), so
+    the vertices give 0.5 + 1.2 c^2 + 2.4 |c| r and the quadratic term 1.2 r^2: the exact supremum
+    0.5 + 1.2 (|c| + r)^2, on small boxes and on large ones."""
+    loop, _ = _partly_contracting()
+    for r in (0.01, 0.1, 0.4):
+        c, rad = jnp.asarray([centre, 0.2], F64), jnp.asarray([r, r], F64)
+        exact = 0.5 + 1.2 * (abs(centre) + r) ** 2
+        assert float(taylor_model_rate_bound(loop, c, rad)) == pytest.approx(exact, rel=1e-8)
 
 
 def test_branch_and_bound_verifies_inside_and_falsifies_outside_the_contracting_part():
@@ -207,6 +283,12 @@ def test_elementwise_ranges_contain_the_function_and_its_slope(name):
         assert np.all(np.asarray(v.min(1)) >= np.asarray(a) - 1e-12)
         assert np.all(np.asarray(v.max(1)) <= np.asarray(b) + 1e-12)
         assert np.all(np.asarray(v.min(1)) - np.asarray(a) < 1e-3) and np.all(np.asarray(b) - np.asarray(v.max(1)) < 1e-3)
+    # the Taylor models' third-derivative bound: it holds, and it is reached (for exp, log and sqrt, the
+    # ends' values, which are the suprema of these monotone third derivatives)
+    from contractlearn.verify.taylor_model import THIRD, _third
+    third = np.abs(np.asarray(_third(phi)(pts))).max(1)
+    sup = np.asarray(THIRD[name](lo, hi))
+    assert np.all(third <= sup * (1 + 1e-12)) and np.all(sup - third < 1e-3 * np.maximum(1.0, sup))
 
 
 def test_the_car_admits_no_verified_box_at_its_reference():

@@ -12,9 +12,9 @@ from .basin import Basin, guaranteed_starts
 from .branch import Partition, SearchSettings, bounder, search
 from .enclosure import Enclosure, UnsupportedOperation, enclose
 from .feedback import FocusReport, verifier_focus
-from .rate import BoxBound, ClosedLoop, rate_bound, taylor_rate_bound
+from .rate import BoxBound, ClosedLoop, mean_value_rate_bound, rate_bound, taylor_rate_bound
 from .verify import Verification, VerifyConfig, verify_policy
 
 __all__ = ["Basin", "BoxBound", "ClosedLoop", "Enclosure", "FocusReport", "Partition", "SearchSettings",
            "UnsupportedOperation", "Verification", "VerifyConfig", "bounder", "enclose", "guaranteed_starts",
-           "rate_bound", "search", "taylor_rate_bound", "verifier_focus", "verify_policy"]
+           "mean_value_rate_bound", "rate_bound", "search", "taylor_rate_bound", "verifier_focus", "verify_policy"]

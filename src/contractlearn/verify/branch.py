@@ -126,14 +126,14 @@ class SearchSettings:
     min_width: float = 1e-7      # boxes narrower than this (scaled) are not split further
 
 
-def bounder(loop: ClosedLoop, exact_rate: Callable, taylor: bool = True) -> Callable:
+def bounder(loop: ClosedLoop, exact_rate: Callable, taylor: bool = True, taylor_model: bool = False) -> Callable:
     """The compiled batch step: bounds on rho over boxes (centres, radii), and rho at their centres.
     ``exact_rate(z)`` is rho at a state (scaled), for the falsification check. Build it once and pass
-    it to every :func:`search` on the same closed loop: each build compiles anew. ``taylor``: see
-    :func:`~contractlearn.verify.rate.rate_bound`."""
+    it to every :func:`search` on the same closed loop: each build compiles anew. ``taylor``,
+    ``taylor_model``: see :func:`~contractlearn.verify.rate.rate_bound`."""
     @jax.jit
     def bound_batch(c, r):
-        out = jax.vmap(lambda cc, rr: rate_bound(loop, cc, rr, taylor=taylor))(c, r)
+        out = jax.vmap(lambda cc, rr: rate_bound(loop, cc, rr, taylor=taylor, taylor_model=taylor_model))(c, r)
         return out, jax.vmap(exact_rate)(c)
     return bound_batch
 

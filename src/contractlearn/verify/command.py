@@ -46,8 +46,10 @@ def verify(
     beta: float = typer.Option(0.999, min=0.0, max=1.0, help="verified means rho <= beta on the whole box"),
     batch: Optional[int] = typer.Option(None, min=1, help="boxes bounded per compiled call (default 64; 4 for the "
                                         "second-order form above 6 states: larger batches hung XLA on a 2-core CPU)"),
-    taylor: Optional[bool] = typer.Option(None, "--taylor/--no-taylor", help="also bound rho by the second-order form "
-                                          "(tighter on small boxes, slower to compile); default: on the learned loop only"),
+    form: str = typer.Option("taylor-model", help="the bound on rho: taylor-model (second-order Taylor models "
+                             "through the closed loop) or mean-value (interval Jacobians; docs/certificate.md)"),
+    taylor: Optional[bool] = typer.Option(None, "--taylor/--no-taylor", help="with --form mean-value: also bound rho "
+                                          "by the second-order form; default: on the learned loop only"),
 ):
     """Verify contraction soundly: bound rho over boxes of a region, split until verified or falsified."""
     from .._io import write_json
@@ -58,6 +60,8 @@ def verify(
 
     if dynamics not in ("learned", "true"):
         raise typer.BadParameter(f"expected learned or true, got {dynamics!r}", param_hint="--dynamics")
+    if form not in ("taylor-model", "mean-value"):
+        raise typer.BadParameter(f"expected taylor-model or mean-value, got {form!r}", param_hint="--form")
     folder = RunFolder(run)
     system = folder.load_system()
     if system is None:
@@ -67,7 +71,7 @@ def verify(
     pol, met, _ = folder.load_policy(policy, system)
     if met is None:
         raise InputError(folder.policy(policy) / "policy.json", "metric", "this policy has no contraction metric")
-    cfg = VerifyConfig(beta=beta, budget_s=budget_s, batch=batch, taylor=taylor)
+    cfg = VerifyConfig(beta=beta, budget_s=budget_s, batch=batch, taylor=taylor, taylor_model=form == "taylor-model")
     with progress_bar() as bar:
         task = bar.add_task(f"verify {policy} ({dynamics})", total=budget_s, info="compiling")
         result, part = verify_policy(

@@ -38,6 +38,9 @@ __all__ = ["ELEMENTWISE", "F64", "Enclosure", "Term", "UnsupportedOperation", "e
 
 
 class _Interpreter:
+    #: the value type this interpreter computes with
+    V = Enclosure
+
     def __init__(self, radius, factored: bool = True):
         self.r = radius  # the box's half-widths, [n]
         self.factored = factored
@@ -147,7 +150,7 @@ class _Interpreter:
             env[v] = x
         for eqn in jaxpr.eqns:
             ins = [read(v) for v in eqn.invars]
-            if not any(isinstance(x, (Enclosure, Tri)) for x in ins):
+            if not any(isinstance(x, (self.V, Tri)) for x in ins):
                 out = eqn.primitive.bind(*[self.const(x) for x in ins], **self._params(eqn))
             else:
                 out = self.rule(eqn, ins)
@@ -171,7 +174,7 @@ class _Interpreter:
         name = eqn.primitive.name
         params = self._params(eqn)
         if name in ("jit", "pjit", "closed_call", "core_call"):
-            if params.get("name") == "silu" and len(ins) == 1 and len(eqn.outvars) == 1 and isinstance(ins[0], Enclosure):
+            if params.get("name") == "silu" and len(ins) == 1 and len(eqn.outvars) == 1 and isinstance(ins[0], self.V):
                 return [self.elementwise("silu", ins[0])]
             closed = params["jaxpr"]
             return self.run(closed.jaxpr, closed.consts, ins)
@@ -192,8 +195,8 @@ class _Interpreter:
             return self.mul(*ins)
         if name == "div":
             a, b = ins
-            if isinstance(b, Enclosure):
-                a = a if isinstance(a, Enclosure) else self.lift(a, b.c.shape)
+            if isinstance(b, self.V):
+                a = a if isinstance(a, self.V) else self.lift(a, b.c.shape)
                 return self.times(a, self.reciprocal(b))
             return self.mul(a, 1.0 / self.const(b))
         if name == "dot_general":
@@ -234,11 +237,11 @@ class _Interpreter:
         return self.tighten(e.c**k, lo, hi, jc, jr, terms)
 
     def _broadcast(self, a, b):
-        shape = jnp.broadcast_shapes(jnp.shape(a.c if isinstance(a, Enclosure) else a),
-                                     jnp.shape(b.c if isinstance(b, Enclosure) else b))
+        shape = jnp.broadcast_shapes(jnp.shape(a.c if isinstance(a, self.V) else a),
+                                     jnp.shape(b.c if isinstance(b, self.V) else b))
 
         def fit(x):
-            if not isinstance(x, Enclosure) or x.c.shape == shape:
+            if not isinstance(x, self.V) or x.c.shape == shape:
                 return x
             x = x.collapsed()
             return Enclosure(*(jnp.broadcast_to(u, shape + u.shape[x.c.ndim:]) for u in x.arrays()))
@@ -253,8 +256,8 @@ class _Interpreter:
 
     def add(self, a, b, sign):
         a, b, shape = self._broadcast(a, b)
-        a = a if isinstance(a, Enclosure) else self.lift(a, shape)
-        b = b if isinstance(b, Enclosure) else self.lift(b, shape)
+        a = a if isinstance(a, self.V) else self.lift(a, shape)
+        b = b if isinstance(b, self.V) else self.lift(b, shape)
         terms = {t.id: t for t in a.terms}
         for t in b.terms:
             mine = terms.get(t.id)
@@ -265,16 +268,16 @@ class _Interpreter:
 
     def mul(self, a, b):
         a, b, shape = self._broadcast(a, b)
-        if isinstance(a, Enclosure) and isinstance(b, Enclosure):
+        if isinstance(a, self.V) and isinstance(b, self.V):
             return self.times(a, b)
-        e, k = (a, b) if isinstance(a, Enclosure) else (b, a)
+        e, k = (a, b) if isinstance(a, self.V) else (b, a)
         return self.scale(e, k)
 
     def dot(self, eqn, params, a, b):
         p = eqn.primitive
-        if isinstance(a, Enclosure) and isinstance(b, Enclosure):
+        if isinstance(a, self.V) and isinstance(b, self.V):
             return self.dot_both(p, params, a, b)
-        if isinstance(a, Enclosure):
+        if isinstance(a, self.V):
             e, w = a, self.const(b)
             prod = lambda x, ww: p.bind(x, ww, **params)  # noqa: E731
         else:
@@ -297,8 +300,8 @@ class _Interpreter:
             same, differ = (a.t & b.t) | (a.f & b.f), (a.t & b.f) | (a.f & b.t)
             c = a.c == b.c
             return Tri(c, same, differ) if name == "eq" else Tri(~c, differ, same)
-        a = a if isinstance(a, Enclosure) else self.lift(a)
-        b = b if isinstance(b, Enclosure) else self.lift(b)
+        a = a if isinstance(a, self.V) else self.lift(a)
+        b = b if isinstance(b, self.V) else self.lift(b)
         c = getattr(lax, f"{name}_p").bind(a.c, b.c)
         lt_sure, ge_sure = a.hi < b.lo, a.lo >= b.hi
         le_sure, gt_sure = a.hi <= b.lo, a.lo > b.hi
@@ -315,7 +318,7 @@ class _Interpreter:
         if len(cases) != 2:
             raise UnsupportedOperation("select_n over more than two cases of a varying predicate")
         shape = pred.c.shape
-        f_case, t_case = ((x if isinstance(x, Enclosure) else self.lift(x, shape)).collapsed() for x in cases)
+        f_case, t_case = ((x if isinstance(x, self.V) else self.lift(x, shape)).collapsed() for x in cases)
         c = jnp.where(pred.c, t_case.c, f_case.c)
         bad = self.unbounded(c)
         parts = [c]
@@ -325,7 +328,7 @@ class _Interpreter:
         return Enclosure(*parts)
 
     def rem(self, a, b):
-        if isinstance(b, Enclosure):
+        if isinstance(b, self.V):
             raise UnsupportedOperation("rem by a varying divisor")
         k = self.const(b)
         q = jnp.trunc(a.c / k)
@@ -338,22 +341,22 @@ class _Interpreter:
         Jacobian radii to radii, and act on a term's ``L`` like on the Jacobian."""
         p = eqn.primitive
         if any(isinstance(x, Tri) for x in ins):  # a comparison's outcome, moved about
-            if any(isinstance(x, Enclosure) for x in ins):
+            if any(isinstance(x, self.V) for x in ins):
                 raise UnsupportedOperation(f"{p.name} of a comparison and a varying value")
             tris = [tri_of(x) if isinstance(x, Tri) or jnp.asarray(x).dtype == bool else x for x in ins]
             part = lambda field: p.bind(*[getattr(x, field) if isinstance(x, Tri) else x for x in tris],  # noqa: E731
                                         **params)
             return Tri(part("c"), part("t"), part("f"))
-        floating = [isinstance(x, Enclosure) or jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) for x in ins]
-        encs = [x if (not fl or isinstance(x, Enclosure)) else self.lift(x) for x, fl in zip(ins, floating)]
-        pick = lambda field: [getattr(x, field) if isinstance(x, Enclosure) else self.const(x) for x in encs]  # noqa: E731
+        floating = [isinstance(x, self.V) or jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) for x in ins]
+        encs = [x if (not fl or isinstance(x, self.V)) else self.lift(x) for x, fl in zip(ins, floating)]
+        pick = lambda field: [getattr(x, field) if isinstance(x, self.V) else self.const(x) for x in encs]  # noqa: E731
         bind = lambda *xs: p.bind(*xs, **params)  # noqa: E731
         c, lo, hi = bind(*pick("c")), bind(*pick("lo")), bind(*pick("hi"))
-        axes = [-1 if isinstance(x, Enclosure) else None for x in encs]
+        axes = [-1 if isinstance(x, self.V) else None for x in encs]
         along = jax.vmap(bind, in_axes=axes, out_axes=-1)
         terms = {}
         for x in encs:
-            if isinstance(x, Enclosure):
+            if isinstance(x, self.V):
                 for t in x.terms:
                     terms.setdefault(t.id, t)
         mapped = []
@@ -361,7 +364,7 @@ class _Interpreter:
             w = t.dr.shape[0]
             ls = []
             for x in encs:
-                if not isinstance(x, Enclosure):
+                if not isinstance(x, self.V):
                     ls.append(x)
                     continue
                 own = next((u.L for u in x.terms if u.id == tid), None)

@@ -26,8 +26,30 @@ each entry of A obeys Taylor's theorem with the Lagrange remainder,
 with A(x_c) and DA(x_c) exact (``jax.jacfwd``), and the second derivatives enclosed over the box. The
 norm of an affine map of delta is convex, so its maximum over the box is at one of its 2^n vertices:
 the first-order part is bounded exactly. B likewise, with sigma_min(B) >= sigma_min(B(x_c)) - the
-largest norm of DB(x_c) delta at a vertex - ||R_B||. :func:`rate_bound` returns the smaller of the
-two bounds; both hold, so the smaller does.
+largest norm of DB(x_c) delta at a vertex - ||R_B||.
+
+The mean-value form with vertices needs nothing beyond the first-order enclosure. The enclosure of A
+holds an interval matrix DA_m +- DA_r that contains A's Jacobian at every x in the box, so by the
+mean-value theorem, entry by entry,
+
+    A(x) = A(x_c) + DA_m delta + E,   |E_kl| <= sum_i DA_r[k, l, i] |delta_i|,
+
+and sup ||A|| <= max over vertices ||A(x_c) + DA_m delta|| + ||DA_r r||. It keeps the correlation
+between A's entries (they move with the same delta), which the midpoint-radius bound loses; its
+remainder is first order in r times DA's spread, so second order in r. :func:`rate_bound` returns
+the smallest of the bounds it computes; each holds, so the smallest does.
+
+The Taylor-model form (``taylor_model=True``, what ``verify`` uses) replaces all of these. It runs the
+closed loop on second-order Taylor models (:mod:`.taylor_model`), so each entry of A is a polynomial
+in delta with point coefficients and a remainder of third order:
+A(x) = A(x_c) + G delta + 1/2 delta^T H delta + E, |E| <= e, with G = DA(x_c) exactly. Then
+
+    sup ||A|| <= max over vertices ||A(x_c) + G delta|| + || 1/2 sum_ij |H_ij| r_i r_j + e ||,
+
+and sigma_min(B) likewise. No interval of the Jacobian is formed, so the products of the policy, the
+model and the metric keep their correlations; on the double pendulum's true closed loop the part
+beyond the first order is bounded within 1.5 to 5 times its sampled size, against 20 to 40 times
+for the mean-value form's (docs/certificate.md).
 """
 
 from __future__ import annotations
@@ -41,6 +63,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .enclosure import F64, enclose
+from .taylor_model import taylor_models
 
 #: relative slack on each computed singular value, for the rounding of the float64 SVDs
 ROUNDING = 1e-9
@@ -117,21 +140,70 @@ def _parts(loop: ClosedLoop, center):
     return parts
 
 
-def rate_bound(loop: ClosedLoop, center, radius, factored: bool = False, taylor: bool = True) -> BoxBound:
+def rate_bound(loop: ClosedLoop, center, radius, factored: bool = False, taylor: bool = True,
+               taylor_model: bool = False) -> BoxBound:
     """Sound upper bound on rho over the box ``center +- radius`` (scaled coordinates); vmap it over boxes.
-    ``taylor``: also the second-order form (module docstring), and the smaller of the two."""
+    ``taylor``: also the second-order form (module docstring), and the smaller of the two.
+    ``taylor_model``: the Taylor-model form alone (module docstring); ``taylor`` is then ignored."""
     center = jnp.asarray(center, F64)
     radius = jnp.asarray(radius, F64)
     parts = _parts(loop, center)
+    if taylor_model:
+        return _taylor_model_bound(parts, center, radius)
     a, b, gz = enclose(parts, center, radius, factored=factored)
     smin = jnp.linalg.svd(b.mid, compute_uv=False)[-1] * (1 - ROUNDING) - _norm2(b.rad) * (1 + ROUNDING)
     smax = (_norm2(a.mid) + _norm2(a.rad)) * (1 + ROUNDING)
     bound = _ratio(smax, smin, jnp.all(jnp.isfinite(b.rad)))
+    bound = jnp.minimum(bound, _mean_value_bound(a, b, radius))
     if taylor:
         bound = jnp.minimum(bound, _taylor_bound(parts, a.c, b.c, center, radius, factored))
     # how much of A's spread each axis makes: the axis to split first
     sens = jnp.sum(jnp.abs(a.jc) + a.jr, axis=(0, 1)) * radius
     return BoxBound(bound, gz.lo, gz.hi, jnp.where(jnp.isfinite(sens), sens, radius))
+
+
+def mean_value_rate_bound(loop: ClosedLoop, center, radius, factored: bool = False) -> jax.Array:
+    """The mean-value form with vertices' bound on rho over the box alone (module docstring)."""
+    center = jnp.asarray(center, F64)
+    radius = jnp.asarray(radius, F64)
+    a, b, _ = enclose(_parts(loop, center), center, radius, factored=factored)
+    return _mean_value_bound(a, b, radius)
+
+
+def _mean_value_bound(a, b, radius):
+    """The mean-value form with vertices (module docstring), from the enclosures of A and B."""
+    def remainder(e):
+        return _norm2(jnp.einsum("kli,i->kl", e.jr, radius))
+
+    smax = (_vertex_norm(a.c, a.jc, radius) + remainder(a)) * (1 + ROUNDING)
+    spread = _vertex_norm(jnp.zeros_like(b.c), b.jc, radius) + remainder(b)
+    smin = jnp.linalg.svd(b.c, compute_uv=False)[-1] * (1 - ROUNDING) - spread * (1 + ROUNDING)
+    ok = jnp.all(jnp.isfinite(a.jc)) & jnp.all(jnp.isfinite(a.jr)) & jnp.all(jnp.isfinite(b.jr))
+    return _ratio(smax, smin, ok)
+
+
+def _taylor_model_bound(parts, center, radius) -> BoxBound:
+    a, b, gz = taylor_models(parts, center, radius)
+
+    def rest(t):  # the part beyond the first order, entrywise
+        return 0.5 * jnp.einsum("klij,i,j->kl", jnp.abs(t.H), radius, radius) + t.e
+
+    smax = (_vertex_norm(a.c, a.g, radius) + _norm2(rest(a))) * (1 + ROUNDING)
+    spread = _vertex_norm(jnp.zeros_like(b.c), b.g, radius) + _norm2(rest(b))
+    smin = jnp.linalg.svd(b.c, compute_uv=False)[-1] * (1 - ROUNDING) - spread * (1 + ROUNDING)
+    ok = jnp.all(jnp.isfinite(rest(a))) & jnp.all(jnp.isfinite(rest(b))) & jnp.all(jnp.isfinite(a.g))
+    bound = _ratio(smax, smin, ok)
+    # how much of A's spread each axis makes: the axis to split first
+    sens = (jnp.sum(jnp.abs(a.g), axis=(0, 1)) * radius
+            + 0.5 * jnp.einsum("klij,i,j->i", jnp.abs(a.H), radius, radius))
+    return BoxBound(bound, gz.lo, gz.hi, jnp.where(jnp.isfinite(sens), sens, radius))
+
+
+def taylor_model_rate_bound(loop: ClosedLoop, center, radius) -> jax.Array:
+    """The Taylor-model form's bound on rho over the box (module docstring)."""
+    center = jnp.asarray(center, F64)
+    radius = jnp.asarray(radius, F64)
+    return _taylor_model_bound(_parts(loop, center), center, radius).bound
 
 
 def taylor_rate_bound(loop: ClosedLoop, center, radius, factored: bool = False) -> jax.Array:

@@ -49,6 +49,9 @@ class VerifyConfig(FrozenConfig):
     #: None: on the learned closed loop only. On the double pendulum's true loop (RK4 substeps, third
     #: derivatives enclosed) it compiled in 513 s against 148 s here, too long for a 15-minute run.
     taylor: bool | None = None
+    #: bound rho by second-order Taylor models of the closed loop (verify/taylor_model.py): 15 to 20 times
+    #: tighter beyond the first order than the mean-value form on the double pendulum; ``taylor`` is then unused
+    taylor_model: bool = True
     seed: int = 0
 
 
@@ -76,10 +79,13 @@ class Verification:
         return dataclasses.asdict(self)
 
 
-def default_batch(n: int, taylor: bool) -> int:
+def default_batch(n: int, taylor: bool, taylor_model: bool = False) -> int:
     """Boxes per compiled call: 64, but 4 for the second-order form above 6 states. On the drone's
     learned loop (10 states) that form ran at 4 boxes a call (0.1 s a box) and hung XLA at 16 and at 64
-    (no CPU used, 13 minutes), as larger batches did for the first-order form on its true loop."""
+    (no CPU used, 13 minutes), as larger batches did for the first-order form on its true loop.
+    The Taylor-model form: 64 up to 6 states, 8 above (its H holds n^2 numbers a value)."""
+    if taylor_model:
+        return 64 if n <= 6 else 8
     return 4 if taylor and n > 6 else 64
 
 
@@ -116,10 +122,10 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
     scaling = metric.scaling
     lo, hi = scaled_region(scaling, region)
     loop, exact = closed_loop_of(system, model, policy, metric, dynamics)
-    taylor = config.taylor if config.taylor is not None else dynamics == "learned"
-    batch = config.batch or default_batch(system.n, taylor)
+    taylor = (config.taylor if config.taylor is not None else dynamics == "learned") and not config.taylor_model
+    batch = config.batch or default_batch(system.n, taylor, config.taylor_model)
     settings = SearchSettings(beta=config.beta, budget_s=config.budget_s, max_boxes=config.max_boxes, batch=batch)
-    step = bounder(loop, exact, taylor=taylor)
+    step = bounder(loop, exact, taylor=taylor, taylor_model=config.taylor_model)
     try:
         part, timing = search(step, lo, hi, settings, progress)
     except UnsupportedOperation as exc:
