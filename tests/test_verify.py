@@ -467,13 +467,17 @@ def test_the_report_shows_the_guaranteed_starts_or_none(tmp_path):
     row = {"verified_fraction": 0.0, "falsified_fraction": 0.028, "undecided_fraction": 0.972,
            "largest_centred_box": 0.0759, "visited_in_verified": 0.0, "guarantee": None, "guaranteed_starts": None}
     basin = {"volume_fraction": 2.5e-9, "box_fraction": 0.0119, "contains_region": False}
-    doc = {"a/true": {**row, "guarantee": "every start ...", "guaranteed_starts": basin}, "b/learned": row}
+    invariant = {"volume_fraction": 0.97, "rate": 0.998, "boxes": 10, "contains_x0": True}
+    doc = {"a/true": {**row, "guarantee": "every start ...", "guaranteed_starts": basin, "invariant_set": invariant,
+                      "x0_verified_fraction": 0.985}, "b/learned": row}
     (tmp_path / "verification.json").write_text(json.dumps(doc))
     lines = verified_section(tmp_path)
     a_row = next(line for line in lines if line.startswith("| a/true"))
     b_row = next(line for line in lines if line.startswith("| b/learned"))
     assert "| 2.5e-09 / 0.0119 |" in a_row and "every start ..." in a_row
-    assert b_row.count("| none |") == 2  # no guaranteed starts, no guarantee
+    assert a_row.startswith("| a/true | 98.50% |") and "| 97.0% / yes |" in a_row
+    assert b_row.startswith("| b/learned | 0.00% |")
+    assert [c.strip() for c in b_row.split("|")].count("none") == 3  # no starts, no invariant set, no guarantee
 
 
 def test_the_largest_verified_ball_reaches_where_rho_stays_below_beta():
@@ -534,8 +538,123 @@ def test_verify_policy_on_a_linear_true_loop_verifies_the_region_and_guarantees_
     assert result.verified_fraction == 1.0 and result.boxes == {"verified": 1, "falsified": 0, "undecided": 0}
     assert float(part.bound[0]) == pytest.approx(exact, rel=1e-6)
     assert result.forward_invariant and result.guarantee.startswith("every start in the region converges")
+    assert result.invariant_set == {"volume_fraction": 1.0, "rate": pytest.approx(exact, rel=1e-6), "boxes": 1,
+                                    "contains_x0": True}
+    assert result.x0_verified_fraction == 1.0
     assert result.visited_in_verified == 1.0
     basin = result.guaranteed_starts
     assert basin["rate"] == pytest.approx(exact, rel=1e-6) and basin["fixed_point_within"] < 1e-12
     np.testing.assert_allclose(basin["centre"], np.asarray(metric.scaling.to_scaled(jnp.asarray(x_ref))), atol=1e-7)
     json.dumps(result.to_json())
+
+
+def _unit_partition(verdicts, images):
+    """The 1-D region [0, k] bisected into k unit leaves (k a power of 2), with the verdicts and image
+    enclosures given, leaf by leaf from the left."""
+    k = len(verdicts)
+    part = Partition.root([0.0], [float(k)])
+    while part.leaves.size < k:
+        part.split(part.leaves, np.zeros(part.leaves.size, int))
+    leaves = part.leaves[np.argsort(part.lo[part.leaves, 0])]
+    for leaf, verdict, (g_lo, g_hi) in zip(leaves, verdicts, images):
+        part.verdict[leaf], part.bound[leaf] = verdict, 0.5 if verdict == VERIFIED else np.inf
+        part.g_lo[leaf, 0], part.g_hi[leaf, 0] = g_lo, g_hi
+    return part, leaves
+
+
+def test_forward_invariant_leaves_peel_every_chain_that_reaches_a_bad_leaf():
+    """Unit leaves of [0, 8]. [3,4] is not verified and [7,8] maps outside. [2,3] maps onto [2.5, 3.2],
+    meeting [3,4], and [1,2] onto [1.5, 2.5], meeting [2,3]: both peel, as does [6,7], meeting [7,8].
+    [0,1] maps into itself, [4,5] and [5,6] each into themselves: U* is those three, in two components."""
+    from contractlearn.verify.invariance import forward_invariant_leaves, invariant_component
+    part, leaves = _unit_partition([VERIFIED, VERIFIED, VERIFIED, UNDECIDED, VERIFIED, VERIFIED, VERIFIED, VERIFIED],
+                                   [(0.2, 0.8), (1.5, 2.5), (2.5, 3.2), (3.0, 3.5), (4.2, 4.8), (5.2, 5.8),
+                                    (6.5, 7.5), (7.6, 8.4)])
+    assert sorted(forward_invariant_leaves(part).tolist()) == sorted(leaves[[0, 4, 5]].tolist())
+    found = invariant_component(part, np.array([0.5]))
+    assert found.leaves.tolist() == [leaves[0]] and found.volume_fraction == pytest.approx(1 / 8)
+    assert found.contains(part, [0.1], [0.9]) and not found.contains(part, [0.5], [1.5])
+    pair = invariant_component(part, np.array([5.5]))
+    assert sorted(pair.leaves.tolist()) == sorted(leaves[[4, 5]].tolist()) and pair.volume_fraction == 0.25
+    assert pair.contains(part, [4.0], [6.0]) and not pair.contains(part, [4.0], [6.01])
+    assert invariant_component(part, np.array([1.5])) is None  # peeled
+    assert invariant_component(part, np.array([6.5])) is None
+    none = part.meeting(np.zeros((0, 1)), np.zeros((0, 1)))
+    assert none[0].shape == none[1].shape == (0,)
+    part.verdict[leaves] = UNDECIDED  # nothing verified: no set at all
+    assert forward_invariant_leaves(part).size == 0 and invariant_component(part, np.array([0.5])) is None
+
+
+def test_an_invariant_component_must_map_into_itself():
+    """[0,1] and [3,4] map into themselves, [1,2] and [2,3] into [3,4]: U* is all four, one component. A
+    second case: [1,2] is not verified and [0,1] maps into [2,3]: [0,1] is in U* but alone in its
+    component, which it maps out of, so no guarantee holds from it; [2,4] is one."""
+    from contractlearn.verify.invariance import invariant_component
+    part, leaves = _unit_partition([VERIFIED] * 4, [(0.2, 0.8), (3.1, 3.4), (3.2, 3.9), (3.3, 3.6)])
+    found = invariant_component(part, np.array([0.5]))
+    assert sorted(found.leaves.tolist()) == sorted(leaves.tolist()) and found.volume_fraction == 1.0
+    part, leaves = _unit_partition([VERIFIED, UNDECIDED, VERIFIED, VERIFIED],
+                                   [(2.2, 2.8), (0.0, 3.0), (3.2, 3.9), (3.3, 3.6)])
+    assert invariant_component(part, np.array([0.5])) is None
+    assert sorted(invariant_component(part, np.array([2.5])).leaves.tolist()) == sorted(leaves[2:].tolist())
+
+
+def test_the_invariant_component_of_the_cubic_map_is_its_verified_strip_and_its_starts_converge():
+    """The cubic map on [-1, 1]^2 with beta = 0.95: rho <= beta exactly on the strip |z1| <= 0.612, which
+    g maps into |z1| <= 0.40, so every verified leaf is kept (their images lie well inside the strip):
+    C is the verified share of the region. Starts sampled in C stay in C's leaves and converge to 0."""
+    from contractlearn.verify.invariance import invariant_component
+    loop, exact = _partly_contracting()
+    part, _ = search(bounder(loop, exact), np.array([-1.0, -1.0]), np.array([1.0, 1.0]),
+                     SearchSettings(beta=0.95, budget_s=60.0, max_boxes=4000, batch=64))
+    found = invariant_component(part, np.zeros(2))
+    assert found is not None and found.rate <= 0.95
+    assert found.volume_fraction == pytest.approx(part.fraction(VERIFIED), rel=1e-12)
+    assert found.contains(part, np.array([-0.5, -1.0]), np.array([0.5, 1.0]))
+    rng = np.random.default_rng(1)
+    z = rng.uniform(-1, 1, (4000, 2))
+    z = z[np.isin(part.locate(z), found.leaves)]
+    assert len(z) > 1000
+    for _ in range(60):
+        assert np.all(np.isin(part.locate(z), found.leaves))
+        z = np.stack([0.5 * z[:, 0] + 0.4 * z[:, 0] ** 3, 0.5 * z[:, 1]], axis=1)
+    assert np.max(np.abs(z)) < 1e-12
+
+
+def test_no_invariant_component_where_every_trajectory_leaves_the_region():
+    """z+ = 0.5 z + (0.4, 0) on [-0.5, 0.5]^2: verified everywhere (rho = 0.5), but its fixed point (0.8, 0)
+    lies outside, so every leaf's image chain leaves the region: U* is empty."""
+    from contractlearn.verify.invariance import forward_invariant_leaves, invariant_component
+    theta = np.concatenate([np.eye(2), 0.1 * np.eye(2)])
+    loop = ClosedLoop(lambda z: 0.5 * z + jnp.asarray([0.4, 0.0]), _theta_const(theta), 2)
+    part, _ = search(bounder(loop, lambda z: 0.5 + 0.0 * z[0]), np.array([-0.5, -0.5]), np.array([0.5, 0.5]),
+                     SearchSettings(beta=0.999, budget_s=10.0, max_boxes=64, batch=16))
+    part.split(part.leaves, np.zeros(part.leaves.size, int))  # more than one leaf, all verified below
+    children = part.leaves
+    out, _ = bounder(loop, lambda z: 0.5 + 0.0 * z[0])(jnp.asarray(0.5 * (part.lo[children] + part.hi[children])),
+                                                       jnp.asarray(0.5 * (part.hi[children] - part.lo[children])))
+    part.bound[children], part.g_lo[children], part.g_hi[children] = out.bound, out.g_lo, out.g_hi
+    part.verdict[children] = VERIFIED
+    assert forward_invariant_leaves(part).size == 0
+    assert invariant_component(part, np.zeros(2)) is None
+
+
+def test_the_ball_inside_the_searched_partition_reaches_its_nearest_unverified_leaf():
+    """The cubic map on [-1, 1]^2, beta = 0.95. With Theta = [I; 0.1 I] the E-norm is sqrt(1.01) times the
+    2-norm, so the largest E-ball about 0 that meets only verified leaves has radius sqrt(1.01) times the
+    Euclidean distance from 0 to the nearest leaf not verified; the leaves that miss it become OUTSIDE."""
+    from contractlearn.verify.basin import ball_in_partition, e_norm_factor
+    from contractlearn.verify.branch import OUTSIDE
+    loop, exact = _partly_contracting()
+    part, _ = search(bounder(loop, exact), np.array([-1.0, -1.0]), np.array([1.0, 1.0]),
+                     SearchSettings(beta=0.95, budget_s=60.0, max_boxes=4000, batch=64))
+    lt = e_norm_factor(loop, np.zeros(2))
+    leaves = part.leaves
+    bad = leaves[part.verdict[leaves] != VERIFIED]
+    nearest = np.min(np.linalg.norm(np.clip(0.0, part.lo[bad], part.hi[bad]), axis=1))
+    radius, ball = ball_in_partition(part, lt, np.zeros(2))
+    assert radius == pytest.approx(np.sqrt(1.01) * nearest, rel=1e-6) and radius <= np.sqrt(1.01) * nearest
+    kept = leaves[ball.verdict[leaves] != OUTSIDE]
+    assert np.all(part.verdict[kept] == VERIFIED)
+    gap = np.linalg.norm(np.clip(0.0, part.lo[leaves], part.hi[leaves]), axis=1) * np.sqrt(1.01)
+    assert np.all(np.isin(leaves[gap < radius * (1 - 1e-6)], kept))  # every leaf the ball meets is kept

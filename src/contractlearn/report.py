@@ -203,20 +203,24 @@ def verified_section(folder: Path) -> list[str]:
         return lines + [f"Not run. `contractlearn verify --run {folder}` bounds rho soundly over boxes of X0; the "
                         "rates above are sampled.", ""]
     doc = json.loads(path.read_text())
-    lines += ["| policy / closed loop | verified | falsified | undecided | largest verified box at x_r | "
-              "guaranteed starts: share of X0 / box at x_r | visited states in verified boxes | guarantee |",
-              "|---|---|---|---|---|---|---|---|"]
+    lines += ["| policy / closed loop | verified (of X0) | falsified | undecided | largest verified box at x_r | "
+              "guaranteed starts: share of X0 / box at x_r | forward-invariant verified set: share / holds X0 | "
+              "visited states in verified boxes | guarantee |",
+              "|---|---|---|---|---|---|---|---|---|"]
     for key, v in doc.items():
         visited = "-" if v.get("visited_in_verified") is None else f"{v['visited_in_verified']:.1%}"
         basin = v.get("guaranteed_starts")
         starts = "none" if basin is None else ("all of X0" if basin["contains_region"] else
                                                 f"{basin.get('volume_fraction', float('nan')):.3g} / {basin['box_fraction']:.3g}")
-        lines.append(f"| {key} | {v['verified_fraction']:.2%} | {v['falsified_fraction']:.2%} | "
-                     f"{v['undecided_fraction']:.2%} | {v['largest_centred_box']:.3g} | {starts} | {visited} | "
-                     f"{v['guarantee'] or 'none'} |")
-    return lines + ["", "Shares are of X0's volume; the boxes at x_r are fractions of X0's half-widths. The guaranteed "
-                    "starts are a ball inside a verified box from which every trajectory provably converges "
-                    "(docs/certificate.md).", ""]
+        inv = v.get("invariant_set")
+        invariant = "none" if inv is None else f"{inv['volume_fraction']:.1%} / {'yes' if inv['contains_x0'] else 'no'}"
+        lines.append(f"| {key} | {v.get('x0_verified_fraction', v['verified_fraction']):.2%} | "
+                     f"{v['falsified_fraction']:.2%} | {v['undecided_fraction']:.2%} | {v['largest_centred_box']:.3g} | "
+                     f"{starts} | {invariant} | {visited} | {v['guarantee'] or 'none'} |")
+    return lines + ["", "Falsified and undecided shares, and the boxes at x_r, are of the region verified (X0 unless "
+                    "given); boxes at x_r are fractions of its half-widths. The guaranteed starts are a ball inside a "
+                    "verified box from which every trajectory provably converges; the forward-invariant set is a union "
+                    "of verified boxes that g maps into itself (docs/certificate.md).", ""]
 
 
 def _equilibrium_text(eq: dict) -> list[str]:

@@ -1,9 +1,11 @@
 """Verified contraction: a sound upper bound on rho over regions of the state space (``contractlearn verify``).
 
+* :mod:`.taylor_model`: second-order Taylor models of a JAX function over a box (the default bound);
 * :mod:`.enclosure`: enclosures of a JAX function and its Jacobian over a box (the mean-value form);
 * :mod:`.rate`: the bound on rho over one box;
 * :mod:`.branch`: branch and bound over a region;
 * :mod:`.basin`: the ball of starts a verified box guarantees to converge;
+* :mod:`.invariance`: the forward-invariant union of verified boxes, and the starts it guarantees;
 * :mod:`.verify`: the command's driver and its typed result;
 * :mod:`.feedback`: the verifier's unverified boxes as a focus set for training.
 """
@@ -12,9 +14,10 @@ from .basin import Basin, guaranteed_starts
 from .branch import Partition, SearchSettings, bounder, search
 from .enclosure import Enclosure, UnsupportedOperation, enclose
 from .feedback import FocusReport, verifier_focus
+from .invariance import InvariantSet, invariant_component
 from .rate import BoxBound, ClosedLoop, mean_value_rate_bound, rate_bound, taylor_rate_bound
 from .verify import Verification, VerifyConfig, verify_policy
 
-__all__ = ["Basin", "BoxBound", "ClosedLoop", "Enclosure", "FocusReport", "Partition", "SearchSettings",
-           "UnsupportedOperation", "Verification", "VerifyConfig", "bounder", "enclose", "guaranteed_starts",
-           "mean_value_rate_bound", "rate_bound", "search", "taylor_rate_bound", "verifier_focus", "verify_policy"]
+__all__ = ["Basin", "BoxBound", "ClosedLoop", "Enclosure", "FocusReport", "InvariantSet", "Partition",
+           "SearchSettings", "UnsupportedOperation", "Verification", "VerifyConfig", "bounder", "enclose", "guaranteed_starts",
+           "invariant_component", "mean_value_rate_bound", "rate_bound", "search", "taylor_rate_bound", "verifier_focus", "verify_policy"]

@@ -151,6 +151,33 @@ def largest_verified_ball(step, loop: ClosedLoop, z_ref, lo, hi, settings, budge
     return largest_whole(attempt, float(np.min(np.minimum(z_ref - lo, hi - z_ref) / reach)), steps)
 
 
+def ball_in_partition(part: Partition, lt: np.ndarray, z_ref, steps: int = 40) -> tuple[float, Partition | None]:
+    """The largest E-ball about ``z_ref`` inside ``part``'s region that meets only verified leaves (by the
+    sound test of :func:`meets_ball`; bisection on the radius), and a copy of ``part`` in which the leaves
+    that miss it are :data:`~contractlearn.verify.branch.OUTSIDE`: the ball the search itself verified,
+    with no second search."""
+    z_ref = np.asarray(z_ref, np.float64)
+    reach = np.linalg.norm(np.linalg.inv(lt), axis=1)
+    edge = float(np.min(np.minimum(z_ref - part.lo[0], part.hi[0] - z_ref) / reach))
+    leaves = part.leaves
+    bad = leaves[part.verdict[leaves] != VERIFIED]
+
+    def fits(radius):
+        return not np.any(meets_ball(lt, z_ref, radius)(part.lo[bad], part.hi[bad])) if bad.size else True
+    if edge <= 0 or not fits(edge * 2.0 ** -steps):
+        return 0.0, None
+    good, top = edge * 2.0 ** -steps, edge
+    if fits(edge):
+        good = edge
+    else:
+        for _ in range(steps):
+            mid = 0.5 * (good + top)
+            good, top = (mid, top) if fits(mid) else (good, mid)
+    verdict = part.verdict.copy()
+    verdict[leaves[~meets_ball(lt, z_ref, good)(part.lo[leaves], part.hi[leaves])]] = OUTSIDE
+    return good, dataclasses.replace(part, verdict=verdict)
+
+
 @dataclasses.dataclass(frozen=True)
 class FixedPointEstimate:
     """What every candidate set S shares: the E-norm's factor ``lt`` (L^T), the point p near the fixed

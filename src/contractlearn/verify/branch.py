@@ -92,6 +92,25 @@ class Partition:
             mid = 0.5 * (self.lo[nd, d] + self.hi[nd, d])
             node[active] = self.left[nd] + (z[active, d] > mid)
 
+    def meeting(self, lo: np.ndarray, hi: np.ndarray, touching: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Every (query, leaf) pair where the closed box ``[lo[q], hi[q]]`` meets the closed leaf: a
+        descent of the tree, all queries at once. ``touching``: boxes that only touch count as meeting;
+        without it, only those whose interiors overlap (which cover a query box of positive width)."""
+        lo, hi = np.atleast_2d(lo), np.atleast_2d(hi)
+        q, node = np.arange(len(lo)), np.zeros(len(lo), int)
+        found_q, found_leaf = [np.zeros(0, int)], [np.zeros(0, int)]
+        while q.size:
+            if touching:
+                meet = np.all((self.lo[node] <= hi[q]) & (self.hi[node] >= lo[q]), axis=1)
+            else:
+                meet = np.all((self.lo[node] < hi[q]) & (self.hi[node] > lo[q]), axis=1)
+            q, node = q[meet], node[meet]
+            leaf = self.split_dim[node] < 0
+            found_q.append(q[leaf])
+            found_leaf.append(node[leaf])
+            q, node = np.repeat(q[~leaf], 2), (self.left[node[~leaf]][:, None] + np.arange(2)).ravel()
+        return np.concatenate(found_q), np.concatenate(found_leaf)
+
     def volumes(self, nodes) -> np.ndarray:
         return np.prod(self.hi[nodes] - self.lo[nodes], axis=1)
 
@@ -234,5 +253,9 @@ def _next_round(part: Partition, settings: SearchSettings, elapsed: float) -> np
     # undecided boxes before falsified ones (whose counterexample is already known: splitting them
     # only finds the verified parts inside), and the largest first where the budget cannot split all
     key = np.lexsort((-part.volumes(open_), part.verdict[open_] == FALSIFIED))
-    chosen = open_[key[:max(1, room)]]
+    # each child costs about what a box has cost so far: a round that cannot finish before the budget
+    # ends is cut to what can, so the search overruns its budget by one batch, not by a doubled round
+    bounded = part.split_dim.size  # every node of the tree has been bounded by now
+    affordable = int((settings.budget_s - elapsed) / (elapsed / bounded) / 2) if elapsed > 0 else room
+    chosen = open_[key[:max(1, min(room, affordable, open_.size))]]
     return part.split(chosen, np.argmax(part.sensitivity[chosen], axis=1))

@@ -52,7 +52,7 @@ def verify(
                                           "by the second-order form; default: on the learned loop only"),
 ):
     """Verify contraction soundly: bound rho over boxes of a region, split until verified or falsified."""
-    from .._io import write_json
+    from .._io import write_json, write_npz
     from ..errors import InputError
     from ..study import RunFolder
     from .figure import plot_slices
@@ -81,17 +81,27 @@ def verify(
     doc = json.loads(folder.verification.read_text()) if folder.verification.exists() else {}
     doc[f"{policy}/{dynamics}"] = result.to_json()
     write_json(folder.verification, doc)
+    leaves = part.leaves
+    boxes = folder.path / f"verification_{policy}_{dynamics}.npz"
+    write_npz(boxes, lo=part.lo[leaves], hi=part.hi[leaves], verdict=part.verdict[leaves], bound=part.bound[leaves],
+              g_lo=part.g_lo[leaves], g_hi=part.g_hi[leaves], rho_center=part.rho_center[leaves])
     z_ref = met.scaling.to_scaled(system.x_ref)
     fig = plot_slices(part, z_ref, met.scaling, system.state_names, folder.path / f"verification_{policy}_{dynamics}.png",
                       f"{system.name}, {policy}, {dynamics} closed loop: rho <= {beta} verified")
     console.print(f"{policy} on the {dynamics} closed loop over {'X0' if region == 'x0' else region}: "
                   f"verified {result.verified_fraction:.2%} of the volume, falsified {result.falsified_fraction:.2%}, "
                   f"undecided {result.undecided_fraction:.2%} ({sum(result.boxes.values())} boxes)")
+    if region != "x0":
+        console.print(f"X0: {result.x0_verified_fraction:.2%} of its volume verified")
     console.print(f"largest verified box centred at x_r: {result.largest_centred_box:.3g} of the region's half-widths")
+    inv = result.invariant_set
+    console.print("forward-invariant union of verified boxes about x_r: " + (
+        "none" if inv is None else f"{inv['volume_fraction']:.2%} of the region ({inv['boxes']} boxes, rate "
+                                   f"{inv['rate']:.4f}), {'holding' if inv['contains_x0'] else 'not holding'} X0"))
     if result.visited_in_verified is not None:
         console.print(f"true closed-loop states (starts in X0, every step) in verified boxes: "
                       f"{result.visited_in_verified:.1%}")
     console.print(f"guarantee: {result.guarantee}" if result.guarantee else
                   "no guarantee: no verified box about x_r holds a ball of starts that provably converge "
                   "(docs/certificate.md)")
-    console.print(f"wrote {folder.verification} and {fig}")
+    console.print(f"wrote {folder.verification}, {fig} and {boxes} (the boxes, scaled coordinates)")

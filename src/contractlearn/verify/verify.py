@@ -7,7 +7,8 @@ largest verified box centred at x_r, the counterexamples, and where the true clo
 
 The guarantee is printed only when it holds. When every box of the region is verified and the region
 maps into itself (checked soundly, with the same enclosures of g), every trajectory from the region
-converges. Otherwise :mod:`.basin` looks for a ball of starts inside a wholly verified set (the region,
+converges. When the verified boxes hold a forward-invariant union about x_r that contains X0
+(:mod:`.invariance`), every trajectory from X0 converges. Otherwise :mod:`.basin` looks for a ball of starts inside a wholly verified set (the region,
 the largest verified box centred at x_r, or the largest verified metric ball about x_r) whose
 trajectories provably stay in that set, and so converge to the closed loop's one fixed point there,
 exponentially (docs/certificate.md).
@@ -26,9 +27,10 @@ import numpy as np
 from ..config import FrozenConfig
 from ..contraction import contraction_rate
 from ..policy import cast_floats
-from .basin import Basin, estimate_fixed_point, guaranteed_starts, largest_verified_ball
+from .basin import Basin, ball_in_partition, estimate_fixed_point, guaranteed_starts, largest_verified_ball
 from .branch import FALSIFIED, UNDECIDED, VERIFIED, Partition, SearchSettings, bounder, largest_whole, padded, search
 from .enclosure import UnsupportedOperation
+from .invariance import invariant_component
 from .rate import ClosedLoop
 
 
@@ -68,7 +70,11 @@ class Verification:
     largest_centred_box: float          # as a fraction of the region's half-widths, centred at x_r
     boxes: dict[str, int]
     counterexamples: list[dict[str, Any]]
-    forward_invariant: bool | None      # None: not checked (some box not verified)
+    forward_invariant: bool | None      # the region maps into itself; None: not checked (some box not verified)
+    #: the forward-invariant union of verified boxes about x_r (verify/invariance.py): its share of the
+    #: region, its rate, and whether it holds X0; None where there is none
+    invariant_set: dict[str, Any] | None
+    x0_verified_fraction: float         # the share of X0's volume in verified boxes (the region may be larger)
     guarantee: str | None
     guaranteed_starts: dict[str, Any] | None  # the ball of starts that provably converge (verify/basin.py)
     visited_in_verified: float | None   # true closed loop from X0, every step; None without true dynamics
@@ -140,19 +146,31 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
     invariant = None
     if all_verified:
         invariant = bool(np.all(part.g_lo[leaves] >= lo) and np.all(part.g_hi[leaves] <= hi))
+    x0_lo, x0_hi = scaled_region(scaling, system.initial_box)
+    component = invariant_component(part, z_ref)
+    holds_x0 = component is not None and component.contains(part, x0_lo, x0_hi)
+    invariant_set = None if component is None else {
+        "volume_fraction": component.volume_fraction, "rate": component.rate, "boxes": int(component.leaves.size),
+        "contains_x0": holds_x0}
     guarantee = None
     if all_verified and invariant:
         worst = float(np.max(part.bound[leaves]))
         guarantee = (f"every start in the region converges, on the {dynamics} closed loop, to its one fixed point "
                      f"in the region, exponentially: distances in the metric shrink by at least {worst:.4f} each step")
+    elif holds_x0:
+        guarantee = (f"every start in X0 converges, on the {dynamics} closed loop, to its one fixed point in a "
+                     f"forward-invariant union of verified boxes that holds X0 ({component.volume_fraction:.1%} of "
+                     f"the region), exponentially: lengths in the metric shrink by at least {component.rate:.4f} "
+                     f"each step")
     t_basin = time.perf_counter()
     # the fixed point is sought on the float64 networks: the function the bounds enclose
     loop64, _ = closed_loop_of(system, *(cast_floats(m, jnp.float64) for m in (model, policy, metric)), dynamics)
     estimate = estimate_fixed_point(loop, z_ref, point_map=_point_map(step, batch), iterate=loop64.g)
     ball, ball_part = largest_verified_ball(step, loop, z_ref, lo, hi, settings, config.centred_budget_s,
                                             lt=estimate.lt)
-    basin = _best_basin(loop, [(part if all_verified else None, None), (centred_part, None), (ball_part, ball)],
-                        z_ref, lo, hi, estimate)
+    within, within_part = ball_in_partition(part, estimate.lt, z_ref)
+    basin = _best_basin(loop, [(part if all_verified else None, None), (centred_part, None), (ball_part, ball),
+                               (within_part, within)], z_ref, lo, hi, estimate)
     if guarantee is None and basin is not None:
         guarantee = basin_statement(basin, dynamics)
 
@@ -173,7 +191,8 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
         undecided_fraction=part.fraction(UNDECIDED), largest_centred_box=centred,
         boxes={"verified": int(np.sum(verdicts == VERIFIED)), "falsified": int(np.sum(verdicts == FALSIFIED)),
                "undecided": int(np.sum(verdicts == UNDECIDED))},
-        counterexamples=counter, forward_invariant=invariant, guarantee=guarantee,
+        counterexamples=counter, forward_invariant=invariant, invariant_set=invariant_set,
+        x0_verified_fraction=_verified_share_of(part, x0_lo, x0_hi), guarantee=guarantee,
         guaranteed_starts=None if basin is None else basin.to_json(), visited_in_verified=visited,
         time_s={**timing, "total_s": time.perf_counter() - t0},
         config=config.replace(taylor=taylor, batch=batch).to_json())  # as run: the defaults resolved
@@ -219,6 +238,14 @@ def basin_statement(basin: Basin, dynamics: str) -> str:
             f"{basin.volume_fraction:.3g} of the region's volume) converges, on "
             f"the {dynamics} closed loop, to its one fixed point there, exponentially at rate {basin.rate:.4f} "
             f"per step; the union of those trajectories is a forward-invariant set on which rho <= {basin.rate:.4f}")
+
+
+def _verified_share_of(part: Partition, lo, hi) -> float:
+    """The share of the box ``[lo, hi]`` (scaled) covered by verified leaves."""
+    leaves = part.leaves
+    chosen = leaves[part.verdict[leaves] == VERIFIED]
+    overlap = np.clip(np.minimum(part.hi[chosen], hi) - np.maximum(part.lo[chosen], lo), 0.0, None)
+    return float(np.sum(np.prod(overlap, axis=1)) / np.prod(np.asarray(hi) - np.asarray(lo)))
 
 
 def _visited_in_verified(system, policy, part: Partition, scaling, config: VerifyConfig) -> float:
