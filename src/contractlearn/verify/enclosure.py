@@ -323,9 +323,10 @@ class _Interpreter:
         bad = self.unbounded(c)
         parts = [c]
         for tv, fv, bv in list(zip(t_case.arrays(), f_case.arrays(), bad.arrays()))[1:]:
-            t_, f_ = (pred.t, pred.f) if tv.ndim == pred.t.ndim else (pred.t[..., None], pred.f[..., None])
+            extra = (1,) * (tv.ndim - pred.t.ndim)  # a derivative's trailing axes
+            t_, f_ = pred.t.reshape(pred.t.shape + extra), pred.f.reshape(pred.f.shape + extra)
             parts.append(jnp.where(t_, tv, jnp.where(f_, fv, bv)))
-        return Enclosure(*parts)
+        return self.V(*parts)
 
     def rem(self, a, b):
         if isinstance(b, self.V):

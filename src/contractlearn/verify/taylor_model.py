@@ -260,32 +260,6 @@ class _TMInterpreter(_Interpreter):
         mid, rad = prod(0.5 * (t.lo + t.hi), w), prod(0.5 * (t.hi - t.lo), jnp.abs(w))
         return self.make(prod(t.c, w), mid - rad, mid + rad, along(t.g, w), along2(t.H, w), prod(t.e, jnp.abs(w)))
 
-    def select(self, eqn, params, ins):
-        pred, cases = ins[0], ins[1:]
-        if not isinstance(pred, Tri):
-            return self.structural(eqn, params, ins)
-        if len(cases) != 2:
-            raise UnsupportedOperation("select_n over more than two cases of a varying predicate")
-        shape = pred.c.shape
-        f_case, t_case = (x if isinstance(x, TaylorModel) else self.lift(x, shape) for x in cases)
-        c = jnp.where(pred.c, t_case.c, f_case.c)
-        bad = self.unbounded(c)
-        parts = [c]
-        for tv, fv, bv in list(zip(t_case.arrays(), f_case.arrays(), bad.arrays()))[1:]:
-            extra = (1,) * (tv.ndim - pred.t.ndim)
-            t_, f_ = pred.t.reshape(pred.t.shape + extra), pred.f.reshape(pred.f.shape + extra)
-            parts.append(jnp.where(t_, tv, jnp.where(f_, fv, bv)))
-        return TaylorModel(*parts)
-
-    def rem(self, a, b):
-        if isinstance(b, TaylorModel):
-            raise UnsupportedOperation("rem by a varying divisor")
-        k = self.const(b)
-        q = jnp.trunc(a.c / k)
-        same = (jnp.trunc(a.lo / k) == q) & (jnp.trunc(a.hi / k) == q)
-        shifted = dataclasses.replace(a, c=a.c - k * q, lo=a.lo - k * q, hi=a.hi - k * q)
-        return self.guarded(same, shifted)
-
     def structural(self, eqn, params, ins):
         """Operations that move, copy or sum entries: linear with coefficients 0 or 1, so they act on the
         centre, g, H and e alike, and map bounds to bounds."""
