@@ -19,5 +19,6 @@ from .rate import BoxBound, ClosedLoop, mean_value_rate_bound, rate_bound, taylo
 from .verify import Verification, VerifyConfig, verify_policy
 
 __all__ = ["Basin", "BoxBound", "ClosedLoop", "Enclosure", "FocusReport", "InvariantSet", "Partition",
-           "SearchSettings", "UnsupportedOperation", "Verification", "VerifyConfig", "bounder", "enclose", "guaranteed_starts",
-           "invariant_component", "mean_value_rate_bound", "rate_bound", "search", "taylor_rate_bound", "verifier_focus", "verify_policy"]
+           "SearchSettings", "UnsupportedOperation", "Verification", "VerifyConfig", "bounder", "enclose",
+           "guaranteed_starts", "invariant_component", "mean_value_rate_bound", "rate_bound", "search",
+           "taylor_rate_bound", "verifier_focus", "verify_policy"]

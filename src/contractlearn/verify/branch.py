@@ -98,12 +98,10 @@ class Partition:
         without it, only those whose interiors overlap (which cover a query box of positive width)."""
         lo, hi = np.atleast_2d(lo), np.atleast_2d(hi)
         q, node = np.arange(len(lo)), np.zeros(len(lo), int)
+        below = np.less_equal if touching else np.less
         found_q, found_leaf = [np.zeros(0, int)], [np.zeros(0, int)]
         while q.size:
-            if touching:
-                meet = np.all((self.lo[node] <= hi[q]) & (self.hi[node] >= lo[q]), axis=1)
-            else:
-                meet = np.all((self.lo[node] < hi[q]) & (self.hi[node] > lo[q]), axis=1)
+            meet = np.all(below(self.lo[node], hi[q]) & below(lo[q], self.hi[node]), axis=1)
             q, node = q[meet], node[meet]
             leaf = self.split_dim[node] < 0
             found_q.append(q[leaf])

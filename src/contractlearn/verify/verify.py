@@ -8,10 +8,10 @@ largest verified box centred at x_r, the counterexamples, and where the true clo
 The guarantee is printed only when it holds. When every box of the region is verified and the region
 maps into itself (checked soundly, with the same enclosures of g), every trajectory from the region
 converges. When the verified boxes hold a forward-invariant union about x_r that contains X0
-(:mod:`.invariance`), every trajectory from X0 converges. Otherwise :mod:`.basin` looks for a ball of starts inside a wholly verified set (the region,
-the largest verified box centred at x_r, or the largest verified metric ball about x_r) whose
-trajectories provably stay in that set, and so converge to the closed loop's one fixed point there,
-exponentially (docs/certificate.md).
+(:mod:`.invariance`), every trajectory from X0 converges. Otherwise :mod:`.basin` looks for a ball of
+starts inside a wholly verified set (the region, the largest verified box centred at x_r, or the largest
+verified metric ball about x_r) whose trajectories provably stay in that set, and so converge to the
+closed loop's one fixed point there, exponentially (docs/certificate.md).
 """
 
 from __future__ import annotations
