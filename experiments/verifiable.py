@@ -2,7 +2,8 @@
 it beside the study's policies so that ``contractlearn verify --policy NAME`` finds it.
 
     python experiments/verifiable.py --run STUDY/pendulum --name cegis_const [--metric-constant]
-        [--policy-width 128] [--metric-width 128] [--margin 0.02] [--region-points 64] [--steps 2000]
+        [--policy-width 128] [--metric-width 128] [--margin 0.02] [--region-points 64] [--region x0|x0_ball]
+        [--steps 2000]
 
 The networks of the paper's method (Theta(x) and u(x), two layers of 128) are hard to bound over boxes
 of X0's scale: the image metric Theta(g(x)) is enclosed 5 to 13 times wider than its sampled spread
@@ -27,6 +28,8 @@ if __name__ == "__main__":
     p.add_argument("--metric-width", type=int, default=128)
     p.add_argument("--margin", type=float, default=0.02)
     p.add_argument("--region-points", type=int, default=64)
+    p.add_argument("--region", choices=("x0", "x0_ball"), default="x0",
+                   help="where the counterexample search starts: X0, or the metric ball about x_r that holds X0")
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args()
@@ -43,7 +46,7 @@ if __name__ == "__main__":
     model = folder.load_dynamics(system)
     states = folder.load_dataset(system).states
     view, estimate = data_view(system, model, seed=a.seed)
-    cfg = PolicyConfig(objective=RateLoss(margin=a.margin, region_points=a.region_points), steps=a.steps,
+    cfg = PolicyConfig(objective=RateLoss(margin=a.margin, region_points=a.region_points, region=a.region), steps=a.steps,
                        policy_width=a.policy_width, policy_depth=a.policy_depth, metric_width=a.metric_width,
                        metric_constant=a.metric_constant, seed=a.seed, tracking=default_tracking(system.name))
     out = folder.policy(a.name)

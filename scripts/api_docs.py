@@ -23,7 +23,7 @@ SECTIONS = {
     "contractlearn.certify": ["CertifyConfig", "Certificate", "certify"],
     "contractlearn.verify": ["VerifyConfig", "Verification", "verify_policy", "ClosedLoop", "rate_bound", "enclose",
                              "Enclosure", "Partition", "SearchSettings", "bounder", "search", "Basin",
-                             "guaranteed_starts", "InvariantSet", "invariant_component"],
+                             "guaranteed_starts", "InvariantSet", "invariant_component", "ReachTubes", "close_tubes"],
     "contractlearn.envs": ["ContractLearnEnv", "policy_actor"],
     "contractlearn.export": ["export_numpy", "verify_numpy", "as_float64"],
     "contractlearn.export.onnx_graph": ["export_onnx", "verify_onnx"],

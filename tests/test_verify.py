@@ -469,11 +469,17 @@ def test_the_report_shows_the_guaranteed_starts_or_none(tmp_path):
     basin = {"volume_fraction": 2.5e-9, "box_fraction": 0.0119, "contains_region": False}
     invariant = {"volume_fraction": 0.97, "rate": 0.998, "boxes": 10, "contains_x0": True}
     doc = {"a/true": {**row, "guarantee": "every start ...", "guaranteed_starts": basin, "invariant_set": invariant,
-                      "x0_verified_fraction": 0.985}, "b/learned": row}
+                      "x0_verified_fraction": 0.985}, "b/learned": row,
+           "c/true": {**row, "guarantee": "every start in X0 ...", "x0_verified_fraction": 0.99,
+                      "guaranteed_starts": {**basin, "contains_x0": True}},
+           "d/true": {**row, "guarantee": "every start in the region ...", "guaranteed_starts":
+                      {**basin, "contains_region": True, "contains_x0": False}}}
     (tmp_path / "verification.json").write_text(json.dumps(doc))
     lines = verified_section(tmp_path)
     a_row = next(line for line in lines if line.startswith("| a/true"))
     b_row = next(line for line in lines if line.startswith("| b/learned"))
+    assert "| all of X0 |" in next(line for line in lines if line.startswith("| c/true"))
+    assert "| all of the region |" in next(line for line in lines if line.startswith("| d/true"))
     assert "| 2.5e-09 / 0.0119 |" in a_row and "every start ..." in a_row
     assert a_row.startswith("| a/true | 98.50% |") and "| 97.0% / yes |" in a_row
     assert b_row.startswith("| b/learned | 0.00% |")
@@ -658,3 +664,114 @@ def test_the_ball_inside_the_searched_partition_reaches_its_nearest_unverified_l
     assert np.all(part.verdict[kept] == VERIFIED)
     gap = np.linalg.norm(np.clip(0.0, part.lo[leaves], part.hi[leaves]), axis=1) * np.sqrt(1.01)
     assert np.all(np.isin(leaves[gap < radius * (1 - 1e-6)], kept))  # every leaf the ball meets is kept
+
+
+def test_the_metric_ball_holding_x0_carries_the_guarantee_where_x0_is_not_forward_invariant():
+    """x+ = x_r + A (x - x_r) with A = 0.3 R(0.8) (a contraction that rotates) and a constant metric. X0
+    lies off-centre about x_r, so its image leaves it: no union of its boxes is forward invariant. The
+    metric ball about the fixed point x_r that holds X0 is: its radius is the largest metric distance
+    from x_r to X0's corners (a = b and e = 0 here), it is verified whole, and so every start in X0 is
+    guaranteed."""
+    from contractlearn.policy import ContractionMetric, Policy
+    from contractlearn.systems.custom import define_system
+    from contractlearn.verify.verify import VerifyConfig, verify_policy
+    c, s = math.cos(0.8), math.sin(0.8)
+    a = 0.3 * np.array([[c, -s], [s, c]])
+    x_ref = np.array([0.05, -0.25])
+    system = define_system("rotation", lambda x, u: jnp.asarray(x_ref) + jnp.asarray(a) @ (x - jnp.asarray(x_ref)),
+                           state_box=([-2.0, -2.0], [2.0, 2.0]), control_box=([-1.0], [1.0]), x_ref=x_ref,
+                           initial_box=([0.0, -0.3], [1.0, 0.5]), discrete=True, horizon=20)
+    metric = ContractionMetric(system, constant=True, key=jax.random.PRNGKey(0))
+    policy = Policy(system, key=jax.random.PRNGKey(1))
+    theta = np.asarray(metric(jnp.zeros(2, jnp.float32)), np.float64)
+    exact = np.linalg.svd(theta @ a @ np.linalg.pinv(theta), compute_uv=False)[0]
+    assert exact < 0.9  # the metric's own rate, the same at every state
+    result, _ = verify_policy(system, None, policy, metric, dynamics="true",
+                              config=VerifyConfig(budget_s=4.0, centred_budget_s=4.0, x0_ball_budget_s=6.0, starts=16))
+    assert result.forward_invariant is False and result.invariant_set is None
+    z = lambda x: np.asarray(metric.scaling.to_scaled(jnp.asarray(x, jnp.float64)), np.float64)  # noqa: E731
+    corners = np.array([[x, y] for x in (0.0, 1.0) for y in (-0.3, 0.5)])
+    farthest = max(np.linalg.norm(theta @ (z(k) - z(x_ref))) for k in corners)
+    ball = result.x0_ball
+    assert ball["verified"] and ball["radius"] == pytest.approx(farthest, rel=1e-5)
+    assert ball["boxes"]["falsified"] == ball["boxes"]["undecided"] == 0
+    basin = result.guaranteed_starts
+    assert basin["contains_x0"] and basin["contains_region"]  # the region is X0; no ball inside X0 holds it
+    assert basin["radius"] >= farthest and basin["rate"] == pytest.approx(exact, rel=1e-6)
+    assert result.guarantee.startswith("every start in the region ")
+
+
+def test_metric_ball_points_fill_the_smallest_metric_ball_about_x_ref_that_holds_the_box():
+    """Theta = [[2, 1], [0, 1]] (2 x 2), x_r at the origin of a box [-1, 1]^2 state box: the ball's radius
+    is the largest ||Theta c|| over the corners c of [low, high], every point lies in it, and points reach
+    its edge."""
+    from contractlearn.contraction import metric_ball_points, sample_ball
+    from contractlearn.scaling import StateScaling
+    from contractlearn.systems import Box
+    theta = jnp.array([[2.0, 1.0], [0.0, 1.0]])
+    scaling = StateScaling.from_box(Box([-1.0, -1.0], [1.0, 1.0]))
+    low, high = jnp.array([-0.2, -0.1]), jnp.array([0.5, 0.3])
+    unit = sample_ball(jax.random.PRNGKey(0), (4000,), 2, 1.0)
+    pts = np.asarray(metric_ball_points(lambda x: theta, scaling, jnp.zeros(2), low, high, unit))
+    corners = np.array([[x, y] for x in (-0.2, 0.5) for y in (-0.1, 0.3)])
+    radius = np.max(np.linalg.norm(corners @ np.asarray(theta).T, axis=1))
+    assert radius == pytest.approx(math.hypot(1.3, 0.3))
+    norms = np.linalg.norm(pts @ np.asarray(theta).T, axis=1)
+    assert np.max(norms) <= radius * (1 + 1e-5) and np.max(norms) > 0.99 * radius
+    assert np.mean(norms < 0.5 * radius) == pytest.approx(0.25, abs=0.03)  # uniform: (1/2)^2 of the area
+
+
+def test_taylor_model_orbit_is_the_exact_hull_for_a_linear_map_and_holds_a_nonlinear_orbit():
+    """x+ = A x: g^k of the box c +- r is the parallelotope A^k (c +- r), whose hull is A^k c +- |A^k| r,
+    at every k. For x+ = A x + 0.1 sin(x), 4000 sampled starts stay in their bounds for 30 steps."""
+    from contractlearn.verify.taylor_model import taylor_model_orbit
+    a = np.array([[0.6, 0.3], [-0.2, 0.5]])
+    c, r = jnp.array([0.3, -0.2]), jnp.array([0.05, 0.08])
+    lo, hi = jax.jit(lambda c, r: taylor_model_orbit(lambda z: jnp.asarray(a) @ z, c, r, 12))(c, r)
+    for k in range(13):
+        ak = np.linalg.matrix_power(a, k)
+        np.testing.assert_allclose(lo[k], ak @ c - np.abs(ak) @ r, atol=1e-12)
+        np.testing.assert_allclose(hi[k], ak @ c + np.abs(ak) @ r, atol=1e-12)
+    f = lambda z: jnp.asarray(a) @ z + 0.1 * jnp.sin(z)  # noqa: E731
+    lo, hi = jax.jit(lambda c, r: taylor_model_orbit(f, c, r, 30))(c, r)
+    pts = c + r * (2 * jax.random.uniform(jax.random.PRNGKey(0), (4000, 2), F64) - 1)
+    for k in range(31):
+        assert np.all(pts >= lo[k]) and np.all(pts <= hi[k])
+        pts = jax.vmap(f)(pts)
+    assert float(np.max(hi[30] - lo[30])) < 1e-5  # the orbit contracts, and so does its enclosure
+
+
+def test_reach_tubes_carry_every_start_of_x0_into_the_guaranteed_ball():
+    """The rotating contraction of the test above, with x_r near X0's corner, and the metric ball that holds
+    X0 not searched: the guaranteed ball lies inside X0 and is small, so only the tubes can carry X0. They
+    close for every cell, every sampled start of X0 lies in the ball after the steps they report, and it
+    does not yet one step earlier for some start (the linear orbit's hull is exact)."""
+    from contractlearn.policy import ContractionMetric, Policy
+    from contractlearn.systems.custom import define_system
+    from contractlearn.verify.verify import VerifyConfig, verify_policy
+    c, s = math.cos(0.8), math.sin(0.8)
+    a = 0.3 * np.array([[c, -s], [s, c]])
+    x_ref = np.array([0.05, -0.25])
+    step = lambda x, u: jnp.asarray(x_ref) + jnp.asarray(a) @ (x - jnp.asarray(x_ref))  # noqa: E731
+    system = define_system("rotation", step, state_box=([-2.0, -2.0], [2.0, 2.0]), control_box=([-1.0], [1.0]),
+                           x_ref=x_ref, initial_box=([0.0, -0.3], [1.0, 0.5]), discrete=True, horizon=20)
+    metric = ContractionMetric(system, constant=True, key=jax.random.PRNGKey(0))
+    policy = Policy(system, key=jax.random.PRNGKey(1))
+    result, _ = verify_policy(system, None, policy, metric, dynamics="true",
+                              config=VerifyConfig(budget_s=4.0, centred_budget_s=4.0, x0_ball_budget_s=0.0,
+                                                  tube_budget_s=30.0, starts=16))
+    basin, tubes = result.guaranteed_starts, result.reach_tubes
+    assert not basin["contains_x0"] and result.x0_ball is None
+    assert tubes["holds_x0"] and tubes["closed_fraction"] == pytest.approx(1.0) and tubes["cells_open"] == 0
+    assert tubes["steps"] >= 1 and result.guarantee.startswith("every start in X0 reaches")
+    theta = np.asarray(metric(jnp.zeros(2, jnp.float32)), np.float64)
+    lt = np.linalg.cholesky(theta.T @ theta).T
+    zs = np.asarray(system.initial_box.sample(jax.random.PRNGKey(2), 4000), np.float64)
+    zs = np.concatenate([zs, np.array([[x, y] for x in (0.0, 1.0) for y in (-0.3, 0.5)])])
+    scaled = lambda x: np.asarray(metric.scaling.to_scaled(jnp.asarray(x, F64)), np.float64)  # noqa: E731
+    dist = lambda x: np.linalg.norm((scaled(x) - np.asarray(basin["centre"])) @ lt.T, axis=1)  # noqa: E731
+    for _ in range(tubes["steps"] - 1):
+        zs = (x_ref + (zs - x_ref) @ a.T)
+    assert np.max(dist(zs)) > basin["radius"]  # one step short, some start is still outside
+    zs = (x_ref + (zs - x_ref) @ a.T)
+    assert np.all(dist(zs) <= basin["radius"])

@@ -53,6 +53,24 @@ def sample_ball(key, shape: tuple[int, ...], n: int, radius: float) -> jax.Array
     return direction * r
 
 
+def metric_ball_points(metric: ContractionMetric, scaling: StateScaling, x_ref, low, high, unit) -> jax.Array:
+    """Points (system units) of the smallest metric ball about x_r that holds the box ``[low, high]``:
+    ``{z : ||Theta(x_r) (z - z_r)|| <= R}`` in scaled coordinates, R the largest over the box's corners
+    (the norm is convex). ``unit``: points in the unit ball, mapped by ``R L^-T`` with ``L L^T =
+    Theta(x_r)^T Theta(x_r)``. This is the set whose verification carries a guarantee for every start in
+    the box (:mod:`contractlearn.verify.basin`); X0 itself is not forward invariant. No gradient flows
+    through the points."""
+    theta = jax.lax.stop_gradient(metric(x_ref))
+    z_ref = scaling.to_scaled(x_ref)
+    n = z_ref.shape[0]
+    corners = jnp.asarray(np.array(np.meshgrid(*[[0.0, 1.0]] * n, indexing="ij")).reshape(n, -1).T, z_ref.dtype)
+    lo, hi = scaling.to_scaled(jnp.asarray(low, z_ref.dtype)), scaling.to_scaled(jnp.asarray(high, z_ref.dtype))
+    radius = jnp.max(jnp.linalg.norm((lo + corners * (hi - lo) - z_ref) @ theta.T, axis=1))
+    chol = jnp.linalg.cholesky(theta.T @ theta)
+    v = jax.scipy.linalg.solve_triangular(chol.T, unit.T, lower=False).T
+    return jax.lax.stop_gradient(scaling.from_scaled(z_ref + radius * v))
+
+
 def closed_loop(dynamics: LearnedDynamics, policy: Policy):
     """g(x) = f'(x, u(x)), the closed-loop learned model."""
     return lambda x: dynamics(x, policy(x))
@@ -149,15 +167,16 @@ class PolicyObjective(Strategy):
 
     @abc.abstractmethod
     def loss(self, policy, metric, dynamics, scaling: StateScaling, z_ref, x_data, x0s, dz,
-             config: "PolicyConfig", x_focus=None) -> tuple[jax.Array, dict[str, jax.Array]]:
+             config: "PolicyConfig", x_focus=None, x_region=None) -> tuple[jax.Array, dict[str, jax.Array]]:
         """``(loss, info)`` for one batch; ``x_focus``, where given, are points drawn from the verifier's
-        focus set (:func:`train_policy`'s ``refocus``)."""
+        focus set (:func:`train_policy`'s ``refocus``); ``x_region``, where given, the step's starts of
+        the counterexample search (default the starts in X0)."""
 
 
 class ContractionObjective(PolicyObjective):
     """A contraction penalty on D' plus alpha L_tr; members differ in the penalty only."""
 
-    def loss(self, policy, metric, dynamics, scaling, z_ref, x_data, x0s, dz, config, x_focus=None):
+    def loss(self, policy, metric, dynamics, scaling, z_ref, x_data, x0s, dz, config, x_focus=None, x_region=None):
         g = closed_loop(dynamics, policy)
         angles = angles_of(dynamics)
         traj = jax.vmap(lambda x: tracking_rollout(dynamics, policy, x, config.k))(x0s)
@@ -166,7 +185,8 @@ class ContractionObjective(PolicyObjective):
         l_u = jnp.mean(after - before)
         info = {"L_u": l_u, "L_tr": l_tr, "frac_C_neg": jnp.mean(after < before)}
         rates = lambda xs, chunk: contraction_rates(metric, g, scaling, xs, chunk)  # noqa: E731
-        search = lambda k, steps, size: falsify(metric, g, scaling, x0s[:k], steps, size)  # noqa: E731
+        starts = x0s if x_region is None else x_region
+        search = lambda k, steps, size: falsify(metric, g, scaling, starts[:k], steps, size)  # noqa: E731
         penalty = self.penalty(l_u, after, before, rates, x_data, info, search, x_focus)
         return penalty + config.alpha * l_tr, info
 
@@ -225,6 +245,10 @@ class RateLoss(ContractionObjective):
     is mostly away from them, and there the plain variant's rho is above 1 far more often
     (docs/certificate.md). Everything here runs on the learned model.
 
+    ``region``: where those starts are drawn. ``"x0"``: X0. ``"x0_ball"``: the smallest metric ball about
+    x_r (the current metric at x_r) that holds X0 (:func:`metric_ball_points`). A guarantee for every start
+    in X0 needs rho below 1 on such a ball, not on X0 alone, since trajectories leave X0 on their way in.
+
     Verifier-guided (:func:`train_policy` with ``refocus``): the hinge also at ``focus_points`` points
     per step drawn from the verifier's focus set, the centres of the boxes it could not verify.
     """
@@ -237,6 +261,11 @@ class RateLoss(ContractionObjective):
     ascent_steps: int = 4
     ascent_size: float = 0.02
     focus_points: int = 64
+    region: Literal["x0", "x0_ball"] = "x0"
+
+    def __post_init__(self):
+        if self.region not in ("x0", "x0_ball"):
+            raise ValueError(f"RateLoss.region must be 'x0' or 'x0_ball', got {self.region!r}")
 
     def penalty(self, l_u, after, before, rates, x_data, info, search, focus=None):
         rho = rates(x_data[: self.points], self.chunk)
@@ -268,7 +297,7 @@ class TrackingOnly(PolicyObjective):
     def resolved(self, dt: float) -> "TrackingOnly":
         return self if self.horizon is not None else dataclasses.replace(self, horizon=steps_in(ABLATION_TIME_S, dt))
 
-    def loss(self, policy, metric, dynamics, scaling, z_ref, x_data, x0s, dz, config, x_focus=None):
+    def loss(self, policy, metric, dynamics, scaling, z_ref, x_data, x0s, dz, config, x_focus=None, x_region=None):
         h = self.horizon
         traj = jax.vmap(lambda x: tracking_rollout(dynamics, policy, x, h))(x0s)
         err = scaled_error(scaling, traj, z_ref, angles_of(dynamics))
@@ -346,10 +375,12 @@ def _with_trainable(policy, metric, trainable):
     return policy, metric
 
 
-def policy_losses(params, dynamics, system_scaling, z_ref, x_data, x0s, dz, config: PolicyConfig, x_focus=None):
+def policy_losses(params, dynamics, system_scaling, z_ref, x_data, x0s, dz, config: PolicyConfig, x_focus=None,
+                  x_region=None):
     """The training loss and its parts for one batch. Returns ``(loss, info)``."""
     policy, metric = params
-    return config.objective.loss(policy, metric, dynamics, system_scaling, z_ref, x_data, x0s, dz, config, x_focus)
+    return config.objective.loss(policy, metric, dynamics, system_scaling, z_ref, x_data, x0s, dz, config, x_focus,
+                                 x_region)
 
 
 def _initial_state(system, config: PolicyConfig, opt) -> tuple[_State, jax.Array]:
@@ -392,7 +423,8 @@ def _step_function(system, config: PolicyConfig, opt, batch: int):
     Y from X0 (and, with ``focus``, the objective's ``focus_points`` rows of it). Pure in its arguments,
     so a batch of seeds is its ``vmap``."""
     scaling = StateScaling.from_box(system.state_box)
-    z_ref = scaling.to_scaled(jnp.asarray(system.x_ref, DTYPE))
+    x_ref = jnp.asarray(system.x_ref, DTYPE)
+    z_ref = scaling.to_scaled(x_ref)
     x0_low = jnp.asarray(system.initial_box.low, DTYPE)
     x0_high = jnp.asarray(system.initial_box.high, DTYPE)
 
@@ -406,10 +438,14 @@ def _step_function(system, config: PolicyConfig, opt, batch: int):
         if focus is not None:  # its own key, so that a run without a focus set draws what it always drew
             pick = jax.random.randint(jax.random.fold_in(k, 1), (config.objective.focus_points,), 0, focus.shape[0])
             x_focus = focus[pick]
+        x_region = None
+        if getattr(config.objective, "region", "x0") == "x0_ball":  # its own key, as for the focus set
+            unit = sample_ball(jax.random.fold_in(k, 2), (config.objective.region_points,), system.n, 1.0)
+            x_region = metric_ball_points(st.metric, scaling, x_ref, x0_low, x0_high, unit)
 
         def loss_of(trainable):
             return policy_losses(_with_trainable(st.policy, st.metric, trainable), dynamics, scaling, z_ref,
-                                 data[idx], x0s, dz, config, x_focus)
+                                 data[idx], x0s, dz, config, x_focus, x_region)
 
         trainable = _trainable(st.policy, st.metric)
         (loss, info), grads = eqx.filter_value_and_grad(loss_of, has_aux=True)(trainable)

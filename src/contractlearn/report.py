@@ -210,8 +210,10 @@ def verified_section(folder: Path) -> list[str]:
     for key, v in doc.items():
         visited = "-" if v.get("visited_in_verified") is None else f"{v['visited_in_verified']:.1%}"
         basin = v.get("guaranteed_starts")
-        starts = "none" if basin is None else ("all of X0" if basin["contains_region"] else
-                                                f"{basin.get('volume_fraction', float('nan')):.3g} / {basin['box_fraction']:.3g}")
+        holds_x0 = basin is not None and basin.get("contains_x0", basin["contains_region"])  # older files: region X0
+        starts = "none" if basin is None else ("all of X0" if holds_x0 else "all of the region" if basin["contains_region"]
+                                                else f"{basin.get('volume_fraction', float('nan')):.3g} / "
+                                                     f"{basin['box_fraction']:.3g}")
         inv = v.get("invariant_set")
         invariant = "none" if inv is None else f"{inv['volume_fraction']:.1%} / {'yes' if inv['contains_x0'] else 'no'}"
         lines.append(f"| {key} | {v.get('x0_verified_fraction', v['verified_fraction']):.2%} | "
@@ -219,8 +221,9 @@ def verified_section(folder: Path) -> list[str]:
                      f"{starts} | {invariant} | {visited} | {v['guarantee'] or 'none'} |")
     return lines + ["", "Falsified and undecided shares, and the boxes at x_r, are of the region verified (X0 unless "
                     "given); boxes at x_r are fractions of its half-widths. The guaranteed starts are a ball inside a "
-                    "verified box from which every trajectory provably converges; the forward-invariant set is a union "
-                    "of verified boxes that g maps into itself (docs/certificate.md).", ""]
+                    "verified set (a box, or a metric ball about x_r that may reach beyond X0) from which every trajectory "
+                    "provably converges; the forward-invariant set is a union of verified boxes that g maps into itself "
+                    "(docs/certificate.md).", ""]
 
 
 def _equilibrium_text(eq: dict) -> list[str]:

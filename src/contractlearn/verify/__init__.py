@@ -6,6 +6,7 @@
 * :mod:`.branch`: branch and bound over a region;
 * :mod:`.basin`: the ball of starts a verified box guarantees to converge;
 * :mod:`.invariance`: the forward-invariant union of verified boxes, and the starts it guarantees;
+* :mod:`.reach`: tubes of Taylor models over many steps that carry X0 into the guaranteed ball;
 * :mod:`.verify`: the command's driver and its typed result;
 * :mod:`.feedback`: the verifier's unverified boxes as a focus set for training.
 """
@@ -15,10 +16,11 @@ from .branch import Partition, SearchSettings, bounder, search
 from .enclosure import Enclosure, UnsupportedOperation, enclose
 from .feedback import FocusReport, verifier_focus
 from .invariance import InvariantSet, invariant_component
+from .reach import ReachTubes, close_tubes
 from .rate import BoxBound, ClosedLoop, mean_value_rate_bound, rate_bound, taylor_rate_bound
 from .verify import Verification, VerifyConfig, verify_policy
 
 __all__ = ["Basin", "BoxBound", "ClosedLoop", "Enclosure", "FocusReport", "InvariantSet", "Partition",
-           "SearchSettings", "UnsupportedOperation", "Verification", "VerifyConfig", "bounder", "enclose",
-           "guaranteed_starts", "invariant_component", "mean_value_rate_bound", "rate_bound", "search",
+           "ReachTubes", "SearchSettings", "UnsupportedOperation", "Verification", "VerifyConfig", "bounder",
+           "close_tubes", "enclose", "guaranteed_starts", "invariant_component", "mean_value_rate_bound", "rate_bound", "search",
            "taylor_rate_bound", "verifier_focus", "verify_policy"]

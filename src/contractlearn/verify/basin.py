@@ -65,6 +65,7 @@ class Basin:
     box_fraction: float       # the largest box z_r +- t h inside that ball: t (h, the region's half-widths)
     volume_fraction: float    # the ball's volume over the region's (the ball lies inside S, S inside the region)
     contains_region: bool     # every vertex of the region (hence the region) lies in the ball
+    contains_x0: bool | None = None  # likewise for X0 (None: not asked)
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
@@ -203,13 +204,39 @@ def estimate_fixed_point(loop: ClosedLoop, z_ref, point_map=None, iterate=None,
     return FixedPointEstimate(lt, p, e)
 
 
+def x0_ball_radius(loop: ClosedLoop, estimate: FixedPointEstimate, z_ref, x0_lo, x0_hi, beta: float,
+                   rounds: int = 3) -> float:
+    """The radius of an E-ball about ``z_ref`` whose verification (every leaf meeting it verified with rho
+    <= ``beta``) makes :func:`guaranteed_starts` cover the box ``[x0_lo, x0_hi]`` (scaled): the module's
+    r must reach X0's farthest corner from p, so the ball needs ``(b / a) max ||c - p||_E + D + ||p -
+    z_ref||_E``. a and b are enclosed over the ball's bounding box, which depends on the radius, hence
+    ``rounds`` passes (exact at once for a constant metric). A slightly smaller ratio b / a on the
+    verified leaves only helps."""
+    lt, p, e = estimate.lt, estimate.p, estimate.e
+    z_ref = np.asarray(z_ref, np.float64)
+    reach = np.linalg.norm(np.linalg.inv(lt), axis=1)
+    far = _max_norm_over_box(lt, 0.5 * (x0_lo + x0_hi) - p, 0.5 * (x0_hi - x0_lo))
+    offset = float(np.linalg.norm(lt @ (p - z_ref)))
+    ratio = 1.0
+    for _ in range(rounds):
+        radius = (ratio * (far + e / (1.0 - beta)) + offset) * (1 + 1e-6)
+        a, b = metric_bounds(loop, lt, (z_ref - radius * reach)[None], (z_ref + radius * reach)[None])
+        if not (a > 0 and np.isfinite(b)):
+            return float("inf")
+        if b / a <= ratio:
+            break
+        ratio = b / a
+    return (ratio * (far + e / (1.0 - beta)) + offset) * (1 + 1e-6)
+
+
 def guaranteed_starts(loop: ClosedLoop, part: Partition, z_ref, region_lo, region_hi, ball: float | None = None,
-                      estimate: FixedPointEstimate | None = None) -> Basin | None:
+                      estimate: FixedPointEstimate | None = None, x0=None) -> Basin | None:
     """The ball of guaranteed starts inside S, every box of which must be verified (``part.bound`` holds
     each leaf's bound on rho). S is ``part``'s root box, or with ``ball`` the E-ball of that radius about
     ``z_ref`` (the leaves that meet it, as :func:`largest_verified_ball` leaves them). None where the
     argument does not close (D >= R_p). ``estimate``: :func:`estimate_fixed_point` (computed here by
-    default), the same for every S of one closed loop."""
+    default), the same for every S of one closed loop. ``x0``: ``(lo, hi)`` of X0 (scaled), to say whether
+    the ball holds it."""
     leaves = part.leaves
     if ball is not None:
         leaves = leaves[part.verdict[leaves] != OUTSIDE]
@@ -241,10 +268,12 @@ def guaranteed_starts(loop: ClosedLoop, part: Partition, z_ref, region_lo, regio
     t = max(0.0, (r - float(np.linalg.norm(lt @ (z_ref - p)))) / unit)
     centre_r = 0.5 * (np.asarray(region_hi) + np.asarray(region_lo))
     contains = _max_norm_over_box(lt, centre_r - p, h) <= r
+    holds_x0 = None if x0 is None else bool(
+        _max_norm_over_box(lt, 0.5 * (np.asarray(x0[0]) + np.asarray(x0[1])) - p, 0.5 * (np.asarray(x0[1]) - np.asarray(x0[0]))) <= r)
     n = len(h)
     log_ball = n * np.log(r) + 0.5 * n * np.log(np.pi) - gammaln(0.5 * n + 1) - np.linalg.slogdet(lt)[1]
     volume = float(np.exp(log_ball - np.sum(np.log(2 * h))))
     return Basin(rate=beta, metric_low=a, metric_high=b, centre=p.tolist(),
                  centre_offset=float(np.linalg.norm(lt @ (p - z_ref))), step_at_centre=e, fixed_point_within=d,
                  radius=r, box_fraction=float(t), volume_fraction=min(volume, 1.0),
-                 contains_region=bool(contains))
+                 contains_region=bool(contains), contains_x0=holds_x0)

@@ -50,6 +50,10 @@ def verify(
                              "through the closed loop) or mean-value (interval Jacobians; docs/certificate.md)"),
     taylor: Optional[bool] = typer.Option(None, "--taylor/--no-taylor", help="with --form mean-value: also bound rho "
                                           "by the second-order form; default: on the learned loop only"),
+    x0_ball_budget_s: float = typer.Option(120.0, min=0.0, help="seconds for the metric ball about x_r that, "
+                                           "verified whole, guarantees every start in X0 (0: skip)"),
+    tube_budget_s: float = typer.Option(120.0, min=0.0, help="seconds for the reach tubes that carry X0 into the "
+                                        "guaranteed ball through verified boxes (0: skip)"),
 ):
     """Verify contraction soundly: bound rho over boxes of a region, split until verified or falsified."""
     from .._io import write_json, write_npz
@@ -71,7 +75,8 @@ def verify(
     pol, met, _ = folder.load_policy(policy, system)
     if met is None:
         raise InputError(folder.policy(policy) / "policy.json", "metric", "this policy has no contraction metric")
-    cfg = VerifyConfig(beta=beta, budget_s=budget_s, batch=batch, taylor=taylor, taylor_model=form == "taylor-model")
+    cfg = VerifyConfig(beta=beta, budget_s=budget_s, batch=batch, taylor=taylor, taylor_model=form == "taylor-model",
+                       x0_ball_budget_s=x0_ball_budget_s, tube_budget_s=tube_budget_s)
     with progress_bar() as bar:
         task = bar.add_task(f"verify {policy} ({dynamics})", total=budget_s, info="compiling")
         result, part = verify_policy(
@@ -98,6 +103,19 @@ def verify(
     console.print("forward-invariant union of verified boxes about x_r: " + (
         "none" if inv is None else f"{inv['volume_fraction']:.2%} of the region ({inv['boxes']} boxes, rate "
                                    f"{inv['rate']:.4f}), {'holding' if inv['contains_x0'] else 'not holding'} X0"))
+    xb = result.x0_ball
+    if xb is not None:
+        console.print(f"metric ball about x_r that would carry X0's guarantee (radius {xb['radius']:.3g}): "
+                      + ("verified whole" if xb["verified"] else
+                         "not verified whole" + (f" ({xb['boxes']['verified']} verified, {xb['boxes']['falsified']} "
+                                                 f"falsified, {xb['boxes']['undecided']} undecided boxes)"
+                                                 if xb["boxes"] else " (no finite metric bounds)"))
+                      + f", {xb['time_s']:.0f} s")
+    tubes = result.reach_tubes
+    if tubes is not None:
+        console.print(f"reach tubes from X0 into the guaranteed ball: {tubes['closed_fraction']:.2%} of X0 closed "
+                      f"({tubes['cells_closed']} cells closed, {tubes['cells_open']} open; within {tubes['steps']} "
+                      f"steps; {tubes['bounded_boxes']} tube boxes bounded anew), {tubes['time_s']:.0f} s")
     if result.visited_in_verified is not None:
         console.print(f"true closed-loop states (starts in X0, every step) in verified boxes: "
                       f"{result.visited_in_verified:.1%}")

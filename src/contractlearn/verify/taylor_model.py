@@ -39,7 +39,7 @@ from .enclosure import _Interpreter
 from .ranges import ELEMENTWISE, _candidates_range, _cos_range, _sin_range, pow_range
 from .values import F64, INF, Tri, UnsupportedOperation
 
-__all__ = ["TaylorModel", "taylor_models", "THIRD"]
+__all__ = ["TaylorModel", "taylor_models", "taylor_model_orbit", "THIRD"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -307,3 +307,25 @@ def taylor_models(fn: Callable, center, radius) -> Any:
     outs = [o if isinstance(o, TaylorModel) else interp.lift(o) for o in outs]
     return jax.tree_util.tree_unflatten(out_tree, outs)
 
+
+
+def taylor_model_orbit(fn: Callable, center, radius, steps: int) -> tuple[jax.Array, jax.Array]:
+    """Bounds ``(lo, hi)``, each ``[steps + 1, n]``, on ``fn^k(x)`` for every x in the box ``center +-
+    radius`` and k = 0 .. steps: the Taylor model of fn^k, a polynomial in the same delta, is fn's jaxpr run
+    on that of fn^(k-1). Composing the models, not boxes, keeps the box's own shape to second order: a box
+    put back in at each step would grow by the wrapping of every step (1.2 to 2.7 times a box's width per
+    step on the double pendulum, docs/certificate.md). ``fn`` maps ``[n]`` to ``[n]``."""
+    center = jnp.asarray(center, F64)
+    radius = jnp.asarray(radius, F64)
+    closed = jax.make_jaxpr(fn)(jax.ShapeDtypeStruct(center.shape, F64))
+    n = center.shape[0]
+    x = TaylorModel(center, center - radius, center + radius, jnp.eye(n, dtype=F64), jnp.zeros((n, n, n), F64),
+                    jnp.zeros(n, F64))
+    interp = _TMInterpreter(radius)
+
+    def body(t, _):
+        out = interp.run(closed.jaxpr, closed.consts, [t])[0]
+        out = out if isinstance(out, TaylorModel) else interp.lift(out, (n,))
+        return out, (out.lo, out.hi)
+    _, (lo, hi) = jax.lax.scan(body, x, None, length=steps)
+    return jnp.concatenate([x.lo[None], lo]), jnp.concatenate([x.hi[None], hi])

@@ -9,9 +9,12 @@ The guarantee is printed only when it holds. When every box of the region is ver
 maps into itself (checked soundly, with the same enclosures of g), every trajectory from the region
 converges. When the verified boxes hold a forward-invariant union about x_r that contains X0
 (:mod:`.invariance`), every trajectory from X0 converges. Otherwise :mod:`.basin` looks for a ball of
-starts inside a wholly verified set (the region, the largest verified box centred at x_r, or the largest
-verified metric ball about x_r) whose trajectories provably stay in that set, and so converge to the
-closed loop's one fixed point there, exponentially (docs/certificate.md).
+starts inside a wholly verified set (the region, the largest verified box centred at x_r, the largest
+verified metric ball about x_r, or the metric ball about x_r that holds X0, searched on its own and
+reaching beyond the region where it must) whose trajectories provably stay in that set, and so converge
+to the closed loop's one fixed point there, exponentially (docs/certificate.md). Last, :mod:`.reach`
+bounds the orbits of cells of X0 over many steps: when each reaches that ball through verified boxes,
+every start in X0 converges.
 """
 
 from __future__ import annotations
@@ -27,10 +30,13 @@ import numpy as np
 from ..config import FrozenConfig
 from ..contraction import contraction_rate
 from ..policy import cast_floats
-from .basin import Basin, ball_in_partition, estimate_fixed_point, guaranteed_starts, largest_verified_ball
-from .branch import FALSIFIED, UNDECIDED, VERIFIED, Partition, SearchSettings, bounder, largest_whole, padded, search
+from .basin import (Basin, ball_in_partition, estimate_fixed_point, guaranteed_starts, largest_verified_ball,
+                    meets_ball, x0_ball_radius)
+from .branch import (FALSIFIED, OUTSIDE, UNDECIDED, VERIFIED, Partition, SearchSettings, bounder, largest_whole,
+                     padded, search)
 from .enclosure import UnsupportedOperation
 from .invariance import invariant_component
+from .reach import close_tubes, orbit_bounder
 from .rate import ClosedLoop
 
 
@@ -47,6 +53,13 @@ class VerifyConfig(FrozenConfig):
     counterexamples: int = 20   # the worst ones kept (largest rho at a falsified box's centre)
     starts: int = 256           # closed-loop starts in X0 for "where the robot goes" (true dynamics)
     centred_budget_s: float = 60.0  # the search for the largest verified box centred at x_r (and again for the ball)
+    #: the search of the metric ball about x_r that, verified whole, carries the guarantee for every start
+    #: in X0 (verify/basin.py); it reaches beyond X0, since trajectories from X0 leave it. 0: not searched
+    x0_ball_budget_s: float = 120.0
+    #: the reach tubes that carry every cell of X0 into the guaranteed ball (verify/reach.py): seconds, and
+    #: steps of each tube (None: the system's horizon). 0 s: not searched
+    tube_budget_s: float = 120.0
+    tube_steps: int | None = None
     #: also bound rho by the second-order (Taylor) form, and keep the smaller bound (verify/rate.py).
     #: None: on the learned closed loop only. On the double pendulum's true loop (RK4 substeps, third
     #: derivatives enclosed) it compiled in 513 s against 148 s here, too long for a 15-minute run.
@@ -77,6 +90,11 @@ class Verification:
     x0_verified_fraction: float         # the share of X0's volume in verified boxes (the region may be larger)
     guarantee: str | None
     guaranteed_starts: dict[str, Any] | None  # the ball of starts that provably converge (verify/basin.py)
+    #: the search of the metric ball that would carry X0's guarantee: its radius (E-norm, scaled), whether
+    #: it was verified whole, its box counts and time; None where not searched
+    x0_ball: dict[str, Any] | None
+    #: the reach tubes from X0 into the guaranteed ball (verify/reach.py); None where not searched
+    reach_tubes: dict[str, Any] | None
     visited_in_verified: float | None   # true closed loop from X0, every step; None without true dynamics
     time_s: dict[str, float]
     config: dict[str, Any]
@@ -169,8 +187,24 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
     ball, ball_part = largest_verified_ball(step, loop, z_ref, lo, hi, settings, config.centred_budget_s,
                                             lt=estimate.lt)
     within, within_part = ball_in_partition(part, estimate.lt, z_ref)
-    basin = _best_basin(loop, [(part if all_verified else None, None), (centred_part, None), (ball_part, ball),
-                               (within_part, within)], z_ref, lo, hi, estimate)
+    candidates = [(part if all_verified else None, None), (centred_part, None), (ball_part, ball),
+                  (within_part, within)]
+    x0_ball = None
+    if guarantee is None and config.x0_ball_budget_s > 0:
+        x0_ball, x0_part = _search_x0_ball(step, loop, estimate, z_ref, x0_lo, x0_hi, settings, config)
+        candidates.append((x0_part, x0_ball["radius"]))
+    basin = _best_basin(loop, candidates, z_ref, lo, hi, estimate, x0=(x0_lo, x0_hi))
+    tubes = None
+    if guarantee is None and basin is not None and not basin.contains_x0 and config.tube_budget_s > 0:
+        steps = config.tube_steps or int(getattr(system, "horizon", 100))
+        tubes = close_tubes(orbit_bounder(loop, steps), step, part, basin, estimate.lt, x0_lo, x0_hi, beta=config.beta,
+                            batch=batch, budget_s=config.tube_budget_s,
+                            cells_per_axis=max(1, round(256 ** (1.0 / system.n))))
+        if tubes.holds_x0:
+            guarantee = (f"every start in X0 reaches, on the {dynamics} closed loop, the ball of guaranteed starts "
+                         f"within {tubes.steps} steps, along boxes where rho <= {tubes.rate:.4f} is verified, and "
+                         f"converges to its one fixed point there, exponentially at rate {tubes.rate:.4f} per step; "
+                         f"X0's trajectories form a forward-invariant set on which rho <= {tubes.rate:.4f}")
     if guarantee is None and basin is not None:
         guarantee = basin_statement(basin, dynamics)
 
@@ -193,7 +227,8 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
                "undecided": int(np.sum(verdicts == UNDECIDED))},
         counterexamples=counter, forward_invariant=invariant, invariant_set=invariant_set,
         x0_verified_fraction=_verified_share_of(part, x0_lo, x0_hi), guarantee=guarantee,
-        guaranteed_starts=None if basin is None else basin.to_json(), visited_in_verified=visited,
+        guaranteed_starts=None if basin is None else basin.to_json(), x0_ball=x0_ball,
+        reach_tubes=None if tubes is None else tubes.to_json(), visited_in_verified=visited,
         time_s={**timing, "total_s": time.perf_counter() - t0},
         config=config.replace(taylor=taylor, batch=batch).to_json())  # as run: the defaults resolved
     return result, part
@@ -213,6 +248,28 @@ def largest_centred_box(step, z_ref, lo, hi, settings: SearchSettings, budget_s:
     return largest_whole(attempt, float(np.min(np.minimum(z_ref - lo, hi - z_ref) / h)), steps)
 
 
+def _search_x0_ball(step, loop, estimate, z_ref, x0_lo, x0_hi, settings: SearchSettings, config: VerifyConfig):
+    """Branch and bound over the E-ball of :func:`~contractlearn.verify.basin.x0_ball_radius`. Returns its
+    summary and its partition where every leaf meeting the ball was verified (else None)."""
+    t0 = time.perf_counter()
+    radius = x0_ball_radius(loop, estimate, z_ref, x0_lo, x0_hi, config.beta)
+    summary = {"radius": radius, "verified": False, "boxes": {}, "time_s": 0.0}
+    if not np.isfinite(radius):
+        return summary, None
+    reach = np.linalg.norm(np.linalg.inv(estimate.lt), axis=1)
+    each = dataclasses.replace(settings, budget_s=config.x0_ball_budget_s)
+    part, _ = search(step, z_ref - radius * reach, z_ref + radius * reach, each,
+                     keep=meets_ball(estimate.lt, z_ref, radius))
+    leaves = part.leaves
+    verdicts = part.verdict[leaves]
+    inside = verdicts[verdicts != OUTSIDE]
+    whole = bool(inside.size and np.all(inside == VERIFIED))
+    summary.update(verified=whole, time_s=time.perf_counter() - t0,
+                   boxes={name: int(np.sum(inside == v)) for name, v in
+                          (("verified", VERIFIED), ("falsified", FALSIFIED), ("undecided", UNDECIDED))})
+    return summary, part if whole else None
+
+
 def _point_map(step, batch: int):
     """g at a point as the compiled bound encloses it, at zero radius: no second compilation."""
     def point_map(z):
@@ -221,18 +278,20 @@ def _point_map(step, batch: int):
     return point_map
 
 
-def _best_basin(loop, parts, z_ref, lo, hi, estimate) -> Basin | None:
+def _best_basin(loop, parts, z_ref, lo, hi, estimate, x0=None) -> Basin | None:
     """The largest guaranteed ball of starts over the candidate sets S: (wholly verified partition, None) for
-    its root box, (partition, radius) for the verified E-ball of that radius about x_r."""
-    found = [guaranteed_starts(loop, p, z_ref, lo, hi, ball=radius, estimate=estimate)
+    its root box, (partition, radius) for the verified E-ball of that radius about x_r. A ball that holds
+    X0 comes first."""
+    found = [guaranteed_starts(loop, p, z_ref, lo, hi, ball=radius, estimate=estimate, x0=x0)
              for p, radius in parts if p is not None]
     found = [b for b in found if b is not None]
-    return max(found, key=lambda b: b.radius) if found else None
+    return max(found, key=lambda b: (bool(b.contains_x0), b.radius)) if found else None
 
 
 def basin_statement(basin: Basin, dynamics: str) -> str:
     """The guarantee a :class:`Basin` carries, in words."""
     where = ("every start in the region" if basin.contains_region else
+             "every start in X0" if basin.contains_x0 else
              f"every start in the box x_r +- {basin.box_fraction:.3g} of the region's half-widths")
     return (f"{where} (and in the metric ball of radius {basin.radius:.3g} about the fixed point, "
             f"{basin.volume_fraction:.3g} of the region's volume) converges, on "
