@@ -6,9 +6,10 @@
 Each DIR is a ``contractlearn train`` output folder (policy.eqx, policy.json, train.jsonl) trained on the
 run's data and model (time each `train` to compare at equal training time). For each: the share of 4096 uniform states of X0 where rho < 1
 on the learned and on the true closed loop (sampled); tracking on the true dynamics from the study's
-256 starts (stabilised share, mean RMSE, median converged error); and ``verify`` on the learned loop (the second-order
-bound, ``--budget-s`` of branch and bound): the verified share of X0 and the largest verified box
-centred at x_r. Writes one JSON file.
+256 starts (stabilised share, mean RMSE, median converged error); and ``verify`` on the learned loop (the default
+bound, ``--budget-s`` of branch and bound and as much for the centred box): the verified share of X0, the largest
+verified box centred at x_r, the verified volume (the larger of the two, as a share of X0's) and the guaranteed
+starts. Writes one JSON file.
 """
 
 from __future__ import annotations
@@ -63,10 +64,18 @@ if __name__ == "__main__":
             continue
         t0 = time.perf_counter()
         result, _ = verify_policy(system, model, pol, met, dynamics="learned",
-                                  config=VerifyConfig(budget_s=a.budget_s, centred_budget_s=a.budget_s))
+                                  config=VerifyConfig(budget_s=a.budget_s, centred_budget_s=a.budget_s,
+                                                      x0_ball_budget_s=0.0))
+        basin = result.guaranteed_starts
+        # the verified volume, as a share of X0's: the verified leaves of the search, or the centred box
+        # z_r +- s h verified whole (s^n of X0's volume), whichever is larger; both are verified sets
+        centred_volume = result.largest_centred_box ** system.n
         row.update(verified_fraction=result.verified_fraction, falsified_fraction=result.falsified_fraction,
-                   largest_centred_box=result.largest_centred_box, boxes=result.boxes,
-                   verify_s=time.perf_counter() - t0)
+                   largest_centred_box=result.largest_centred_box, centred_box_volume_fraction=centred_volume,
+                   verified_volume_fraction=max(result.verified_fraction, centred_volume),
+                   guaranteed_box=None if basin is None else basin["box_fraction"],
+                   guaranteed_volume_fraction=None if basin is None else basin["volume_fraction"],
+                   boxes=result.boxes, verify_s=time.perf_counter() - t0)
         rows[name] = row
         print(name, json.dumps(row), flush=True)
     write_json(a.out, {"run": str(a.run), "budget_s": a.budget_s, "policies": rows})

@@ -50,9 +50,9 @@ def verify(
                              "through the closed loop) or mean-value (interval Jacobians; docs/certificate.md)"),
     taylor: Optional[bool] = typer.Option(None, "--taylor/--no-taylor", help="with --form mean-value: also bound rho "
                                           "by the second-order form; default: on the learned loop only"),
-    x0_ball_budget_s: float = typer.Option(120.0, min=0.0, help="seconds for the metric ball about x_r that, "
+    x0_ball_budget_s: float = typer.Option(60.0, min=0.0, help="seconds for the metric ball about x_r that, "
                                            "verified whole, guarantees every start in X0 (0: skip)"),
-    tube_budget_s: float = typer.Option(120.0, min=0.0, help="seconds for the reach tubes that carry X0 into the "
+    tube_budget_s: float = typer.Option(0.0, min=0.0, help="seconds for the reach tubes that carry X0 into the "
                                         "guaranteed ball through verified boxes (0: skip)"),
 ):
     """Verify contraction soundly: bound rho over boxes of a region, split until verified or falsified."""

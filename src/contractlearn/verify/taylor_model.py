@@ -311,21 +311,33 @@ def taylor_models(fn: Callable, center, radius) -> Any:
 
 def taylor_model_orbit(fn: Callable, center, radius, steps: int) -> tuple[jax.Array, jax.Array]:
     """Bounds ``(lo, hi)``, each ``[steps + 1, n]``, on ``fn^k(x)`` for every x in the box ``center +-
-    radius`` and k = 0 .. steps: the Taylor model of fn^k, a polynomial in the same delta, is fn's jaxpr run
-    on that of fn^(k-1). Composing the models, not boxes, keeps the box's own shape to second order: a box
-    put back in at each step would grow by the wrapping of every step (1.2 to 2.7 times a box's width per
-    step on the double pendulum, docs/certificate.md). ``fn`` maps ``[n]`` to ``[n]``."""
+    radius`` and k = 0 .. steps.
+
+    The set after k steps is held as a parallelotope ``{c + G d : |d| <= r}``: one step runs fn's jaxpr on
+    that linear Taylor model, giving ``c' + G' d`` plus a quadratic part and a remainder, both within
+    ``+- q``; that set lies in ``{c' + G' d' : |d'| <= r + |G'^-1| q}``. For a linear fn the bounds are
+    the exact hulls of the orbit. Why not simpler forms: a box put back in at each step grows by the
+    wrapping of every step (1.2 to 2.7 times a box's width per step on the double pendulum,
+    docs/certificate.md), and a Taylor model composed over many steps carries its remainder through every
+    layer's |W| at every step (on the pendulum's closed loop it diverged within 3 steps). This form fails
+    too where the remainder of one step outgrows the contraction of that step, as it does on the
+    pendulum (docs/certificate.md, "Reach tubes"). ``fn`` maps ``[n]`` to ``[n]``."""
     center = jnp.asarray(center, F64)
     radius = jnp.asarray(radius, F64)
     closed = jax.make_jaxpr(fn)(jax.ShapeDtypeStruct(center.shape, F64))
     n = center.shape[0]
-    x = TaylorModel(center, center - radius, center + radius, jnp.eye(n, dtype=F64), jnp.zeros((n, n, n), F64),
-                    jnp.zeros(n, F64))
-    interp = _TMInterpreter(radius)
 
-    def body(t, _):
-        out = interp.run(closed.jaxpr, closed.consts, [t])[0]
+    def body(state, _):
+        c, G, r = state
+        dev = jnp.abs(G) @ r
+        x = TaylorModel(c, c - dev, c + dev, G, jnp.zeros((n, n, n), F64), jnp.zeros(n, F64))
+        interp = _TMInterpreter(r)
+        out = interp.run(closed.jaxpr, closed.consts, [x])[0]
         out = out if isinstance(out, TaylorModel) else interp.lift(out, (n,))
-        return out, (out.lo, out.hi)
-    _, (lo, hi) = jax.lax.scan(body, x, None, length=steps)
-    return jnp.concatenate([x.lo[None], lo]), jnp.concatenate([x.hi[None], hi])
+        q = interp.quadratic_size(out) + out.e
+        grow = jnp.abs(jnp.linalg.inv(out.g)) @ q
+        r_next = jnp.where(jnp.all(jnp.isfinite(grow)), r + grow, jnp.inf)
+        return (out.c, out.g, r_next), (out.lo, out.hi)
+    init = (center, jnp.eye(n, dtype=F64), radius)
+    _, (lo, hi) = jax.lax.scan(body, init, None, length=steps)
+    return jnp.concatenate([(center - radius)[None], lo]), jnp.concatenate([(center + radius)[None], hi])

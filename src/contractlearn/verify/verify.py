@@ -55,10 +55,10 @@ class VerifyConfig(FrozenConfig):
     centred_budget_s: float = 60.0  # the search for the largest verified box centred at x_r (and again for the ball)
     #: the search of the metric ball about x_r that, verified whole, carries the guarantee for every start
     #: in X0 (verify/basin.py); it reaches beyond X0, since trajectories from X0 leave it. 0: not searched
-    x0_ball_budget_s: float = 120.0
+    x0_ball_budget_s: float = 60.0
     #: the reach tubes that carry every cell of X0 into the guaranteed ball (verify/reach.py): seconds, and
     #: steps of each tube (None: the system's horizon). 0 s: not searched
-    tube_budget_s: float = 120.0
+    tube_budget_s: float = 0.0
     tube_steps: int | None = None
     #: also bound rho by the second-order (Taylor) form, and keep the smaller bound (verify/rate.py).
     #: None: on the learned closed loop only. On the double pendulum's true loop (RK4 substeps, third
