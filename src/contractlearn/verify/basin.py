@@ -106,11 +106,19 @@ def _vertices(n: int) -> np.ndarray:
     return np.array(list(itertools.product((-1.0, 1.0), repeat=n)))
 
 
+def max_norm_over_boxes(lt, offsets, halves) -> np.ndarray:
+    """For each row: max over the box ``offset +- half`` of ``||L^T v||`` (convex: at a vertex; above
+    :data:`MAX_VERTEX_DIM` states, the triangle inequality per axis)."""
+    offsets, halves = np.atleast_2d(offsets), np.atleast_2d(halves)
+    n = offsets.shape[1]
+    if n > MAX_VERTEX_DIM:
+        return np.linalg.norm(offsets @ lt.T, axis=1) + halves @ np.linalg.norm(lt, axis=0)
+    corners = offsets[:, None, :] + _vertices(n)[None] * halves[:, None, :]
+    return np.max(np.linalg.norm(corners @ lt.T, axis=2), axis=1)
+
+
 def _max_norm_over_box(lt, offset, half) -> float:
-    """max over the box ``offset +- half`` of ``||L^T v||`` (convex: at a vertex)."""
-    if len(half) > MAX_VERTEX_DIM:
-        return float(np.linalg.norm(lt @ offset) + np.sum(np.linalg.norm(lt, axis=0) * half))
-    return float(np.max(np.linalg.norm((offset + _vertices(len(half)) * half) @ lt.T, axis=1)))
+    return float(max_norm_over_boxes(lt, offset, half)[0])
 
 
 def meets_ball(lt: np.ndarray, z_ref, radius: float) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:

@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .basin import Basin, _vertices
+from .basin import Basin, max_norm_over_boxes
 from .branch import VERIFIED, Partition, padded
 from .enclosure import F64
 from .rate import ClosedLoop
@@ -66,13 +66,7 @@ def in_ball(basin: Basin, lt: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.
     """Whether each box ``[lo_i, hi_i]`` lies in the E-ball of ``basin`` (its radius about its centre p):
     the E-norm is convex, so at the box's vertices (below :data:`~contractlearn.verify.basin.MAX_VERTEX_DIM`
     states; above, by the triangle inequality per axis)."""
-    p = np.asarray(basin.centre, np.float64)
-    c, h = 0.5 * (lo + hi) - p, 0.5 * (hi - lo)
-    n = lo.shape[1]
-    if n > 12:
-        far = np.linalg.norm(c @ lt.T, axis=1) + h @ np.linalg.norm(lt, axis=0)
-    else:
-        far = np.max(np.linalg.norm((c[:, None, :] + _vertices(n)[None] * h[:, None, :]) @ lt.T, axis=2), axis=1)
+    far = max_norm_over_boxes(lt, 0.5 * (lo + hi) - np.asarray(basin.centre, np.float64), 0.5 * (hi - lo))
     return np.isfinite(far) & (far <= basin.radius)
 
 
