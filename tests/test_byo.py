@@ -265,6 +265,7 @@ def test_trained_policy_runs_in_its_environment_and_exports_to_numpy(tmp_path):
     assert runtime.FORMAT in json.dumps(json.loads(str(np.load(tmp_path / "exp" / "policy.npz")["header"])))
 
 
+@pytest.mark.slow  # a smoke study of the tutorial's system (about 80 s); the same stages run in the CSV test above
 def test_tutorial_runs_at_smoke_size_and_its_system_fits_in_30_lines():
     path = ROOT / "examples" / "cartpole.py"
     lines = path.read_text().splitlines()

@@ -308,9 +308,11 @@ def test_the_car_admits_no_verified_box_at_its_reference():
     lateral = system.state_names.index("p_y")
     np.testing.assert_allclose(jac[lateral], np.eye(system.n)[lateral], atol=1e-9)
     assert float(exact(z_ref)) >= 1 - 1e-6
-    assert float(rate_bound(loop, z_ref, jnp.full(system.n, 1e-4)).bound) >= 1.0
-    # the first-order bound: any sound bound is at least rho(x_r) >= 1, and this one compiles in seconds
-    part, _ = search(bounder(loop, exact, taylor=False), np.asarray(z_ref) - 0.05, np.asarray(z_ref) + 0.05,
+    # the first-order bound: any sound bound is at least rho(x_r) >= 1, and this one compiles fastest
+    step = bounder(loop, exact, taylor=False)
+    tiny, _ = step(jnp.tile(z_ref, (64, 1)), jnp.full((64, system.n), 1e-4))
+    assert float(tiny.bound[0]) >= 1.0
+    part, _ = search(step, np.asarray(z_ref) - 0.05, np.asarray(z_ref) + 0.05,
                      SearchSettings(budget_s=20.0, max_boxes=256, batch=64))
     assert part.verdict[part.locate(np.asarray(z_ref)[None])[0]] != VERIFIED
 
@@ -775,3 +777,59 @@ def test_reach_tubes_carry_every_start_of_x0_into_the_guaranteed_ball():
     assert np.max(dist(zs)) > basin["radius"]  # one step short, some start is still outside
     zs = (x_ref + (zs - x_ref) @ a.T)
     assert np.all(dist(zs) <= basin["radius"])
+
+
+def _cubic_system(x0_high: float):
+    """x1+ = 0.5 x1 + 0.6 x1^3, x2+ = 0.4 x2: rho = 0.5 + 1.8 x1^2 in the identity metric, above 1 beyond
+    |x1| = 0.527, yet every start with |x1| < sqrt(0.5 / 0.6) = 0.913 converges to 0 and every start beyond
+    diverges (+-0.913 are fixed points)."""
+    from contractlearn.policy import ContractionMetric, Policy
+    from contractlearn.systems.custom import define_system
+    import equinox as eqx
+
+    def step(x, u):
+        return jnp.stack([0.5 * x[0] + 0.6 * x[0] ** 3, 0.4 * x[1]])
+    system = define_system("cubic", step, state_box=([-2.0, -2.0], [2.0, 2.0]), control_box=([-1.0], [1.0]),
+                           x_ref=[0.0, 0.0], initial_box=([-x0_high, -0.5], [x0_high, 0.5]), discrete=True,
+                           horizon=30)
+    metric = ContractionMetric(system, constant=True, key=jax.random.PRNGKey(0))
+    metric = eqx.tree_at(lambda m: m.mlp.layers[-1].bias, metric, jnp.zeros_like(metric.mlp.layers[-1].bias))
+    return system, step, metric, Policy(system, key=jax.random.PRNGKey(1))
+
+
+def test_the_region_of_attraction_holds_x0_where_rho_exceeds_one_and_every_start_converges():
+    """X0 = [-0.8, 0.8] x [-0.5, 0.5] of the cubic map: rho reaches 1.65 at its edges, so no verified set holds
+    it, but every start converges. The attraction set proves it, and every sampled start lies in the
+    guaranteed ball after the steps it reports."""
+    from contractlearn.verify.verify import VerifyConfig, verify_policy
+    system, step, metric, policy = _cubic_system(0.8)
+    result, _ = verify_policy(system, None, policy, metric, dynamics="true",
+                              config=VerifyConfig(budget_s=3.0, centred_budget_s=3.0, x0_ball_budget_s=0.0,
+                                                  reach_budget_s=30.0, starts=16))
+    basin, att = result.guaranteed_starts, result.attraction
+    assert result.falsified_fraction > 0 and not basin["contains_x0"]
+    assert att["holds_x0"] and att["x0_fraction"] == pytest.approx(1.0) and att["steps"] >= 1
+    assert result.guarantee.startswith("every start in X0 reaches")
+    xs = np.concatenate([np.asarray(system.initial_box.sample(jax.random.PRNGKey(2), 4000), np.float64),
+                         np.array([[x, y] for x in (-0.8, 0.8) for y in (-0.5, 0.5)])])
+    for _ in range(att["steps"]):
+        xs = np.asarray(jax.vmap(lambda x: step(x, None))(jnp.asarray(xs)))
+    z = np.asarray(metric.scaling.to_scaled(jnp.asarray(xs, F64)), np.float64)
+    # Theta = [0; w_lb I]: the E-norm is w_lb times the Euclidean norm of scaled states
+    e_dist = metric.w_lb * np.linalg.norm(z - np.asarray(basin["centre"]), axis=1)
+    assert np.all(e_dist <= basin["radius"])
+
+
+def test_the_region_of_attraction_never_holds_a_start_that_diverges():
+    """X0 = [-0.95, 0.95] x [-0.5, 0.5] holds starts beyond the unstable fixed points +-0.913: no proof may
+    cover it, whatever the budget."""
+    from contractlearn.verify.verify import VerifyConfig, verify_policy
+    system, _, metric, policy = _cubic_system(0.95)
+    result, _ = verify_policy(system, None, policy, metric, dynamics="true",
+                              config=VerifyConfig(budget_s=3.0, centred_budget_s=3.0, x0_ball_budget_s=0.0,
+                                                  reach_budget_s=8.0, starts=16))
+    att = result.attraction
+    assert not att["holds_x0"] and att["x0_fraction"] < 1.0
+    # what is proven lies inside |x1| < 0.913: at most that share of X0
+    assert att["x0_fraction"] <= math.sqrt(0.5 / 0.6) / 0.95 + 1e-9
+    assert not result.guarantee.startswith("every start in X0")

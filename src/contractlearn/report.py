@@ -214,6 +214,8 @@ def verified_section(folder: Path) -> list[str]:
         starts = "none" if basin is None else ("all of X0" if holds_x0 else "all of the region" if basin["contains_region"]
                                                 else f"{basin.get('volume_fraction', float('nan')):.3g} / "
                                                      f"{basin['box_fraction']:.3g}")
+        if not holds_x0 and any((v.get(k) or {}).get("holds_x0") for k in ("attraction", "reach_tubes")):
+            starts = "all of X0 (they reach the ball)"
         inv = v.get("invariant_set")
         invariant = "none" if inv is None else f"{inv['volume_fraction']:.1%} / {'yes' if inv['contains_x0'] else 'no'}"
         lines.append(f"| {key} | {v.get('x0_verified_fraction', v['verified_fraction']):.2%} | "
@@ -222,7 +224,7 @@ def verified_section(folder: Path) -> list[str]:
     return lines + ["", "Falsified and undecided shares, and the boxes at x_r, are of the region verified (X0 unless "
                     "given); boxes at x_r are fractions of its half-widths. The guaranteed starts are a ball inside a "
                     "verified set (a box, or a metric ball about x_r that may reach beyond X0) from which every trajectory "
-                    "provably converges; the forward-invariant set is a union of verified boxes that g maps into itself "
+                    "provably converges, or all of X0 where its trajectories are proven to reach that ball; the forward-invariant set is a union of verified boxes that g maps into itself "
                     "(docs/certificate.md).", ""]
 
 

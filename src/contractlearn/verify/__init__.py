@@ -7,10 +7,12 @@
 * :mod:`.basin`: the ball of starts a verified box guarantees to converge;
 * :mod:`.invariance`: the forward-invariant union of verified boxes, and the starts it guarantees;
 * :mod:`.reach`: tubes of Taylor models over many steps that carry X0 into the guaranteed ball;
+* :mod:`.attraction`: the cells of a partition proven, by short orbit bounds, to reach the guaranteed ball;
 * :mod:`.verify`: the command's driver and its typed result;
 * :mod:`.feedback`: the verifier's unverified boxes as a focus set for training.
 """
 
+from .attraction import AttractionSet, attraction_set
 from .basin import Basin, guaranteed_starts
 from .branch import Partition, SearchSettings, bounder, search
 from .enclosure import Enclosure, UnsupportedOperation, enclose
@@ -20,7 +22,7 @@ from .reach import ReachTubes, close_tubes
 from .rate import BoxBound, ClosedLoop, mean_value_rate_bound, rate_bound, taylor_rate_bound
 from .verify import Verification, VerifyConfig, verify_policy
 
-__all__ = ["Basin", "BoxBound", "ClosedLoop", "Enclosure", "FocusReport", "InvariantSet", "Partition",
-           "ReachTubes", "SearchSettings", "UnsupportedOperation", "Verification", "VerifyConfig", "bounder",
+__all__ = ["AttractionSet", "Basin", "BoxBound", "ClosedLoop", "Enclosure", "FocusReport", "InvariantSet", "Partition",
+           "ReachTubes", "SearchSettings", "UnsupportedOperation", "Verification", "VerifyConfig", "attraction_set", "bounder",
            "close_tubes", "enclose", "guaranteed_starts", "invariant_component", "mean_value_rate_bound", "rate_bound", "search",
            "taylor_rate_bound", "verifier_focus", "verify_policy"]

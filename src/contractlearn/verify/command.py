@@ -54,6 +54,9 @@ def verify(
                                            "verified whole, guarantees every start in X0 (0: skip)"),
     tube_budget_s: float = typer.Option(0.0, min=0.0, help="seconds for the reach tubes that carry X0 into the "
                                         "guaranteed ball through verified boxes (0: skip)"),
+    reach_budget_s: float = typer.Option(0.0, min=0.0, help="seconds for the region of attraction: cells about "
+                                         "X0's trajectories proven by short orbit bounds to reach the guaranteed "
+                                         "ball (0: skip)"),
 ):
     """Verify contraction soundly: bound rho over boxes of a region, split until verified or falsified."""
     from .._io import write_json, write_npz
@@ -76,7 +79,8 @@ def verify(
     if met is None:
         raise InputError(folder.policy(policy) / "policy.json", "metric", "this policy has no contraction metric")
     cfg = VerifyConfig(beta=beta, budget_s=budget_s, batch=batch, taylor=taylor, taylor_model=form == "taylor-model",
-                       x0_ball_budget_s=x0_ball_budget_s, tube_budget_s=tube_budget_s)
+                       x0_ball_budget_s=x0_ball_budget_s, tube_budget_s=tube_budget_s,
+                       reach_budget_s=reach_budget_s)
     with progress_bar() as bar:
         task = bar.add_task(f"verify {policy} ({dynamics})", total=budget_s, info="compiling")
         result, part = verify_policy(
@@ -116,6 +120,11 @@ def verify(
         console.print(f"reach tubes from X0 into the guaranteed ball: {tubes['closed_fraction']:.2%} of X0 closed "
                       f"({tubes['cells_closed']} cells closed, {tubes['cells_open']} open; within {tubes['steps']} "
                       f"steps; {tubes['bounded_boxes']} tube boxes bounded anew), {tubes['time_s']:.0f} s")
+    att = result.attraction
+    if att is not None:
+        console.print(f"region of attraction (cells proven to reach the guaranteed ball): {att['x0_fraction']:.2%} "
+                      f"of X0 ({att['leaves_good']} of {att['leaves']} cells, {att['orbit_steps']}-step orbit "
+                      f"bounds), {att['time_s']:.0f} s")
     if result.visited_in_verified is not None:
         console.print(f"true closed-loop states (starts in X0, every step) in verified boxes: "
                       f"{result.visited_in_verified:.1%}")

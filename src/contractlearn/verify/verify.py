@@ -14,7 +14,8 @@ verified metric ball about x_r, or the metric ball about x_r that holds X0, sear
 reaching beyond the region where it must) whose trajectories provably stay in that set, and so converge
 to the closed loop's one fixed point there, exponentially (docs/certificate.md). Last, :mod:`.reach`
 bounds the orbits of cells of X0 over many steps: when each reaches that ball through verified boxes,
-every start in X0 converges.
+every start in X0 converges. And :mod:`.attraction` proves, cell by cell of a box about X0's trajectories,
+that short orbits reach that ball or cells already proven to, with no bound on rho along the way.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from .basin import (Basin, ball_in_partition, estimate_fixed_point, guaranteed_s
 from .branch import (FALSIFIED, OUTSIDE, UNDECIDED, VERIFIED, Partition, SearchSettings, bounder, largest_whole,
                      padded, search)
 from .enclosure import UnsupportedOperation
+from .attraction import attraction_set, orbit_bounds, orbit_hull
 from .invariance import invariant_component
 from .reach import close_tubes, orbit_bounder
 from .rate import ClosedLoop
@@ -60,6 +62,11 @@ class VerifyConfig(FrozenConfig):
     #: steps of each tube (None: the system's horizon). 0 s: not searched
     tube_budget_s: float = 0.0
     tube_steps: int | None = None
+    #: the region of attraction (verify/attraction.py): seconds for the partition of a box about X0's
+    #: trajectories whose cells are proven, by ``reach_steps``-step orbit bounds, to reach the guaranteed
+    #: ball. 0 s: not searched (on the double pendulum's true loop its compilation alone takes 150 s)
+    reach_budget_s: float = 0.0
+    reach_steps: int = 4
     #: also bound rho by the second-order (Taylor) form, and keep the smaller bound (verify/rate.py).
     #: None: on the learned closed loop only. On the double pendulum's true loop (RK4 substeps, third
     #: derivatives enclosed) it compiled in 513 s against 148 s here, too long for a 15-minute run.
@@ -95,6 +102,8 @@ class Verification:
     x0_ball: dict[str, Any] | None
     #: the reach tubes from X0 into the guaranteed ball (verify/reach.py); None where not searched
     reach_tubes: dict[str, Any] | None
+    #: the states proven to reach the guaranteed ball (verify/attraction.py); None where not searched
+    attraction: dict[str, Any] | None
     visited_in_verified: float | None   # true closed loop from X0, every step; None without true dynamics
     time_s: dict[str, float]
     config: dict[str, Any]
@@ -205,6 +214,17 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
                          f"within {tubes.steps} steps, along boxes where rho <= {tubes.rate:.4f} is verified, and "
                          f"converges to its one fixed point there, exponentially at rate {tubes.rate:.4f} per step; "
                          f"X0's trajectories form a forward-invariant set on which rho <= {tubes.rate:.4f}")
+    attraction = None
+    if guarantee is None and basin is not None and not basin.contains_x0 and config.reach_budget_s > 0:
+        r_lo, r_hi = orbit_hull(loop64.g, x0_lo, x0_hi, int(getattr(system, "horizon", 100)), config.starts, config.seed)
+        attraction = attraction_set(orbit_bounds(loop, config.reach_steps), basin, estimate.lt, r_lo, r_hi, x0_lo,
+                                    x0_hi, batch=batch, budget_s=config.reach_budget_s)
+        if attraction.holds_x0:
+            guarantee = (f"every start in X0 reaches, on the {dynamics} closed loop, the ball of guaranteed starts "
+                         f"within {attraction.steps} steps (orbit bounds of {attraction.orbit_steps} steps over "
+                         f"{attraction.leaves} cells about X0's trajectories), and converges to its one fixed point "
+                         f"there, exponentially at rate {basin.rate:.4f} per step; X0's trajectories form a "
+                         f"forward-invariant set. rho < 1 is verified in the ball's set, not along the way")
     if guarantee is None and basin is not None:
         guarantee = basin_statement(basin, dynamics)
 
@@ -228,7 +248,8 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
         counterexamples=counter, forward_invariant=invariant, invariant_set=invariant_set,
         x0_verified_fraction=_verified_share_of(part, x0_lo, x0_hi), guarantee=guarantee,
         guaranteed_starts=None if basin is None else basin.to_json(), x0_ball=x0_ball,
-        reach_tubes=None if tubes is None else tubes.to_json(), visited_in_verified=visited,
+        reach_tubes=None if tubes is None else tubes.to_json(),
+        attraction=None if attraction is None else attraction.to_json(), visited_in_verified=visited,
         time_s={**timing, "total_s": time.perf_counter() - t0},
         config=config.replace(taylor=taylor, batch=batch).to_json())  # as run: the defaults resolved
     return result, part
