@@ -92,11 +92,11 @@ def orbit_hull(g: Callable, x0_lo, x0_hi, steps: int, starts: int = 256, seed: i
 
 
 def attraction_set(orbit: Callable, basin: Basin, lt: np.ndarray, region_lo, region_hi, x0_lo, x0_hi, *,
-                   batch: int, budget_s: float, cells_per_axis: int = 4, max_leaves: int = 400_000,
+                   batch: int, budget_s: float, initial_leaves: int = 256, max_leaves: int = 400_000,
                    min_width: float = 1e-5, progress: Callable[[dict], None] | None = None) -> AttractionSet:
     """The leaves of a partition of R = ``[region_lo, region_hi]`` proven to reach ``basin``'s ball (module
-    docstring), refined until they hold X0 = ``[x0_lo, x0_hi]`` or ``budget_s`` runs out. ``orbit``:
-    :func:`orbit_bounds`; ``lt``: the E-norm's factor of the ball."""
+    docstring), from ``initial_leaves`` equal cells, refined until they hold X0 = ``[x0_lo, x0_hi]`` or
+    ``budget_s`` runs out. ``orbit``: :func:`orbit_bounds`; ``lt``: the E-norm's factor of the ball."""
     t0 = time.perf_counter()
     r_lo, r_hi = np.asarray(region_lo, np.float64), np.asarray(region_hi, np.float64)
     x0_lo, x0_hi = np.asarray(x0_lo, np.float64), np.asarray(x0_hi, np.float64)
@@ -104,9 +104,10 @@ def attraction_set(orbit: Callable, basin: Basin, lt: np.ndarray, region_lo, reg
         raise ValueError("the region R must hold X0")
     part = Partition.root(r_lo, r_hi)
     n = r_lo.size
-    for _ in range(int(np.ceil(np.log2(max(cells_per_axis, 1))))):
-        for d in range(n):
-            part.split(part.leaves, np.full(part.leaves.size, d))
+    d = 0
+    while part.leaves.size < initial_leaves:  # a uniform start: bisect every leaf, one axis after another
+        part.split(part.leaves, np.full(part.leaves.size, d % n))
+        d += 1
     centre = np.asarray(basin.centre, np.float64)
     level = np.full(part.split_dim.size, UNKNOWN)
     img_lo = img_hi = None
@@ -168,11 +169,14 @@ def _bound(orbit, c, r, batch):
     return np.concatenate(los), np.concatenate(his)
 
 
-def _in_ball(lt, centre, radius, lo, hi) -> np.ndarray:
-    if not len(lo):
-        return np.zeros(0, bool)
-    far = max_norm_over_boxes(lt, 0.5 * (lo + hi) - centre, 0.5 * (hi - lo))
-    return np.isfinite(far) & (far <= radius)
+def _in_ball(lt, centre, radius, lo, hi, chunk: int = 1 << 16) -> np.ndarray:
+    """Whether each box lies in the ball; in chunks, since the vertex test holds 2^n states a box."""
+    out = np.zeros(len(lo), bool)
+    for s in range(0, len(lo), chunk):
+        a, b = lo[s:s + chunk], hi[s:s + chunk]
+        far = max_norm_over_boxes(lt, 0.5 * (a + b) - centre, 0.5 * (b - a))
+        out[s:s + chunk] = np.isfinite(far) & (far <= radius)
+    return out
 
 
 def _close(part: Partition, level, img_lo, img_hi, lt, centre, radius) -> None:
@@ -188,8 +192,9 @@ def _close(part: Partition, level, img_lo, img_hi, lt, centre, radius) -> None:
     direct = np.zeros(lo.shape[0], bool)
     direct[finite] = _in_ball(lt, centre, radius, lo[finite], hi[finite])
     inside = finite & ~direct & np.all((lo >= part.lo[0]) & (hi <= part.hi[0]), axis=1)
+    inside &= _not_blown_up(part, owner, lo, hi)
     qi = np.flatnonzero(inside)
-    q, met = part.meeting(lo[qi], hi[qi])
+    q, met = _meeting(part, lo[qi], hi[qi])
     q = qi[q]
     # a leaf met only inside the ball needs nothing of that leaf
     cut_lo, cut_hi = np.maximum(lo[q], part.lo[met]), np.minimum(hi[q], part.hi[met])
@@ -215,6 +220,27 @@ def _close(part: Partition, level, img_lo, img_hi, lt, centre, radius) -> None:
         np.minimum.at(best, owner, steps)
         newly = np.unique(owner[ok])
         level[newly] = best[newly]
+
+
+#: an image box this many times its leaf's volume cannot qualify in practice (its bound has blown up), and
+#: would meet so many leaves that the pairs fill the memory: it is left out (that only withholds a proof)
+MAX_GROWTH = 16.0
+
+
+def _not_blown_up(part: Partition, owner, lo, hi) -> np.ndarray:
+    own = np.prod(part.hi[owner] - part.lo[owner], axis=1)
+    with np.errstate(over="ignore", invalid="ignore"):
+        return np.prod(np.clip(hi - lo, 0.0, None), axis=1) <= MAX_GROWTH * own
+
+
+def _meeting(part: Partition, lo, hi, chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+    """:meth:`Partition.meeting` in chunks of queries, so that its frontier stays small."""
+    qs, ms = [np.zeros(0, int)], [np.zeros(0, int)]
+    for s in range(0, len(lo), chunk):
+        q, m = part.meeting(lo[s:s + chunk], hi[s:s + chunk])
+        qs.append(q + s)
+        ms.append(m)
+    return np.concatenate(qs), np.concatenate(ms)
 
 
 def _x0_share(part: Partition, level, x0_lo, x0_hi) -> tuple[bool, float]:
@@ -244,8 +270,8 @@ def _needed(part: Partition, level, img_lo, img_hi, x0_lo, x0_hi) -> np.ndarray:
     src = np.repeat(np.arange(open_.size), K)
     ok = np.all(np.isfinite(lo) & np.isfinite(hi), axis=1)
     # the first image only: it is the one the refinement can make qualify soonest
-    first = ok & (np.tile(np.arange(K), open_.size) == 0)
-    q, met = part.meeting(lo[first], hi[first])
+    first = ok & (np.tile(np.arange(K), open_.size) == 0) & _not_blown_up(part, np.repeat(open_, K), lo, hi)
+    q, met = _meeting(part, lo[first], hi[first])
     q = src[np.flatnonzero(first)[q]]
     keep = index[met] >= 0
     edges_from, edges_to = q[keep], index[met[keep]]
