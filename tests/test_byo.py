@@ -223,19 +223,19 @@ def test_gymnasium_environments_pass_check_env(robots):
         assert steps == system.horizon and not terminated
 
 
-def test_trained_policy_runs_in_its_environment_and_exports_to_numpy(tmp_path):
+def test_a_policy_runs_in_its_environment_and_exports_to_numpy(tmp_path):
     gym = pytest.importorskip("gymnasium")
-    from contractlearn import PaperLoss, PolicyConfig, train_policy
+    from types import SimpleNamespace
+
     from contractlearn.envs import policy_actor
     from contractlearn.export import as_float64, export_numpy, runtime
-    from contractlearn.dynamics import DynamicsConfig, fit_dynamics
-    from contractlearn.data.generate import ILQRDataConfig, generate_dataset
+    from contractlearn.policy import ContractionMetric, Policy
 
     system = make_system("car")
-    ds = generate_dataset(system, ILQRDataConfig(episodes=6))
-    model, _ = fit_dynamics(ds, angle_indices=system.angle_indices, config=DynamicsConfig(steps=50))
-    # any objective with a metric: the paper's compiles fastest
-    res = train_policy(system, model, ds.states, PolicyConfig(objective=PaperLoss(), steps=10))
+    # the networks as training leaves them (a policy and its metric); their weights change nothing here,
+    # and training them is tested in test_contraction.py
+    res = SimpleNamespace(policy=Policy(system, key=jax.random.PRNGKey(0)),
+                          metric=ContractionMetric(system, key=jax.random.PRNGKey(1)))
     env = gym.make("contractlearn/Car-v0")
     act = policy_actor(res.policy)
     obs, _ = env.reset(seed=0)

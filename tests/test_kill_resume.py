@@ -142,6 +142,7 @@ np.save(out + "/pred.npy", res.algo.predict(x))
 """
 
 
+@pytest.mark.slow  # d3rlpy's own loop, killed and resumed (about 55 s); the study-level resume is test_reproduce
 def test_cql_training(tmp_path, car_data):
     pytest.importorskip("d3rlpy")
     script = [sys.executable, "-c", CQL_SCRIPT]
