@@ -327,6 +327,7 @@ def test_focus_points_add_the_rate_hinge_at_exactly_those_points():
     assert float(info["frac_rho_lt_1_focus"]) == pytest.approx(np.mean(rho < 1.0))
 
 
+@pytest.mark.slow  # about 45 s; the focus set's hinge and its one compilation are checked in the default suite
 def test_verifier_rounds_refocus_at_round_ends_and_resume_to_the_same_networks(tmp_path):
     """With ``refocus`` the run trains in rounds: the set is asked for at step 40 of 80 (rounds of 40),
     with the networks of that step; refocus time counts as training time; and a run killed at step 60
