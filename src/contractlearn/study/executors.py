@@ -72,7 +72,7 @@ def _call(name: str, fn: Callable, args: tuple):
 
 class Executor(abc.ABC):
     """Runs a job graph; ``on_event(job_name, event)`` gets ``("started", None)`` when a job starts,
-    what it :func:`emit`\ s, in this process, and ``("finished", None)`` when it is done."""
+    what it sends with :func:`emit`, in this process, and ``("finished", None)`` when it is done."""
 
     @abc.abstractmethod
     def run(self, jobs: list[Job], on_event: Callable[[str, Any], None] | None = None,
