@@ -32,15 +32,15 @@ import time
 from typing import Any, Callable
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import breadth_first_order
 
-from .basin import Basin, max_norm_over_boxes
-from .branch import Partition, padded
+from .basin import Basin
+from .branch import Partition, batched
 from .enclosure import F64
 from .rate import ClosedLoop
+from .reach import in_ball
 from .taylor_model import taylor_model_orbit
 
 #: not (yet) proven to reach the ball
@@ -118,7 +118,7 @@ def attraction_set(orbit: Callable, basin: Basin, lt: np.ndarray, region_lo, reg
         level = np.concatenate([level, np.full(nodes - level.size, UNKNOWN)])
         fresh = np.arange(0 if img_lo is None else img_lo.shape[0], nodes)
         fresh = fresh[part.split_dim[fresh] < 0]   # the new leaves (inner nodes need no bounds)
-        a, b = _bound(orbit, 0.5 * (part.lo[fresh] + part.hi[fresh]), 0.5 * (part.hi[fresh] - part.lo[fresh]), batch)
+        a, b = batched(orbit, 0.5 * (part.lo[fresh] + part.hi[fresh]), 0.5 * (part.hi[fresh] - part.lo[fresh]), batch)
         grown_lo = np.full((nodes,) + a.shape[1:], np.nan)
         grown_hi = grown_lo.copy()
         if img_lo is not None:
@@ -126,10 +126,10 @@ def attraction_set(orbit: Callable, basin: Basin, lt: np.ndarray, region_lo, reg
         grown_lo[fresh], grown_hi[fresh] = a, b
         img_lo, img_hi = grown_lo, grown_hi
         leaves = part.leaves
-        inside_ball = _in_ball(lt, centre, basin.radius, part.lo[leaves], part.hi[leaves])
+        inside_ball = in_ball(basin, lt, part.lo[leaves], part.hi[leaves])
         level[leaves[inside_ball & (level[leaves] == UNKNOWN)]] = 0
-        _close(part, level, img_lo, img_hi, lt, centre, basin.radius)
-        holds, share = _x0_share(part, level, x0_lo, x0_hi)
+        _close(part, level, img_lo, img_hi, basin, lt)
+        holds, share, steps = _x0_share(part, level, x0_lo, x0_hi)
         elapsed = time.perf_counter() - t0
         if progress:
             progress({"round": rounds, "leaves": int(part.leaves.size), "x0_fraction": share, "elapsed_s": elapsed})
@@ -151,35 +151,13 @@ def attraction_set(orbit: Callable, basin: Basin, lt: np.ndarray, region_lo, reg
         part.split(chosen, np.argmax((part.hi[chosen] - part.lo[chosen]) / (r_hi - r_lo), axis=1))
     leaves = part.leaves
     good = leaves[level[leaves] != UNKNOWN]
-    holds, share = _x0_share(part, level, x0_lo, x0_hi)
     return AttractionSet(region_low=r_lo.tolist(), region_high=r_hi.tolist(), x0_fraction=share, holds_x0=holds,
-                         steps=int(_steps_to_ball(part, level, x0_lo, x0_hi)) if holds else 0,
+                         steps=steps if holds else 0,
                          orbit_steps=int(img_lo.shape[1]), leaves=int(leaves.size), leaves_good=int(good.size),
                          rounds=rounds, time_s=time.perf_counter() - t0)
 
 
-def _bound(orbit, c, r, batch):
-    los, his = [], []
-    for s in range(0, len(c), batch):
-        k = len(c[s:s + batch])
-        a, b = jax.device_get(orbit(jnp.asarray(padded(c[s:s + batch], batch), F64),
-                                    jnp.asarray(padded(r[s:s + batch], batch), F64)))
-        los.append(np.asarray(a)[:k])
-        his.append(np.asarray(b)[:k])
-    return np.concatenate(los), np.concatenate(his)
-
-
-def _in_ball(lt, centre, radius, lo, hi, chunk: int = 1 << 16) -> np.ndarray:
-    """Whether each box lies in the ball; in chunks, since the vertex test holds 2^n states a box."""
-    out = np.zeros(len(lo), bool)
-    for s in range(0, len(lo), chunk):
-        a, b = lo[s:s + chunk], hi[s:s + chunk]
-        far = max_norm_over_boxes(lt, 0.5 * (a + b) - centre, 0.5 * (b - a))
-        out[s:s + chunk] = np.isfinite(far) & (far <= radius)
-    return out
-
-
-def _close(part: Partition, level, img_lo, img_hi, lt, centre, radius) -> None:
+def _close(part: Partition, level, img_lo, img_hi, basin: Basin, lt) -> None:
     """Raise ``level`` to the least fixed point of the module's definition on the current partition."""
     leaves = part.leaves
     open_ = leaves[level[leaves] == UNKNOWN]
@@ -190,7 +168,7 @@ def _close(part: Partition, level, img_lo, img_hi, lt, centre, radius) -> None:
     owner, k_of = np.repeat(open_, K), np.tile(np.arange(1, K + 1), open_.size)
     finite = np.all(np.isfinite(lo) & np.isfinite(hi), axis=1)
     direct = np.zeros(lo.shape[0], bool)
-    direct[finite] = _in_ball(lt, centre, radius, lo[finite], hi[finite])
+    direct[finite] = in_ball(basin, lt, lo[finite], hi[finite])
     inside = finite & ~direct & np.all((lo >= part.lo[0]) & (hi <= part.hi[0]), axis=1)
     inside &= _not_blown_up(part, owner, lo, hi)
     qi = np.flatnonzero(inside)
@@ -198,7 +176,7 @@ def _close(part: Partition, level, img_lo, img_hi, lt, centre, radius) -> None:
     q = qi[q]
     # a leaf met only inside the ball needs nothing of that leaf
     cut_lo, cut_hi = np.maximum(lo[q], part.lo[met]), np.minimum(hi[q], part.hi[met])
-    need = ~_in_ball(lt, centre, radius, cut_lo, cut_hi)
+    need = ~in_ball(basin, lt, cut_lo, cut_hi)
     q, met = q[need], met[need]
     soonest = np.full(part.split_dim.size, np.iinfo(np.int64).max)
     np.minimum.at(soonest, owner[direct], k_of[direct])
@@ -243,17 +221,14 @@ def _meeting(part: Partition, lo, hi, chunk: int = 4096) -> tuple[np.ndarray, np
     return np.concatenate(qs), np.concatenate(ms)
 
 
-def _x0_share(part: Partition, level, x0_lo, x0_hi) -> tuple[bool, float]:
-    """Whether every leaf whose interior meets X0 is good, and the good leaves' share of X0's volume."""
+def _x0_share(part: Partition, level, x0_lo, x0_hi) -> tuple[bool, float, int]:
+    """Whether every leaf whose interior meets X0 is good, the good leaves' share of X0's volume, and the
+    most steps any of them takes to the ball."""
     _, met = part.meeting(x0_lo[None], x0_hi[None], touching=False)
     good = level[met] != UNKNOWN
     overlap = np.prod(np.clip(np.minimum(part.hi[met], x0_hi) - np.maximum(part.lo[met], x0_lo), 0.0, None), axis=1)
-    return bool(met.size and np.all(good)), float(np.sum(overlap[good]) / np.prod(x0_hi - x0_lo))
-
-
-def _steps_to_ball(part: Partition, level, x0_lo, x0_hi) -> int:
-    _, met = part.meeting(x0_lo[None], x0_hi[None], touching=False)
-    return int(np.max(level[met])) if met.size else 0
+    steps = int(np.max(level[met[good]])) if good.any() else 0
+    return bool(met.size and np.all(good)), float(np.sum(overlap[good]) / np.prod(x0_hi - x0_lo)), steps
 
 
 def _needed(part: Partition, level, img_lo, img_hi, x0_lo, x0_hi) -> np.ndarray:

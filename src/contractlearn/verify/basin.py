@@ -42,7 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.special import gammaln
 
-from .branch import OUTSIDE, VERIFIED, Partition, largest_whole, padded, search
+from .branch import OUTSIDE, VERIFIED, Partition, batched, largest_whole, search
 from .enclosure import F64, enclose
 from .rate import ROUNDING, ClosedLoop
 
@@ -91,15 +91,8 @@ def _metric_batch(loop: ClosedLoop, t, c, r):
 def metric_bounds(loop: ClosedLoop, lt: np.ndarray, lo: np.ndarray, hi: np.ndarray, batch: int = 64):
     """Sound (a, b) with ``a ||v||_E <= ||Theta(z) v|| <= b ||v||_E`` for z in every box ``[lo_i, hi_i]``."""
     t = jnp.asarray(np.linalg.inv(lt), F64)  # L^-T
-    c, r = 0.5 * (lo + hi), 0.5 * (hi - lo)
-    lows, highs = [], []
-    for s in range(0, len(c), batch):
-        k = len(c[s:s + batch])
-        a, b = jax.device_get(_metric_batch(loop, t, jnp.asarray(padded(c[s:s + batch], batch), F64),
-                                            jnp.asarray(padded(r[s:s + batch], batch), F64)))
-        lows.append(a[:k])
-        highs.append(b[:k])
-    return float(np.min(np.concatenate(lows))), float(np.max(np.concatenate(highs)))
+    a, b = batched(partial(_metric_batch, loop, t), 0.5 * (lo + hi), 0.5 * (hi - lo), batch)
+    return float(np.min(a)), float(np.max(b))
 
 
 def _vertices(n: int) -> np.ndarray:

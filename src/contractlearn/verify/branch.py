@@ -213,6 +213,18 @@ def padded(rows: np.ndarray, batch: int) -> np.ndarray:
     return np.concatenate([rows, np.repeat(rows[:1], pad, 0)]) if pad else rows
 
 
+def batched(fn: Callable, c: np.ndarray, r: np.ndarray, batch: int):
+    """``fn(centres, radii)`` (a compiled batch step of fixed size ``batch``) over every row of ``c`` and
+    ``r``, in padded batches: its outputs (a pytree of arrays) for the rows given, fetched to the host."""
+    parts = []
+    for s in range(0, len(c), batch):
+        k = len(c[s:s + batch])
+        out = jax.device_get(fn(jnp.asarray(padded(c[s:s + batch], batch), F64),
+                                jnp.asarray(padded(r[s:s + batch], batch), F64)))
+        parts.append(jax.tree.map(lambda a: np.asarray(a)[:k], out))
+    return jax.tree.map(lambda *a: np.concatenate(a), *parts)
+
+
 def largest_whole(attempt: Callable[[float], Partition | None], edge: float,
                   steps: int = 12) -> tuple[float, Partition | None]:
     """The largest size in (0, edge] at which ``attempt(size)`` gives a wholly verified partition (None where

@@ -27,12 +27,10 @@ import time
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from .basin import Basin, max_norm_over_boxes
-from .branch import VERIFIED, Partition, padded
-from .enclosure import F64
+from .branch import VERIFIED, Partition, batched
 from .rate import ClosedLoop
 from .taylor_model import taylor_model_orbit
 
@@ -62,12 +60,18 @@ def orbit_bounder(loop: ClosedLoop, steps: int):
     return jax.jit(jax.vmap(lambda c, r: taylor_model_orbit(loop.g, c, r, steps)))
 
 
-def in_ball(basin: Basin, lt: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+def in_ball(basin: Basin, lt: np.ndarray, lo: np.ndarray, hi: np.ndarray, chunk: int = 1 << 16) -> np.ndarray:
     """Whether each box ``[lo_i, hi_i]`` lies in the E-ball of ``basin`` (its radius about its centre p):
     the E-norm is convex, so at the box's vertices (below :data:`~contractlearn.verify.basin.MAX_VERTEX_DIM`
-    states; above, by the triangle inequality per axis)."""
-    far = max_norm_over_boxes(lt, 0.5 * (lo + hi) - np.asarray(basin.centre, np.float64), 0.5 * (hi - lo))
-    return np.isfinite(far) & (far <= basin.radius)
+    states; above, by the triangle inequality per axis). In chunks of boxes: the vertex test holds 2^n
+    states a box."""
+    out = np.zeros(len(lo), bool)
+    p = np.asarray(basin.centre, np.float64)
+    for s in range(0, len(lo), chunk):
+        a, b = lo[s:s + chunk], hi[s:s + chunk]
+        far = max_norm_over_boxes(lt, 0.5 * (a + b) - p, 0.5 * (b - a))
+        out[s:s + chunk] = np.isfinite(far) & (far <= basin.radius)
+    return out
 
 
 def _covered_rate(part: Partition, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -127,15 +131,7 @@ def close_tubes(orbit, bound_batch, part: Partition, basin: Basin, lt: np.ndarra
 def _try_cells(orbit, bound_batch, part, basin, lt, lo, hi, beta, batch):
     """For each cell: whether its tube closes, the largest rate along it, J, and the boxes bounded anew."""
     k = len(lo)
-    c, r = 0.5 * (lo + hi), 0.5 * (hi - lo)
-    tube_lo, tube_hi = [], []
-    for s in range(0, k, batch):
-        a, b = jax.device_get(orbit(jnp.asarray(padded(c[s:s + batch], batch), F64),
-                                    jnp.asarray(padded(r[s:s + batch], batch), F64)))
-        m = len(c[s:s + batch])
-        tube_lo.append(a[:m])
-        tube_hi.append(b[:m])
-    tlo, thi = np.concatenate(tube_lo), np.concatenate(tube_hi)   # [cells, K + 1, n]
+    tlo, thi = batched(orbit, 0.5 * (lo + hi), 0.5 * (hi - lo), batch)   # [cells, K + 1, n]
     steps = tlo.shape[1]
     flat_lo, flat_hi = tlo.reshape(-1, lo.shape[1]), thi.reshape(-1, lo.shape[1])
     inside = in_ball(basin, lt, flat_lo, flat_hi).reshape(k, steps)
@@ -149,12 +145,8 @@ def _try_cells(orbit, bound_batch, part, basin, lt, lo, hi, beta, batch):
     cells, ks = np.nonzero(fresh)
     if cells.size:
         bc, br = 0.5 * (tlo[cells, ks] + thi[cells, ks]), 0.5 * (thi[cells, ks] - tlo[cells, ks])
-        bounds = []
-        for s in range(0, len(bc), batch):
-            out, _ = bound_batch(jnp.asarray(padded(bc[s:s + batch], batch), F64),
-                                 jnp.asarray(padded(br[s:s + batch], batch), F64))
-            bounds.append(np.asarray(jax.device_get(out.bound))[: len(bc[s:s + batch])])
-        rate[cells, ks] = np.concatenate(bounds)
+        out, _ = batched(bound_batch, bc, br, batch)
+        rate[cells, ks] = out.bound
     worst = np.max(np.where(need, rate, -np.inf), axis=1)
     ok = reached & (worst <= beta)
     return ok, worst, j, int(cells.size)
