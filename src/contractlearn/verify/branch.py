@@ -157,10 +157,12 @@ def bounder(loop: ClosedLoop, exact_rate: Callable, taylor: bool = True, taylor_
 
 def search(bound_batch: Callable, lo, hi, settings: SearchSettings,
            progress: Callable[[dict], None] | None = None,
-           keep: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None) -> tuple[Partition, dict]:
+           keep: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+           stop: Callable[[Partition], bool] | None = None) -> tuple[Partition, dict]:
     """Branch and bound over the box ``[lo, hi]`` (scaled), with the batch step of :func:`bounder`.
     ``keep(lo, hi)``: False for boxes that lie wholly outside the set to verify (a sound test); those
-    become :data:`OUTSIDE`. Returns the partition and timing counts."""
+    become :data:`OUTSIDE`. ``stop(partition)``: True ends the search after a round (a counterexample
+    that settles the question). Returns the partition and timing counts."""
     part = Partition.root(lo, hi)
     batch = int(settings.batch)
 
@@ -202,7 +204,7 @@ def search(bound_batch: Callable, lo, hi, settings: SearchSettings,
             progress({"round": rounds, "boxes": int(part.leaves.size), "verified": part.fraction(VERIFIED),
                       "elapsed_s": elapsed})
         part.rho_center[todo] = rho_c
-        todo = _next_round(part, settings, elapsed)
+        todo = np.array([], int) if stop is not None and stop(part) else _next_round(part, settings, elapsed)
     return part, {"rounds": int(rounds), "compile_s": float(compile_s),
                   "search_s": float(time.perf_counter() - t0 - compile_s)}
 

@@ -57,6 +57,9 @@ def verify(
     reach_budget_s: float = typer.Option(0.0, min=0.0, help="seconds for the region of attraction: cells about "
                                          "X0's trajectories proven by short orbit bounds to reach the guaranteed "
                                          "ball (0: skip)"),
+    lyapunov_budget_s: float = typer.Option(120.0, min=0.0, help="seconds for the quadratic Lyapunov function, "
+                                            "fitted on sampled transitions and proven to fall on a set that holds "
+                                            "X0, down to the guaranteed ball (0: skip)"),
 ):
     """Verify contraction soundly: bound rho over boxes of a region, split until verified or falsified."""
     from .._io import write_json, write_npz
@@ -80,7 +83,7 @@ def verify(
         raise InputError(folder.policy(policy) / "policy.json", "metric", "this policy has no contraction metric")
     cfg = VerifyConfig(beta=beta, budget_s=budget_s, batch=batch, taylor=taylor, taylor_model=form == "taylor-model",
                        x0_ball_budget_s=x0_ball_budget_s, tube_budget_s=tube_budget_s,
-                       reach_budget_s=reach_budget_s)
+                       reach_budget_s=reach_budget_s, lyapunov_budget_s=lyapunov_budget_s)
     with progress_bar() as bar:
         task = bar.add_task(f"verify {policy} ({dynamics})", total=budget_s, info="compiling")
         result, part = verify_policy(
@@ -115,6 +118,14 @@ def verify(
                                                  f"falsified, {xb['boxes']['undecided']} undecided boxes)"
                                                  if xb["boxes"] else " (no finite metric bounds)"))
                       + f", {xb['time_s']:.0f} s")
+    lyap = result.lyapunov
+    if lyap is not None:
+        cells = lyap["cells"]
+        console.print("quadratic Lyapunov function on a set that holds X0: " + (
+            "none fitted on the sampled transitions" if lyap["fitted_rate"] is None else
+            ("proven to fall" if lyap["holds"] else "not proven") + f" (fitted rate {lyap['fitted_rate']:.3f}; "
+            f"{cells['verified']} cells verified, {cells['undecided']} undecided, {cells['falsified']} falsified)")
+            + f", {lyap['time_s']['total_s']:.0f} s")
     tubes = result.reach_tubes
     if tubes is not None:
         console.print(f"reach tubes from X0 into the guaranteed ball: {tubes['closed_fraction']:.2%} of X0 closed "

@@ -14,8 +14,10 @@ verified metric ball about x_r, or the metric ball about x_r that holds X0, sear
 reaching beyond the region where it must) whose trajectories provably stay in that set, and so converge
 to the closed loop's one fixed point there, exponentially (docs/certificate.md). Last, :mod:`.reach`
 bounds the orbits of cells of X0 over many steps: when each reaches that ball through verified boxes,
-every start in X0 converges. And :mod:`.attraction` proves, cell by cell of a box about X0's trajectories,
-that short orbits reach that ball or cells already proven to, with no bound on rho along the way.
+every start in X0 converges. :mod:`.lyapunov` fits a quadratic V on sampled transitions and proves it falls
+on a set that holds X0, down to that ball. And :mod:`.attraction` proves, cell by cell of a box about X0's
+trajectories, that short orbits reach that ball or cells already proven to, with no bound on rho along the
+way.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from .branch import (FALSIFIED, OUTSIDE, UNDECIDED, VERIFIED, Partition, SearchS
 from .enclosure import UnsupportedOperation
 from .attraction import attraction_set, orbit_bounds, orbit_hull
 from .invariance import invariant_component
+from .lyapunov import lyapunov_certificate
 from .reach import close_tubes, orbit_bounder
 from .rate import ClosedLoop
 
@@ -67,6 +70,9 @@ class VerifyConfig(FrozenConfig):
     #: ball. 0 s: not searched (on the double pendulum's true loop its compilation alone takes 150 s)
     reach_budget_s: float = 0.0
     reach_steps: int = 4
+    #: the quadratic Lyapunov function fitted on sampled transitions and proven to fall on a set that holds
+    #: X0, down to the guaranteed ball (verify/lyapunov.py): seconds of its search. 0 s: not searched
+    lyapunov_budget_s: float = 120.0
     #: also bound rho by the second-order (Taylor) form, and keep the smaller bound (verify/rate.py).
     #: None: on the learned closed loop only. On the double pendulum's true loop (RK4 substeps, third
     #: derivatives enclosed) it compiled in 513 s against 148 s here, too long for a 15-minute run.
@@ -104,6 +110,9 @@ class Verification:
     reach_tubes: dict[str, Any] | None
     #: the states proven to reach the guaranteed ball (verify/attraction.py); None where not searched
     attraction: dict[str, Any] | None
+    #: the quadratic Lyapunov function that carries X0 into the guaranteed ball (verify/lyapunov.py); None
+    #: where not searched
+    lyapunov: dict[str, Any] | None
     visited_in_verified: float | None   # true closed loop from X0, every step; None without true dynamics
     time_s: dict[str, float]
     config: dict[str, Any]
@@ -203,6 +212,18 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
         x0_ball, x0_part = _search_x0_ball(step, loop, estimate, z_ref, x0_lo, x0_hi, settings, config)
         candidates.append((x0_part, x0_ball["radius"]))
     basin = _best_basin(loop, candidates, z_ref, lo, hi, estimate, x0=(x0_lo, x0_hi))
+    lyapunov = None
+    if guarantee is None and basin is not None and not basin.contains_x0 and config.lyapunov_budget_s > 0:
+        lyapunov = lyapunov_certificate(loop, loop64.g, basin, estimate.lt, x0_lo, x0_hi, batch=batch,
+                                        budget_s=config.lyapunov_budget_s, seed=config.seed)
+        if lyapunov.holds:
+            guarantee = (f"every start in X0 converges, on the {dynamics} closed loop, to its one fixed point: "
+                         f"V(z) = (z - p)^T P (z - p) falls by at least {lyapunov.rate**2:.4f} each step on "
+                         f"{{V <= 1}}, which holds X0, until within {lyapunov.steps} steps it enters {{V <= "
+                         f"{lyapunov.inner_level:.3g}}}, inside the ball of guaranteed starts, where lengths in the "
+                         f"metric shrink by {basin.rate:.4f} each step; {{V <= 1}} and the trajectories from that "
+                         f"ball form a forward-invariant set. rho < 1 is verified in the ball's set, not along "
+                         f"the way")
     tubes = None
     if guarantee is None and basin is not None and not basin.contains_x0 and config.tube_budget_s > 0:
         steps = config.tube_steps or int(getattr(system, "horizon", 100))
@@ -249,7 +270,8 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
         x0_verified_fraction=_verified_share_of(part, x0_lo, x0_hi), guarantee=guarantee,
         guaranteed_starts=None if basin is None else basin.to_json(), x0_ball=x0_ball,
         reach_tubes=None if tubes is None else tubes.to_json(),
-        attraction=None if attraction is None else attraction.to_json(), visited_in_verified=visited,
+        attraction=None if attraction is None else attraction.to_json(),
+        lyapunov=None if lyapunov is None else lyapunov.to_json(), visited_in_verified=visited,
         time_s={**timing, "total_s": time.perf_counter() - t0},
         config=config.replace(taylor=taylor, batch=batch).to_json())  # as run: the defaults resolved
     return result, part

@@ -1,0 +1,260 @@
+"""A quadratic Lyapunov function that carries every start in X0 into the ball of guaranteed starts.
+
+The ball B of :mod:`.basin` lies where rho <= beta is verified, and X0 is larger: on the double
+pendulum's true loop some states of X0 have rho >= 1 for every policy trained so far, so no verified
+set holds X0. Contraction is not needed to arrive, only a quantity that falls at every step. Take
+
+    V(z) = (z - p)^T P (z - p)        (scaled coordinates, P positive definite),
+
+with X0 inside S = {V <= 1} and S_0 = {V <= v_0} inside B. If V(g(z)) <= gamma^2 V(z), gamma < 1, at every
+z in S outside S_0, then a start in X0 stays in S (V does not grow) and reaches S_0, hence B, within
+J = ceil(log v_0 / log gamma^2) steps; from B it converges to B's fixed point z*, exponentially at B's
+rate (:mod:`.basin`). So every start in X0 converges to z*, and S together with the trajectories from B
+is a forward-invariant set that holds X0. Nothing here says rho < 1 in S, only that V falls.
+
+How it is found and checked.
+
+* **P** comes from a linear program on sampled transitions of the closed loop: the constraints
+  ``V(g(z)) <= gamma^2 V(z)`` at states of trajectories from X0 and ``V(c) <= 1`` at X0's corners are
+  linear in P's entries. The objective (the largest trace) keeps S tight about X0. Samples of S where
+  the constraint fails are added and the program solved again (a cutting plane), for each gamma of
+  :data:`RATES` in turn; the smallest gamma that holds on every sample is kept. Sampling only proposes
+  P; the proof is the next step.
+* **The proof** is a branch and bound (:func:`~contractlearn.verify.branch.search`) over the box that
+  bounds S. Cells that miss S (a separating plane) or lie in S_0 (V is convex: its largest value is at a
+  vertex) are dropped. Each other cell gets a second-order Taylor model of
+  ``F(z) = V(g(z)) - V(z)`` (:func:`~contractlearn.verify.taylor_model.taylor_models`), whose upper bound
+  ``F_hi`` holds over the cell. The function is bounded as one expression: its linear part at a cell's
+  centre is about ``2 (A^T P A - P)(c - p)``, small where V falls, so the bound does not carry the width of
+  g's image box (1.2 to 2.7 times a cell's width on the pendulum), as a bound of V over that box would.
+  Where ``F_hi < 0`` and ``V <= V_hi`` on the cell, ``V(g(z)) / V(z) <= 1 + F_hi / V_hi``: the cell's
+  bound on gamma^2. The certificate holds when every cell kept is verified.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.optimize import linprog
+
+from .basin import Basin, max_norm_over_boxes, meets_ball
+from .branch import OUTSIDE, VERIFIED, SearchSettings, search
+from .enclosure import F64
+from .rate import ROUNDING, BoxBound, ClosedLoop
+from .taylor_model import taylor_models
+
+#: the decrease rates tried for the fit, smallest first (a smaller gamma leaves the proof more margin)
+RATES = (0.9, 0.95, 0.97, 0.98, 0.985, 0.99, 0.995, 0.999)
+
+
+@dataclasses.dataclass(frozen=True)
+class LyapunovCertificate:
+    """What :func:`lyapunov_certificate` found (scaled coordinates)."""
+
+    holds: bool                  # every cell of S outside S_0 is verified: every start in X0 converges
+    centre: list[float]          # p
+    P: list[list[float]]         # V(z) = (z - p)^T P (z - p); X0 lies in {V <= 1}
+    inner_level: float           # v_0: {V <= v_0} lies in the ball of guaranteed starts
+    fitted_rate: float | None    # gamma of the fit, on samples (None: no P fitted)
+    rate: float | None           # gamma proven: V(g(z)) <= gamma^2 V(z) on S outside S_0 (None: not proven)
+    steps: int | None            # J: every start in X0 lies in the ball within this many steps
+    cells: dict[str, int]        # by verdict: verified, undecided, falsified (V(g(c)) >= V(c) at a centre)
+    counterexample: list[float] | None  # a state of S where V does not fall (scaled), if one was found
+    time_s: dict[str, float]
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _features(e: np.ndarray) -> np.ndarray:
+    """Rows phi(e) with ``e^T P e = phi(e) . theta``, theta P's upper triangle."""
+    n = e.shape[-1]
+    i, j = np.triu_indices(n)
+    return e[..., i] * e[..., j] * np.where(i == j, 1.0, 2.0)
+
+
+def _from_upper(theta: np.ndarray, n: int) -> np.ndarray:
+    p = np.zeros((n, n))
+    p[np.triu_indices(n)] = theta
+    return p + np.triu(p, 1).T
+
+
+def _corners(lo, hi) -> np.ndarray:
+    return np.array(np.meshgrid(*[[a, b] for a, b in zip(lo, hi)], indexing="ij")).reshape(len(lo), -1).T
+
+
+def sample_ellipsoid(p: np.ndarray, P: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
+    """``count`` uniform points of ``{(z - p)^T P (z - p) <= 1}``."""
+    n = len(p)
+    u = rng.normal(size=(count, n))
+    u *= (rng.uniform(size=(count, 1)) ** (1.0 / n)) / np.linalg.norm(u, axis=1, keepdims=True)
+    return p + u @ np.linalg.cholesky(np.linalg.inv(P)).T
+
+
+def fit_quadratic(g_batch: Callable, p, x0_lo, x0_hi, *, skip: float = 0.0, extra: np.ndarray | None = None,
+                  rates=RATES, starts: int = 1024, steps: int = 60, samples: int = 100_000, rounds: int = 12,
+                  seed: int = 0) -> tuple[np.ndarray | None, float | None]:
+    """P and gamma (module docstring), or ``(None, None)`` where no gamma of ``rates`` holds on the
+    samples. ``g_batch`` maps states ``[k, n]`` (scaled) to their images. States within ``skip`` of p
+    (Euclidean, scaled; inside the ball of guaranteed starts) need not fall: p is the fixed point only to
+    within the ball's D. ``extra``: more states to hold the constraint at (counterexamples of a P before)."""
+    p = np.asarray(p, np.float64)
+    n = len(p)
+    rng = np.random.default_rng(seed)
+    corners = _corners(x0_lo, x0_hi)
+    z = np.concatenate([rng.uniform(x0_lo, x0_hi, (starts, n)), corners])
+    orbit = [z]
+    for _ in range(steps):
+        orbit.append(np.asarray(g_batch(orbit[-1])))
+    base = np.concatenate(orbit[:-1])
+    base = base[np.linalg.norm(base - p, axis=1) > max(skip, 1e-9)]
+    base = base[:: max(1, len(base) // 20_000)]
+    if extra is not None and len(extra):
+        base = np.concatenate([base, extra])
+    trace = np.where(np.equal(*np.triu_indices(n)), 1.0, 0.0)
+    for gamma in rates:
+        pts = base
+        for _ in range(rounds):
+            e0, e1 = pts - p, np.asarray(g_batch(pts)) - p
+            # each decrease row is scaled by |e0|^2, so a state's weight does not depend on its distance
+            rows = (_features(e1) - gamma**2 * _features(e0)) / np.sum(e0**2, axis=1, keepdims=True)
+            res = linprog(-trace, A_ub=np.concatenate([_features(corners - p), rows]),
+                          b_ub=np.concatenate([np.ones(len(corners)), np.full(len(rows), -1e-4)]),
+                          bounds=[(-1e4, 1e4)] * len(trace), method="highs")
+            if res.status != 0:
+                break
+            P = _from_upper(res.x, n)
+            if np.linalg.eigvalsh(P)[0] <= 0:
+                break
+            s = sample_ellipsoid(p, P, samples, rng)
+            v0 = np.einsum("ki,ij,kj->k", s - p, P, s - p)
+            gs = np.asarray(g_batch(s)) - p
+            bad = s[(np.einsum("ki,ij,kj->k", gs, P, gs) > gamma**2 * v0) & (np.linalg.norm(s - p, axis=1) > skip)]
+            if not bad.size:
+                return P, gamma
+            pts = np.concatenate([pts, bad[:2000]])
+    return None, None
+
+
+def decrease_bounder(loop: ClosedLoop, g_exact: Callable) -> Callable:
+    """The compiled batch step ``(c, r, P, p)``: over each cell (centres, radii), a sound bound on
+    V(g(z)) / V(z) (module docstring; >= 1 where V is not proven to fall), and the exact ratio at its
+    centre where the centre lies in S (>= 1: a counterexample). P and p are arguments, so a new fit
+    does not compile anew."""
+    def fall(g, P, p):
+        def f(z):
+            e1, e0 = g(z) - p, z - p
+            return e1 @ P @ e1 - e0 @ P @ e0
+        return f
+
+    def one(c, r, P, p):
+        t = taylor_models(fall(loop.g, P, p), c, r)
+        e0 = c - p
+        v_c = e0 @ P @ e0
+        v_hi = v_c + jnp.abs(2.0 * P @ e0) @ r + r @ jnp.abs(P) @ r
+        # float64 rounding of the two quadratic forms, each at most about v_hi here
+        f_hi = t.hi + ROUNDING * (jnp.abs(t.hi) + 2.0 * v_hi)
+        bound = jnp.where(f_hi < 0, 1.0 + f_hi / v_hi, 1.0 + jnp.abs(f_hi) / jnp.maximum(v_hi, 1e-300))
+        # the remainder enters no single axis: it is shared by width, so a cell too wide on one axis splits there
+        sens = jnp.abs(t.g) * r + (jnp.abs(t.H) @ r) * r + t.e * r / jnp.sum(r)
+        # a counterexample only at a centre in S: a cell on S's edge may hold states outside S that need not fall
+        ratio = jnp.where((v_c > 1e-12) & (v_c <= 1.0), 1.0 + fall(g_exact, P, p)(c) / jnp.maximum(v_c, 1e-12), 0.0)
+        return BoxBound(jnp.where(jnp.isfinite(bound), bound, jnp.inf), c - r, c + r,
+                        jnp.where(jnp.isfinite(sens), sens, r)), ratio
+
+    @jax.jit
+    def bound_batch(c, r, P, p):
+        return jax.vmap(one, in_axes=(0, 0, None, None))(c, r, P, p)
+    return bound_batch
+
+
+def inner_level(P, p, basin: Basin, lt: np.ndarray) -> float:
+    """The largest v_0 with {V <= v_0} inside the ball ``||L^T (z - q)|| <= r`` of guaranteed starts:
+    ``||L^T (z - q)|| <= ||L^T (p - q)|| + ||L^T C^-T||_2 sqrt(V(z))``, where P = C C^T."""
+    c_t = np.linalg.cholesky(P).T
+    room = basin.radius - np.linalg.norm(lt @ (np.asarray(p) - np.asarray(basin.centre)))
+    if room <= 0:
+        return 0.0
+    return float((room / np.linalg.norm(lt @ np.linalg.inv(c_t), 2) * (1 - 1e-9)) ** 2)
+
+
+def lyapunov_certificate(loop: ClosedLoop, g_exact: Callable, basin: Basin, lt: np.ndarray, x0_lo, x0_hi, *,
+                         batch: int, budget_s: float, seed: int = 0, bound_batch: Callable | None = None,
+                         attempts: int = 6, progress: Callable[[dict], None] | None = None) -> LyapunovCertificate:
+    """Fit V and prove it falls on S outside S_0 (module docstring), within ``budget_s`` seconds of search
+    in all. A counterexample (a cell's centre in S where V does not fall) ends a search: its falsified
+    centres join the fit's states, and V is fitted and searched again, up to ``attempts`` times.
+    ``g_exact(z)`` is the closed loop on float64 networks (for the fit and the centres); ``bound_batch``:
+    a step built before by :func:`decrease_bounder` for the same closed loop."""
+    t0 = time.perf_counter()
+    x0_lo, x0_hi = np.asarray(x0_lo, np.float64), np.asarray(x0_hi, np.float64)
+    corners = _corners(x0_lo, x0_hi)
+    p = np.asarray(basin.centre, np.float64)
+    g_batch = jax.jit(jax.vmap(g_exact))
+    step = bound_batch or decrease_bounder(loop, g_exact)
+    skip = 0.5 * basin.radius / np.linalg.norm(lt, 2)  # ||L^T v|| <= ||L^T||_2 |v|: inside the ball
+    extra, rates = np.zeros((0, len(p))), RATES
+    fit_s = search_s = compile_s = 0.0
+    for attempt in range(attempts):
+        t_fit = time.perf_counter()
+        P, gamma = fit_quadratic(lambda z: g_batch(jnp.asarray(z, F64)), p, x0_lo, x0_hi, skip=skip, extra=extra,
+                                 rates=rates, seed=seed + attempt)
+        fit_s += time.perf_counter() - t_fit
+        if P is None:
+            break
+        rates = tuple(r for r in RATES if r >= gamma)
+        # X0's corners may sit a rounding above 1 after the program: scale so that the largest is 1
+        P = P / np.max(np.einsum("ki,ij,kj->k", corners - p, P, corners - p))
+        # the proof must show a fall of half the fit's: a rate near 1 would promise little about how soon
+        part, timing, v0 = _prove(step, P, p, basin, lt, batch, budget_s - search_s, progress,
+                                  beta=1.0 - 0.5 * (1.0 - gamma**2))
+        search_s += timing["search_s"]
+        compile_s += timing["compile_s"]
+        leaves = part.leaves
+        kept = leaves[part.verdict[leaves] != OUTSIDE]
+        bad = kept[part.verdict[kept] == -1]
+        if not bad.size or search_s >= budget_s:
+            break
+        extra = np.concatenate([extra, 0.5 * (part.lo[bad] + part.hi[bad])])
+    times = {"fit_s": fit_s, "compile_s": compile_s, "search_s": search_s, "attempts": attempt + 1}
+    if P is None:
+        return LyapunovCertificate(False, p.tolist(), [], 0.0, None, None, None, {}, None,
+                                   {**times, "total_s": time.perf_counter() - t0})
+    verdict = part.verdict[leaves]
+    counts = {"verified": int(np.sum(verdict == VERIFIED)), "undecided": int(np.sum(verdict == 0)),
+              "falsified": int(np.sum(verdict == -1))}
+    holds = bool(kept.size) and bool(np.all(part.verdict[kept] == VERIFIED)) and v0 > 0
+    rate = steps = None
+    if holds:
+        rate = math.sqrt(float(np.max(part.bound[kept])))
+        steps = max(1, math.ceil(math.log(v0) / math.log(rate**2))) if v0 < 1 else 0
+    counter = None
+    if bad.size:
+        worst = bad[np.argmax(part.rho_center[bad])]
+        counter = (0.5 * (part.lo[worst] + part.hi[worst])).tolist()
+    return LyapunovCertificate(holds, p.tolist(), P.tolist(), v0, gamma, rate, steps, counts, counter,
+                               {**times, "total_s": time.perf_counter() - t0})
+
+
+def _prove(step, P, p, basin, lt, batch, budget_s, progress, beta):
+    """The branch and bound of V's fall over the box that bounds S (module docstring)."""
+    v0 = inner_level(P, p, basin, lt)
+    c_t = np.linalg.cholesky(P).T
+    half = np.sqrt(np.diag(np.linalg.inv(P))) * (1 + 1e-6)
+    in_s = meets_ball(c_t, p, 1.0)
+
+    def keep(lo, hi):
+        inside_inner = max_norm_over_boxes(c_t, 0.5 * (lo + hi) - p, 0.5 * (hi - lo)) ** 2 <= v0
+        return in_s(lo, hi) & ~inside_inner
+
+    Pj, pj = jnp.asarray(P, F64), jnp.asarray(p, F64)
+    settings = SearchSettings(beta=beta, budget_s=max(budget_s, 0.0), batch=batch)
+    part, timing = search(lambda c, r: step(c, r, Pj, pj), p - half, p + half, settings, progress=progress,
+                          keep=keep, stop=lambda part: bool(np.any(part.verdict[part.leaves] == -1)))
+    return part, timing, v0
