@@ -475,13 +475,19 @@ def test_the_report_shows_the_guaranteed_starts_or_none(tmp_path):
            "c/true": {**row, "guarantee": "every start in X0 ...", "x0_verified_fraction": 0.99,
                       "guaranteed_starts": {**basin, "contains_x0": True}},
            "d/true": {**row, "guarantee": "every start in the region ...", "guaranteed_starts":
-                      {**basin, "contains_region": True, "contains_x0": False}}}
+                      {**basin, "contains_region": True, "contains_x0": False}},
+           "e/true": {**row, "guarantee": "every start in X0 converges ...", "guaranteed_starts":
+                      {**basin, "contains_x0": False}, "lyapunov": {"holds": True}},
+           "f/true": {**row, "guaranteed_starts": {**basin, "contains_x0": False}, "lyapunov": {"holds": False}}}
     (tmp_path / "verification.json").write_text(json.dumps(doc))
     lines = verified_section(tmp_path)
     a_row = next(line for line in lines if line.startswith("| a/true"))
     b_row = next(line for line in lines if line.startswith("| b/learned"))
     assert "| all of X0 |" in next(line for line in lines if line.startswith("| c/true"))
     assert "| all of the region |" in next(line for line in lines if line.startswith("| d/true"))
+    assert "| all of X0 (a Lyapunov function carries them to the ball) |" in next(
+        line for line in lines if line.startswith("| e/true"))
+    assert "| 2.5e-09 / 0.0119 |" in next(line for line in lines if line.startswith("| f/true"))
     assert "| 2.5e-09 / 0.0119 |" in a_row and "every start ..." in a_row
     assert a_row.startswith("| a/true | 98.50% |") and "| 97.0% / yes |" in a_row
     assert b_row.startswith("| b/learned | 0.00% |")
@@ -761,7 +767,7 @@ def test_reach_tubes_carry_every_start_of_x0_into_the_guaranteed_ball():
     policy = Policy(system, key=jax.random.PRNGKey(1))
     result, _ = verify_policy(system, None, policy, metric, dynamics="true",
                               config=VerifyConfig(budget_s=4.0, centred_budget_s=4.0, x0_ball_budget_s=0.0,
-                                                  tube_budget_s=30.0, starts=16))
+                                                  lyapunov_budget_s=0.0, tube_budget_s=30.0, starts=16))
     basin, tubes = result.guaranteed_starts, result.reach_tubes
     assert not basin["contains_x0"] and result.x0_ball is None
     assert tubes["holds_x0"] and tubes["closed_fraction"] == pytest.approx(1.0) and tubes["cells_open"] == 0
@@ -805,7 +811,7 @@ def test_the_region_of_attraction_holds_x0_where_rho_exceeds_one_and_every_start
     system, step, metric, policy = _cubic_system(0.8)
     result, _ = verify_policy(system, None, policy, metric, dynamics="true",
                               config=VerifyConfig(budget_s=3.0, centred_budget_s=3.0, x0_ball_budget_s=0.0,
-                                                  reach_budget_s=30.0, starts=16))
+                                                  lyapunov_budget_s=0.0, reach_budget_s=30.0, starts=16))
     basin, att = result.guaranteed_starts, result.attraction
     assert result.falsified_fraction > 0 and not basin["contains_x0"]
     assert att["holds_x0"] and att["x0_fraction"] == pytest.approx(1.0) and att["steps"] >= 1
@@ -827,9 +833,94 @@ def test_the_region_of_attraction_never_holds_a_start_that_diverges():
     system, _, metric, policy = _cubic_system(0.95)
     result, _ = verify_policy(system, None, policy, metric, dynamics="true",
                               config=VerifyConfig(budget_s=3.0, centred_budget_s=3.0, x0_ball_budget_s=0.0,
-                                                  reach_budget_s=8.0, starts=16))
+                                                  lyapunov_budget_s=0.0, reach_budget_s=8.0, starts=16))
     att = result.attraction
     assert not att["holds_x0"] and att["x0_fraction"] < 1.0
     # what is proven lies inside |x1| < 0.913: at most that share of X0
     assert att["x0_fraction"] <= math.sqrt(0.5 / 0.6) / 0.95 + 1e-9
+    assert not result.guarantee.startswith("every start in X0")
+
+
+def _rotation_system():
+    """x+ = x_r + A (x - x_r), A = 0.3 R(0.8), x_r near X0's corner (the tests above)."""
+    from contractlearn.policy import ContractionMetric, Policy
+    from contractlearn.systems.custom import define_system
+    c, s = math.cos(0.8), math.sin(0.8)
+    a = 0.3 * np.array([[c, -s], [s, c]])
+    x_ref = np.array([0.05, -0.25])
+    step = lambda x, u: jnp.asarray(x_ref) + jnp.asarray(a) @ (x - jnp.asarray(x_ref))  # noqa: E731
+    system = define_system("rotation", step, state_box=([-2.0, -2.0], [2.0, 2.0]), control_box=([-1.0], [1.0]),
+                           x_ref=x_ref, initial_box=([0.0, -0.3], [1.0, 0.5]), discrete=True, horizon=20)
+    metric = ContractionMetric(system, constant=True, key=jax.random.PRNGKey(0))
+    return system, step, a, metric, Policy(system, key=jax.random.PRNGKey(1))
+
+
+def _lyapunov_values(cert, z):
+    p, P = np.asarray(cert["centre"]), np.asarray(cert["P"])
+    return np.einsum("ki,ij,kj->k", z - p, P, z - p)
+
+
+def test_a_lyapunov_function_carries_x0_of_a_linear_loop_and_its_rate_is_no_better_than_the_exact_one():
+    """The rotating contraction, with neither the metric ball that holds X0 nor the tubes searched: the
+    guaranteed ball is small and inside X0. A quadratic V falls on all of {V <= 1}, which holds X0. For a
+    linear map the largest V(g(z)) / V(z) is the same on every ray: the top eigenvalue of P^-1 A^T P A
+    (A acts unchanged on scaled states, whose scale is the same on both axes). The proven rate^2 lies
+    between it and the threshold the proof must meet, and every sampled start lies in the ball after the
+    steps reported."""
+    from contractlearn.verify.verify import VerifyConfig, verify_policy
+    system, step, a, metric, policy = _rotation_system()
+    result, _ = verify_policy(system, None, policy, metric, dynamics="true",
+                              config=VerifyConfig(budget_s=4.0, centred_budget_s=4.0, x0_ball_budget_s=0.0,
+                                                  lyapunov_budget_s=20.0, starts=16))
+    basin, cert = result.guaranteed_starts, result.lyapunov
+    assert not basin["contains_x0"] and cert["holds"] and cert["cells"]["undecided"] == 0
+    assert result.guarantee.startswith("every start in X0 converges") and "V(z)" in result.guarantee
+    P = np.asarray(cert["P"])
+    exact = np.max(np.linalg.eigvals(np.linalg.solve(P, a.T @ P @ a)).real)
+    assert exact - 1e-9 <= cert["rate"] ** 2 <= 1.0 - 0.5 * (1.0 - cert["fitted_rate"] ** 2) + 1e-12
+    to_z = lambda x: np.asarray(metric.scaling.to_scaled(jnp.asarray(x, F64)), np.float64)  # noqa: E731
+    corners = np.array([[x, y] for x in (0.0, 1.0) for y in (-0.3, 0.5)])
+    assert np.all(_lyapunov_values(cert, to_z(corners)) <= 1.0 + 1e-9)
+    xs = np.asarray(system.initial_box.sample(jax.random.PRNGKey(3), 2000), np.float64)
+    for _ in range(cert["steps"]):
+        xs = np.asarray(jax.vmap(lambda x: step(x, None))(jnp.asarray(xs)))
+    theta = np.asarray(metric(jnp.zeros(2, jnp.float32)), np.float64)
+    lt = np.linalg.cholesky(theta.T @ theta).T
+    assert np.all(np.linalg.norm((to_z(xs) - np.asarray(basin["centre"])) @ lt.T, axis=1) <= basin["radius"])
+
+
+def test_a_lyapunov_function_holds_x0_of_the_cubic_map_inside_its_converging_strip():
+    """The cubic map with X0 = [-0.8, 0.8] x [-0.5, 0.5], where rho reaches 1.65: V falls on {V <= 1},
+    which holds X0. Its states stay inside |x1| < 0.913, since V cannot fall at the fixed points +-0.913.
+    At sampled states of {V <= 1} outside {V <= v_0}, V(g(z)) / V(z) never exceeds the proven rate^2."""
+    from contractlearn.verify.lyapunov import sample_ellipsoid
+    from contractlearn.verify.verify import VerifyConfig, verify_policy
+    system, step, metric, policy = _cubic_system(0.8)
+    result, _ = verify_policy(system, None, policy, metric, dynamics="true",
+                              config=VerifyConfig(budget_s=3.0, centred_budget_s=3.0, x0_ball_budget_s=0.0,
+                                                  lyapunov_budget_s=30.0, starts=16))
+    cert = result.lyapunov
+    assert result.falsified_fraction > 0 and not result.guaranteed_starts["contains_x0"]
+    assert cert["holds"] and result.guarantee.startswith("every start in X0 converges")
+    p, P = np.asarray(cert["centre"]), np.asarray(cert["P"])
+    half = np.sqrt(np.diag(np.linalg.inv(P)))  # {V <= 1}'s half-widths, scaled (x = 2 z here)
+    assert 0.8 <= 2 * half[0] < math.sqrt(0.5 / 0.6)
+    z = sample_ellipsoid(p, P, 20000, np.random.default_rng(0))
+    v = _lyapunov_values(cert, z)
+    z = z[v > cert["inner_level"]]
+    gz = np.asarray(metric.scaling.to_scaled(jax.vmap(lambda x: step(x, None))(metric.scaling.from_scaled(
+        jnp.asarray(z, F64)))), np.float64)
+    ratio = _lyapunov_values(cert, gz) / _lyapunov_values(cert, z)
+    assert np.max(ratio) <= cert["rate"] ** 2
+
+
+def test_no_lyapunov_function_is_proven_where_x0_holds_a_start_that_diverges():
+    """X0 = [-0.95, 0.95] x [-0.5, 0.5] holds the fixed points +-0.913, where V cannot fall: whatever V the
+    fit proposes, the proof does not hold."""
+    from contractlearn.verify.verify import VerifyConfig, verify_policy
+    system, _, metric, policy = _cubic_system(0.95)
+    result, _ = verify_policy(system, None, policy, metric, dynamics="true",
+                              config=VerifyConfig(budget_s=3.0, centred_budget_s=3.0, x0_ball_budget_s=0.0,
+                                                  lyapunov_budget_s=8.0, starts=16))
+    assert not result.lyapunov["holds"] and result.lyapunov["rate"] is None
     assert not result.guarantee.startswith("every start in X0")

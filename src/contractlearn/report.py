@@ -216,6 +216,8 @@ def verified_section(folder: Path) -> list[str]:
                                                      f"{basin['box_fraction']:.3g}")
         if not holds_x0 and any((v.get(k) or {}).get("holds_x0") for k in ("attraction", "reach_tubes")):
             starts = "all of X0 (they reach the ball)"
+        if not holds_x0 and (v.get("lyapunov") or {}).get("holds"):
+            starts = "all of X0 (a Lyapunov function carries them to the ball)"
         inv = v.get("invariant_set")
         invariant = "none" if inv is None else f"{inv['volume_fraction']:.1%} / {'yes' if inv['contains_x0'] else 'no'}"
         lines.append(f"| {key} | {v.get('x0_verified_fraction', v['verified_fraction']):.2%} | "

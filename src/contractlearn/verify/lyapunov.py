@@ -34,6 +34,7 @@ How it is found and checked.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import time
 from typing import Any, Callable
@@ -76,7 +77,8 @@ def _features(e: np.ndarray) -> np.ndarray:
     """Rows phi(e) with ``e^T P e = phi(e) . theta``, theta P's upper triangle."""
     n = e.shape[-1]
     i, j = np.triu_indices(n)
-    return e[..., i] * e[..., j] * np.where(i == j, 1.0, 2.0)
+    with np.errstate(over="ignore", invalid="ignore"):  # rows that overflow are left out of the program
+        return e[..., i] * e[..., j] * np.where(i == j, 1.0, 2.0)
 
 
 def _from_upper(theta: np.ndarray, n: int) -> np.ndarray:
@@ -98,7 +100,7 @@ def sample_ellipsoid(p: np.ndarray, P: np.ndarray, count: int, rng: np.random.Ge
 
 
 def fit_quadratic(g_batch: Callable, p, x0_lo, x0_hi, *, skip: float = 0.0, extra: np.ndarray | None = None,
-                  rates=RATES, starts: int = 1024, steps: int = 60, samples: int = 100_000, rounds: int = 12,
+                  rates=RATES, starts: int = 1024, steps: int = 60, samples: int = 100_000, rounds: int = 24,
                   seed: int = 0) -> tuple[np.ndarray | None, float | None]:
     """P and gamma (module docstring), or ``(None, None)`` where no gamma of ``rates`` holds on the
     samples. ``g_batch`` maps states ``[k, n]`` (scaled) to their images. States within ``skip`` of p
@@ -113,33 +115,61 @@ def fit_quadratic(g_batch: Callable, p, x0_lo, x0_hi, *, skip: float = 0.0, extr
     for _ in range(steps):
         orbit.append(np.asarray(g_batch(orbit[-1])))
     base = np.concatenate(orbit[:-1])
-    base = base[np.linalg.norm(base - p, axis=1) > max(skip, 1e-9)]
+    with np.errstate(invalid="ignore", over="ignore"):  # diverging orbits: no V falls on them; their finite part stays
+        base = base[np.all(np.isfinite(np.concatenate(orbit[1:])), axis=1)
+                    & (np.linalg.norm(base - p, axis=1) > max(skip, 1e-9))]
     base = base[:: max(1, len(base) // 20_000)]
     if extra is not None and len(extra):
         base = np.concatenate([base, extra])
-    trace = np.where(np.equal(*np.triu_indices(n)), 1.0, 0.0)
-    for gamma in rates:
-        pts = base
+    m = len(_features(p))
+    diag = np.flatnonzero(np.equal(*np.triu_indices(n)))
+    width2 = (0.5 * (np.asarray(x0_hi) - np.asarray(x0_lo))) ** 2
+    # maximise t with P_ii w_i >= t (w_i: X0's half-widths squared), a trace term breaking ties: S fits X0
+    # on every axis (a trace alone leaves P nearly singular along some axis, and S unbounded there)
+    cost = np.zeros(m + 1)
+    cost[-1] = -1.0
+    cost[diag] = -1e-3 * width2
+    tight = np.zeros((n, m + 1))
+    tight[np.arange(n), diag] = -width2
+    tight[:, -1] = 1.0
+    for gamma, exclude in itertools.product(rates, (True, False)):
+        pts, out = base, np.zeros((0, n))
         for _ in range(rounds):
             e0, e1 = pts - p, np.asarray(g_batch(pts)) - p
+            finite = np.all(np.isfinite(e1), axis=1)  # where g overflows no V falls; the proof finds it
+            e0, e1 = e0[finite], e1[finite]
             # each decrease row is scaled by |e0|^2, so a state's weight does not depend on its distance
-            rows = (_features(e1) - gamma**2 * _features(e0)) / np.sum(e0**2, axis=1, keepdims=True)
-            res = linprog(-trace, A_ub=np.concatenate([_features(corners - p), rows]),
-                          b_ub=np.concatenate([np.ones(len(corners)), np.full(len(rows), -1e-4)]),
-                          bounds=[(-1e4, 1e4)] * len(trace), method="highs")
+            fall = (_features(e1) - gamma**2 * _features(e0)) / np.sum(e0**2, axis=1, keepdims=True)
+            rows = [_features(corners - p), fall, -_features(out - p), tight[:, :m]]
+            a_ub = np.concatenate([np.pad(r, ((0, 0), (0, 1))) for r in rows[:3]] + [tight])
+            b_ub = np.concatenate([np.ones(len(corners)), np.full(len(fall), -1e-4), np.full(len(out), -1.001),
+                                   np.zeros(n)])
+            ok = np.all(np.isfinite(a_ub), axis=1)  # states so far out that their squares overflow
+            res = linprog(cost, A_ub=a_ub[ok], b_ub=b_ub[ok], bounds=[(-1e4, 1e4)] * m + [(0, None)], method="highs")
             if res.status != 0:
                 break
-            P = _from_upper(res.x, n)
+            P = _from_upper(res.x[:m], n)
             if np.linalg.eigvalsh(P)[0] <= 0:
                 break
             s = sample_ellipsoid(p, P, samples, rng)
             v0 = np.einsum("ki,ij,kj->k", s - p, P, s - p)
             gs = np.asarray(g_batch(s)) - p
-            bad = s[(np.einsum("ki,ij,kj->k", gs, P, gs) > gamma**2 * v0) & (np.linalg.norm(s - p, axis=1) > skip)]
-            if not bad.size:
+            v1 = np.einsum("ki,ij,kj->k", gs, P, gs)
+            bad = ~(v1 <= gamma**2 * v0) & (np.linalg.norm(s - p, axis=1) > skip)  # not finite: bad too
+            if not bad.any():
                 return P, gamma
-            pts = np.concatenate([pts, bad[:2000]])
+            # outside X0 such a state is kept out of S (S reaches too far there); in X0, V must fall at it
+            outside = bad & ~np.all((s >= x0_lo) & (s <= x0_hi), axis=1) & exclude
+            pts = np.concatenate([pts, s[bad & ~outside][:2000]])
+            out = np.concatenate([out, s[outside][:2000]])
     return None, None
+
+
+def _reach(p, d, lo, hi) -> np.ndarray:
+    """For each row of d: the largest t >= 0 with p + t d in the box [lo, hi] (p inside it)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(d > 0, (hi - p) / d, np.where(d < 0, (lo - p) / d, np.inf))
+    return np.min(t, axis=1)
 
 
 def decrease_bounder(loop: ClosedLoop, g_exact: Callable) -> Callable:
