@@ -24,7 +24,7 @@ SECTIONS = {
     "contractlearn.verify": ["VerifyConfig", "Verification", "verify_policy", "ClosedLoop", "rate_bound", "enclose",
                              "Enclosure", "Partition", "SearchSettings", "bounder", "search", "Basin",
                              "guaranteed_starts", "InvariantSet", "invariant_component", "ReachTubes", "close_tubes",
-                             "AttractionSet", "attraction_set"],
+                             "AttractionSet", "attraction_set", "LyapunovCertificate", "lyapunov_certificate"],
     "contractlearn.envs": ["ContractLearnEnv", "policy_actor"],
     "contractlearn.export": ["export_numpy", "verify_numpy", "as_float64"],
     "contractlearn.export.onnx_graph": ["export_onnx", "verify_onnx"],

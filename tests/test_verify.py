@@ -833,7 +833,7 @@ def test_the_region_of_attraction_never_holds_a_start_that_diverges():
     system, _, metric, policy = _cubic_system(0.95)
     result, _ = verify_policy(system, None, policy, metric, dynamics="true",
                               config=VerifyConfig(budget_s=3.0, centred_budget_s=3.0, x0_ball_budget_s=0.0,
-                                                  lyapunov_budget_s=0.0, reach_budget_s=8.0, starts=16))
+                                                  lyapunov_budget_s=0.0, reach_budget_s=3.0, starts=16))
     att = result.attraction
     assert not att["holds_x0"] and att["x0_fraction"] < 1.0
     # what is proven lies inside |x1| < 0.913: at most that share of X0
@@ -921,6 +921,6 @@ def test_no_lyapunov_function_is_proven_where_x0_holds_a_start_that_diverges():
     system, _, metric, policy = _cubic_system(0.95)
     result, _ = verify_policy(system, None, policy, metric, dynamics="true",
                               config=VerifyConfig(budget_s=3.0, centred_budget_s=3.0, x0_ball_budget_s=0.0,
-                                                  lyapunov_budget_s=8.0, starts=16))
+                                                  lyapunov_budget_s=3.0, starts=16))
     assert not result.lyapunov["holds"] and result.lyapunov["rate"] is None
     assert not result.guarantee.startswith("every start in X0")

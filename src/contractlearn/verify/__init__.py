@@ -7,6 +7,7 @@
 * :mod:`.basin`: the ball of starts a verified box guarantees to converge;
 * :mod:`.invariance`: the forward-invariant union of verified boxes, and the starts it guarantees;
 * :mod:`.reach`: tubes of Taylor models over many steps that carry X0 into the guaranteed ball;
+* :mod:`.lyapunov`: a quadratic Lyapunov function, fitted on samples and proven to fall on a set holding X0;
 * :mod:`.attraction`: the cells of a partition proven, by short orbit bounds, to reach the guaranteed ball;
 * :mod:`.verify`: the command's driver and its typed result;
 * :mod:`.feedback`: the verifier's unverified boxes as a focus set for training.
@@ -18,11 +19,13 @@ from .branch import Partition, SearchSettings, bounder, search
 from .enclosure import Enclosure, UnsupportedOperation, enclose
 from .feedback import FocusReport, verifier_focus
 from .invariance import InvariantSet, invariant_component
+from .lyapunov import LyapunovCertificate, lyapunov_certificate
 from .reach import ReachTubes, close_tubes
 from .rate import BoxBound, ClosedLoop, mean_value_rate_bound, rate_bound, taylor_rate_bound
 from .verify import Verification, VerifyConfig, verify_policy
 
-__all__ = ["AttractionSet", "Basin", "BoxBound", "ClosedLoop", "Enclosure", "FocusReport", "InvariantSet", "Partition",
-           "ReachTubes", "SearchSettings", "UnsupportedOperation", "Verification", "VerifyConfig", "attraction_set", "bounder",
-           "close_tubes", "enclose", "guaranteed_starts", "invariant_component", "mean_value_rate_bound", "rate_bound", "search",
+__all__ = ["AttractionSet", "Basin", "BoxBound", "ClosedLoop", "Enclosure", "FocusReport", "InvariantSet",
+           "LyapunovCertificate", "Partition", "ReachTubes", "SearchSettings", "UnsupportedOperation", "Verification",
+           "VerifyConfig", "attraction_set", "bounder", "close_tubes", "enclose", "guaranteed_starts",
+           "invariant_component", "lyapunov_certificate", "mean_value_rate_bound", "rate_bound", "search",
            "taylor_rate_bound", "verifier_focus", "verify_policy"]
