@@ -754,17 +754,9 @@ def test_reach_tubes_carry_every_start_of_x0_into_the_guaranteed_ball():
     X0 not searched: the guaranteed ball lies inside X0 and is small, so only the tubes can carry X0. They
     close for every cell, every sampled start of X0 lies in the ball after the steps they report, and it
     does not yet one step earlier for some start (the linear orbit's hull is exact)."""
-    from contractlearn.policy import ContractionMetric, Policy
-    from contractlearn.systems.custom import define_system
     from contractlearn.verify.verify import VerifyConfig, verify_policy
-    c, s = math.cos(0.8), math.sin(0.8)
-    a = 0.3 * np.array([[c, -s], [s, c]])
-    x_ref = np.array([0.05, -0.25])
-    step = lambda x, u: jnp.asarray(x_ref) + jnp.asarray(a) @ (x - jnp.asarray(x_ref))  # noqa: E731
-    system = define_system("rotation", step, state_box=([-2.0, -2.0], [2.0, 2.0]), control_box=([-1.0], [1.0]),
-                           x_ref=x_ref, initial_box=([0.0, -0.3], [1.0, 0.5]), discrete=True, horizon=20)
-    metric = ContractionMetric(system, constant=True, key=jax.random.PRNGKey(0))
-    policy = Policy(system, key=jax.random.PRNGKey(1))
+    system, step, a, metric, policy = _rotation_system()
+    x_ref = np.asarray(system.x_ref, np.float64)
     result, _ = verify_policy(system, None, policy, metric, dynamics="true",
                               config=VerifyConfig(budget_s=4.0, centred_budget_s=4.0, x0_ball_budget_s=0.0,
                                                   lyapunov_budget_s=0.0, tube_budget_s=30.0, starts=16))
