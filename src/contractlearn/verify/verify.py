@@ -218,7 +218,7 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
                                         budget_s=config.lyapunov_budget_s, seed=config.seed)
         if lyapunov.holds:
             guarantee = (f"every start in X0 converges, on the {dynamics} closed loop, to its one fixed point: "
-                         f"V(z) = (z - p)^T P (z - p) falls by at least {lyapunov.rate**2:.4f} each step on "
+                         f"with V(z) = (z - p)^T P (z - p), V(g(z)) <= {lyapunov.rate**2:.4f} V(z) on "
                          f"{{V <= 1}}, which holds X0, until within {lyapunov.steps} steps it enters {{V <= "
                          f"{lyapunov.inner_level:.3g}}}, inside the ball of guaranteed starts, where lengths in the "
                          f"metric shrink by {basin.rate:.4f} each step; {{V <= 1}} and the trajectories from that "
