@@ -215,7 +215,8 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
     lyapunov = None
     if guarantee is None and basin is not None and not basin.contains_x0 and config.lyapunov_budget_s > 0:
         lyapunov = lyapunov_certificate(loop, loop64.g, basin, estimate.lt, x0_lo, x0_hi, batch=batch,
-                                        budget_s=config.lyapunov_budget_s, seed=config.seed)
+                                        budget_s=config.lyapunov_budget_s, seed=config.seed,
+                                        progress=progress and (lambda d: progress({**d, "stage": "lyapunov"})))
         if lyapunov.holds:
             guarantee = (f"every start in X0 converges, on the {dynamics} closed loop, to its one fixed point: "
                          f"with V(z) = (z - p)^T P (z - p), V(g(z)) <= {lyapunov.rate**2:.4f} V(z) on "
