@@ -16,10 +16,12 @@ How it is found and checked.
 
 * **P** comes from a linear program on sampled transitions of the closed loop: the constraints
   ``V(g(z)) <= gamma^2 V(z)`` at states of trajectories from X0 and ``V(c) <= 1`` at X0's corners are
-  linear in P's entries. The objective (the largest trace) keeps S tight about X0. Samples of S where
-  the constraint fails are added and the program solved again (a cutting plane), for each gamma of
-  :data:`RATES` in turn; the smallest gamma that holds on every sample is kept. Sampling only proposes
-  P; the proof is the next step.
+  linear in P's entries. The objective, the largest t with ``P_ii w_i >= t`` (w_i: X0's half-widths
+  squared), makes S fit X0 on every axis. S is then sampled; where V does not fall at a sample, the
+  sample joins the program (a cutting plane): as a state where V must fall if it lies in X0, and, in a
+  first pass, as a state S must leave out (``V >= 1``) if it lies outside X0. The smallest gamma of
+  :data:`RATES` that holds on every sample is kept. Sampling only proposes P; the proof is the next
+  step, and a counterexample it finds joins the program for a new fit.
 * **The proof** is a branch and bound (:func:`~contractlearn.verify.branch.search`) over the box that
   bounds S. Cells that miss S (a separating plane) or lie in S_0 (V is convex: its largest value is at a
   vertex) are dropped. Each other cell gets a second-order Taylor model of
@@ -28,7 +30,9 @@ How it is found and checked.
   centre is about ``2 (A^T P A - P)(c - p)``, small where V falls, so the bound does not carry the width of
   g's image box (1.2 to 2.7 times a cell's width on the pendulum), as a bound of V over that box would.
   Where ``F_hi < 0`` and ``V <= V_hi`` on the cell, ``V(g(z)) / V(z) <= 1 + F_hi / V_hi``: the cell's
-  bound on gamma^2. The certificate holds when every cell kept is verified.
+  bound on gamma^2. A cell is verified when that bound is at most ``1 - (1 - gamma_fit^2) / 2``, and the
+  certificate holds when every cell kept is verified. Like the bound on rho (:mod:`.rate`), it is sound
+  for the real-number function of the stored weights evaluated in float64.
 """
 
 from __future__ import annotations
@@ -45,7 +49,7 @@ import numpy as np
 from scipy.optimize import linprog
 
 from .basin import Basin, max_norm_over_boxes, meets_ball
-from .branch import OUTSIDE, VERIFIED, SearchSettings, search
+from .branch import FALSIFIED, OUTSIDE, UNDECIDED, VERIFIED, SearchSettings, search
 from .enclosure import F64
 from .rate import ROUNDING, BoxBound, ClosedLoop
 from .taylor_model import taylor_models
@@ -231,6 +235,7 @@ def lyapunov_certificate(loop: ClosedLoop, g_exact: Callable, basin: Basin, lt: 
     skip = 0.5 * basin.radius / np.linalg.norm(lt, 2)  # ||L^T v|| <= ||L^T||_2 |v|: inside the ball
     extra, rates = np.zeros((0, len(p))), RATES
     fit_s = search_s = compile_s = 0.0
+    found = None  # the last fit and its proof: a refit that fails leaves the one before as the answer
     for attempt in range(attempts):
         t_fit = time.perf_counter()
         P, gamma = fit_quadratic(lambda z: g_batch(jnp.asarray(z, F64)), p, x0_lo, x0_hi, skip=skip, extra=extra,
@@ -246,19 +251,20 @@ def lyapunov_certificate(loop: ClosedLoop, g_exact: Callable, basin: Basin, lt: 
                                   beta=1.0 - 0.5 * (1.0 - gamma**2))
         search_s += timing["search_s"]
         compile_s += timing["compile_s"]
-        leaves = part.leaves
-        kept = leaves[part.verdict[leaves] != OUTSIDE]
-        bad = kept[part.verdict[kept] == -1]
+        kept = part.leaves[part.verdict[part.leaves] != OUTSIDE]
+        bad = kept[part.verdict[kept] == FALSIFIED]
+        found = (P, gamma, part, v0, kept, bad)
         if not bad.size or search_s >= budget_s:
             break
         extra = np.concatenate([extra, 0.5 * (part.lo[bad] + part.hi[bad])])
     times = {"fit_s": fit_s, "compile_s": compile_s, "search_s": search_s, "attempts": attempt + 1}
-    if P is None:
+    if found is None:
         return LyapunovCertificate(False, p.tolist(), [], 0.0, None, None, None, {}, None,
                                    {**times, "total_s": time.perf_counter() - t0})
-    verdict = part.verdict[leaves]
-    counts = {"verified": int(np.sum(verdict == VERIFIED)), "undecided": int(np.sum(verdict == 0)),
-              "falsified": int(np.sum(verdict == -1))}
+    P, gamma, part, v0, kept, bad = found
+    verdict = part.verdict[part.leaves]
+    counts = {"verified": int(np.sum(verdict == VERIFIED)), "undecided": int(np.sum(verdict == UNDECIDED)),
+              "falsified": int(np.sum(verdict == FALSIFIED))}
     holds = bool(kept.size) and bool(np.all(part.verdict[kept] == VERIFIED)) and v0 > 0
     rate = steps = None
     if holds:
@@ -286,5 +292,5 @@ def _prove(step, P, p, basin, lt, batch, budget_s, progress, beta):
     Pj, pj = jnp.asarray(P, F64), jnp.asarray(p, F64)
     settings = SearchSettings(beta=beta, budget_s=max(budget_s, 0.0), batch=batch)
     part, timing = search(lambda c, r: step(c, r, Pj, pj), p - half, p + half, settings, progress=progress,
-                          keep=keep, stop=lambda part: bool(np.any(part.verdict[part.leaves] == -1)))
+                          keep=keep, stop=lambda part: bool(np.any(part.verdict[part.leaves] == FALSIFIED)))
     return part, timing, v0
