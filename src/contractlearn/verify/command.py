@@ -86,12 +86,15 @@ def verify(
                        reach_budget_s=reach_budget_s, lyapunov_budget_s=lyapunov_budget_s)
     with progress_bar() as bar:
         task = bar.add_task(f"verify {policy} ({dynamics})", total=budget_s, info="compiling")
-        result, part = verify_policy(
-            system, model, pol, met, dynamics=dynamics, region=box, config=cfg,
-            progress=lambda d: bar.update(task, info=f"Lyapunov function: {d['boxes']} cells, {d['elapsed_s']:.0f} s")
-            if d.get("stage") == "lyapunov" else
-            bar.update(task, completed=min(d["elapsed_s"], budget_s),
-                       info=f"{d['boxes']} boxes, {d['verified']:.1%} verified"))
+
+        def show(d):
+            if d.get("stage") == "lyapunov":  # the main search's bar is full by then: say what runs
+                bar.update(task, info=f"Lyapunov function: {d['boxes']} cells, {d['elapsed_s']:.0f} s")
+            else:
+                bar.update(task, completed=min(d["elapsed_s"], budget_s),
+                           info=f"{d['boxes']} boxes, {d['verified']:.1%} verified")
+        result, part = verify_policy(system, model, pol, met, dynamics=dynamics, region=box, config=cfg,
+                                     progress=show)
     doc = json.loads(folder.verification.read_text()) if folder.verification.exists() else {}
     doc[f"{policy}/{dynamics}"] = result.to_json()
     write_json(folder.verification, doc)

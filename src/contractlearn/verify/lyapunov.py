@@ -48,7 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.optimize import linprog
 
-from .basin import Basin, max_norm_over_boxes, meets_ball
+from .basin import Basin, _vertices, max_norm_over_boxes, meets_ball
 from .branch import FALSIFIED, OUTSIDE, UNDECIDED, VERIFIED, SearchSettings, search
 from .enclosure import F64
 from .rate import ROUNDING, BoxBound, ClosedLoop
@@ -92,7 +92,13 @@ def _from_upper(theta: np.ndarray, n: int) -> np.ndarray:
 
 
 def _corners(lo, hi) -> np.ndarray:
-    return np.array(np.meshgrid(*[[a, b] for a, b in zip(lo, hi)], indexing="ij")).reshape(len(lo), -1).T
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    return 0.5 * (lo + hi) + 0.5 * (hi - lo) * _vertices(len(lo))
+
+
+def _quadratic(e: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """``e_k^T P e_k`` for each row of e."""
+    return np.einsum("ki,ij,kj->k", e, P, e)
 
 
 def sample_ellipsoid(p: np.ndarray, P: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
@@ -156,9 +162,9 @@ def fit_quadratic(g_batch: Callable, p, x0_lo, x0_hi, *, skip: float = 0.0, extr
             if np.linalg.eigvalsh(P)[0] <= 0:
                 break
             s = sample_ellipsoid(p, P, samples, rng)
-            v0 = np.einsum("ki,ij,kj->k", s - p, P, s - p)
+            v0 = _quadratic(s - p, P)
             gs = np.asarray(g_batch(s)) - p
-            v1 = np.einsum("ki,ij,kj->k", gs, P, gs)
+            v1 = _quadratic(gs, P)
             bad = ~(v1 <= gamma**2 * v0) & (np.linalg.norm(s - p, axis=1) > skip)  # not finite: bad too
             if not bad.any():
                 return P, gamma
@@ -219,19 +225,18 @@ def inner_level(P, p, basin: Basin, lt: np.ndarray) -> float:
 
 
 def lyapunov_certificate(loop: ClosedLoop, g_exact: Callable, basin: Basin, lt: np.ndarray, x0_lo, x0_hi, *,
-                         batch: int, budget_s: float, seed: int = 0, bound_batch: Callable | None = None,
+                         batch: int, budget_s: float, seed: int = 0,
                          attempts: int = 6, progress: Callable[[dict], None] | None = None) -> LyapunovCertificate:
     """Fit V and prove it falls on S outside S_0 (module docstring), within ``budget_s`` seconds of search
     in all. A counterexample (a cell's centre in S where V does not fall) ends a search: its falsified
     centres join the fit's states, and V is fitted and searched again, up to ``attempts`` times.
-    ``g_exact(z)`` is the closed loop on float64 networks (for the fit and the centres); ``bound_batch``:
-    a step built before by :func:`decrease_bounder` for the same closed loop."""
+    ``g_exact(z)`` is the closed loop on float64 networks (for the fit and the centres)."""
     t0 = time.perf_counter()
     x0_lo, x0_hi = np.asarray(x0_lo, np.float64), np.asarray(x0_hi, np.float64)
     corners = _corners(x0_lo, x0_hi)
     p = np.asarray(basin.centre, np.float64)
     g_batch = jax.jit(jax.vmap(g_exact))
-    step = bound_batch or decrease_bounder(loop, g_exact)
+    step = decrease_bounder(loop, g_exact)
     skip = 0.5 * basin.radius / np.linalg.norm(lt, 2)  # ||L^T v|| <= ||L^T||_2 |v|: inside the ball
     extra, rates = np.zeros((0, len(p))), RATES
     fit_s = search_s = compile_s = 0.0
@@ -245,7 +250,7 @@ def lyapunov_certificate(loop: ClosedLoop, g_exact: Callable, basin: Basin, lt: 
             break
         rates = tuple(r for r in RATES if r >= gamma)
         # X0's corners may sit a rounding above 1 after the program: scale so that the largest is 1
-        P = P / np.max(np.einsum("ki,ij,kj->k", corners - p, P, corners - p))
+        P = P / np.max(_quadratic(corners - p, P))
         # the proof must show a fall of half the fit's: a rate near 1 would promise little about how soon
         part, timing, v0 = _prove(step, P, p, basin, lt, batch, budget_s - search_s, progress,
                                   beta=1.0 - 0.5 * (1.0 - gamma**2))
