@@ -801,12 +801,17 @@ def test_the_region_of_attraction_holds_x0_where_rho_exceeds_one_and_every_start
     guaranteed ball after the steps it reports."""
     from contractlearn.verify.verify import VerifyConfig, verify_policy
     system, step, metric, policy = _cubic_system(0.8)
+    events = []
     result, _ = verify_policy(system, None, policy, metric, dynamics="true",
                               config=VerifyConfig(budget_s=3.0, centred_budget_s=3.0, x0_ball_budget_s=0.0,
-                                                  lyapunov_budget_s=0.0, reach_budget_s=30.0, starts=16))
+                                                  lyapunov_budget_s=0.0, reach_budget_s=30.0, starts=16),
+                              progress=events.append)
     basin, att = result.guaranteed_starts, result.attraction
     assert result.falsified_fraction > 0 and not basin["contains_x0"]
     assert att["holds_x0"] and att["x0_fraction"] == pytest.approx(1.0) and att["steps"] >= 1
+    # the progress bar hears of the attraction search's rounds, the last one with all of X0
+    rounds = [e for e in events if e.get("stage") == "attraction"]
+    assert rounds and rounds[-1]["x0_fraction"] == pytest.approx(1.0) and rounds[-1]["leaves"] == att["leaves"]
     assert result.guarantee.startswith("every start in X0 reaches")
     xs = np.concatenate([np.asarray(system.initial_box.sample(jax.random.PRNGKey(2), 4000), np.float64),
                          np.array([[x, y] for x in (-0.8, 0.8) for y in (-0.5, 0.5)])])

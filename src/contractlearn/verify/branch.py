@@ -149,9 +149,13 @@ def bounder(loop: ClosedLoop, exact_rate: Callable, taylor: bool = True, taylor_
     it to every :func:`search` on the same closed loop: each build compiles anew. ``taylor``,
     ``taylor_model``: see :func:`~contractlearn.verify.rate.rate_bound`."""
     @jax.jit
-    def bound_batch(c, r):
+    def compiled(c, r):
         out = jax.vmap(lambda cc, rr: rate_bound(loop, cc, rr, taylor=taylor, taylor_model=taylor_model))(c, r)
         return out, jax.vmap(exact_rate)(c)
+
+    def bound_batch(c, r):
+        # one dtype for every caller: a weakly typed or float32 batch would compile the step a second time
+        return compiled(jnp.asarray(c, F64), jnp.asarray(r, F64))
     return bound_batch
 
 

@@ -90,6 +90,9 @@ def verify(
         def show(d):
             if d.get("stage") == "lyapunov":  # the main search's bar is full by then: say what runs
                 bar.update(task, info=f"Lyapunov function: {d['boxes']} cells, {d['elapsed_s']:.0f} s")
+            elif d.get("stage") == "attraction":
+                bar.update(task, info=f"region of attraction: {d['leaves']} cells, {d['x0_fraction']:.1%} of X0, "
+                                      f"{d['elapsed_s']:.0f} s")
             else:
                 bar.update(task, completed=min(d["elapsed_s"], budget_s),
                            info=f"{d['boxes']} boxes, {d['verified']:.1%} verified")

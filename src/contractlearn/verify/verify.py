@@ -240,7 +240,8 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
     if guarantee is None and basin is not None and not basin.contains_x0 and config.reach_budget_s > 0:
         r_lo, r_hi = orbit_hull(loop64.g, x0_lo, x0_hi, int(getattr(system, "horizon", 100)), config.starts, config.seed)
         attraction = attraction_set(orbit_bounds(loop, config.reach_steps), basin, estimate.lt, r_lo, r_hi, x0_lo,
-                                    x0_hi, batch=batch, budget_s=config.reach_budget_s)
+                                    x0_hi, batch=batch, budget_s=config.reach_budget_s,
+                                    progress=progress and (lambda d: progress({**d, "stage": "attraction"})))
         if attraction.holds_x0:
             guarantee = (f"every start in X0 reaches, on the {dynamics} closed loop, the ball of guaranteed starts "
                          f"within {attraction.steps} steps (orbit bounds of {attraction.orbit_steps} steps over "
