@@ -118,28 +118,28 @@ def test_certificate_says_not_contracting_where_the_averaged_criterion_passes():
 def test_nearest_distance_brute_force_matches_kdtree():
     from scipy.spatial import cKDTree
 
-    from contractlearn.certify import _nearest_distance
+    from contractlearn.certify import nearest_distance
 
     rng = np.random.default_rng(2)
     data, queries = rng.uniform(-1, 1, (700, 14)), rng.uniform(-1, 1, (1500, 14))
     exact = cKDTree(data).query(queries)[0]
-    np.testing.assert_allclose(_nearest_distance(data)(queries), exact, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(nearest_distance(data)(queries), exact, rtol=1e-9, atol=1e-9)
 
 
 def test_distances_go_the_short_way_round_an_angle():
     """Coordinate 0 an angle of period 2 (scaled units of a [-pi, pi] box): 0.99 and -0.99 are 0.02 apart.
     The toroidal KD-tree and the brute-force pass agree with the minimum over the shifted copies."""
-    from contractlearn.certify import _nearest_distance
+    from contractlearn.certify import nearest_distance
 
     period = np.array([2.0, 0.0, 0.0])
-    assert _nearest_distance(np.array([[0.99, 0.0, 0.0]]), period=period)(np.array([[-0.99, 0.0, 0.0]]))[0] == \
+    assert nearest_distance(np.array([[0.99, 0.0, 0.0]]), period=period)(np.array([[-0.99, 0.0, 0.0]]))[0] == \
         pytest.approx(0.02)
     rng = np.random.default_rng(3)
     data, queries = rng.uniform(-1, 1, (300, 3)), rng.uniform(-1, 1, (400, 3))
     shifted = np.concatenate([data + [s, 0.0, 0.0] for s in (-2.0, 0.0, 2.0)])
     exact = np.min(np.linalg.norm(queries[:, None] - shifted[None], axis=2), axis=1)
-    np.testing.assert_allclose(_nearest_distance(data, period=period)(queries), exact, rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose(_nearest_distance(data, low_dim=2, period=period)(queries), exact, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(nearest_distance(data, period=period)(queries), exact, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(nearest_distance(data, low_dim=2, period=period)(queries), exact, rtol=1e-9, atol=1e-9)
     # without the period, some queries near +-1 are farther: the wrapped distance never exceeds the plain one
-    plain = _nearest_distance(data)(queries)
+    plain = nearest_distance(data)(queries)
     assert np.all(exact <= plain + 1e-12) and np.any(exact < plain - 1e-3)

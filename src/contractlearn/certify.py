@@ -181,7 +181,7 @@ def certify(system, model: LearnedDynamics, policy: Policy, metric: ContractionM
                               (np.concatenate([train.controls, held_out.controls]) - cu) / hu], axis=1)
     # angles are on a circle: distances in X x U go the short way round (no period for the inputs)
     period_zw = periods_in_scaled_units(angles_of(system), hx, extra=m)
-    nearest = _nearest_distance(data_zw, period=period_zw)
+    nearest = nearest_distance(data_zw, period=period_zw)
     samples = rng.uniform(-1, 1, (config.coverage_samples, n + m))
     dist = nearest(samples)
     sampled_d = float(dist.max())
@@ -342,7 +342,7 @@ def certify(system, model: LearnedDynamics, policy: Policy, metric: ContractionM
         time_s=time.perf_counter() - t0)
 
 
-def _nearest_distance(data: np.ndarray, low_dim: int = 8, period: np.ndarray | None = None):
+def nearest_distance(data: np.ndarray, low_dim: int = 8, period: np.ndarray | None = None):
     """Exact distance from query points to their nearest data point, the short way round in the
     coordinates of positive ``period`` (angles).
 

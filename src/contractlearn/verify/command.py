@@ -66,6 +66,7 @@ def verify(
     from ..errors import InputError
     from ..study import RunFolder
     from .figure import plot_slices
+    from .transfer import ModelErrorData
     from .verify import VerifyConfig, verify_policy
 
     if dynamics not in ("learned", "true"):
@@ -96,8 +97,12 @@ def verify(
             else:
                 bar.update(task, completed=min(d["elapsed_s"], budget_s),
                            info=f"{d['boxes']} boxes, {d['verified']:.1%} verified")
+        data = None
+        if dynamics == "learned":  # the model's error on the data: what carries the guarantee to the robot
+            ds = folder.load_dataset(system)
+            data = ModelErrorData.of(system, model, ds.states, ds.controls, ds.next_states)
         result, part = verify_policy(system, model, pol, met, dynamics=dynamics, region=box, config=cfg,
-                                     progress=show)
+                                     progress=show, data=data)
     doc = json.loads(folder.verification.read_text()) if folder.verification.exists() else {}
     doc[f"{policy}/{dynamics}"] = result.to_json()
     write_json(folder.verification, doc)
@@ -147,6 +152,10 @@ def verify(
     if result.visited_in_verified is not None:
         console.print(f"true closed-loop states (starts in X0, every step) in verified boxes: "
                       f"{result.visited_in_verified:.1%}")
+    tr = result.transfer
+    if tr is not None:
+        console.print(f"to the true system ({tr['data_points']} data transitions in the verified ball of E-radius "
+                      f"{tr['set_radius']:.3g}): {tr['verdict']}")
     console.print(f"guarantee: {result.guarantee}" if result.guarantee else
                   "no guarantee: no verified box about x_r holds a ball of starts that provably converge "
                   "(docs/certificate.md)")

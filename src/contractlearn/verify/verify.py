@@ -17,7 +17,8 @@ bounds the orbits of cells of X0 over many steps: when each reaches that ball th
 every start in X0 converges. :mod:`.lyapunov` fits a quadratic V on sampled transitions and proves it falls
 on a set that holds X0, down to that ball. And :mod:`.attraction` proves, cell by cell of a box about X0's
 trajectories, that short orbits reach that ball or cells already proven to, with no bound on rho along the
-way.
+way. For the learned closed loop, :mod:`.transfer` estimates from the data what carries its guarantee over
+to the true system.
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ from .invariance import invariant_component
 from .lyapunov import lyapunov_certificate
 from .reach import close_tubes, orbit_bounder
 from .rate import ClosedLoop
+from .transfer import ModelErrorData, transfer_terms
 
 
 @dataclasses.dataclass(frozen=True)
@@ -113,6 +115,9 @@ class Verification:
     #: the quadratic Lyapunov function that carries X0 into the guaranteed ball (verify/lyapunov.py); None
     #: where not searched
     lyapunov: dict[str, Any] | None
+    #: for the learned closed loop: what carries its guarantee over to the true system, estimated from the
+    #: model's error on the data (verify/transfer.py); None where not computed
+    transfer: dict[str, Any] | None
     visited_in_verified: float | None   # true closed loop from X0, every step; None without true dynamics
     time_s: dict[str, float]
     config: dict[str, Any]
@@ -156,9 +161,11 @@ def closed_loop_of(system, model, policy, metric, dynamics: str) -> tuple[Closed
 
 
 def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", region=None,
-                  config: VerifyConfig = VerifyConfig(), progress: Callable[[dict], None] | None = None):
+                  config: VerifyConfig = VerifyConfig(), progress: Callable[[dict], None] | None = None,
+                  data: ModelErrorData | None = None):
     """Verify ``policy`` with ``metric`` on the closed loop ``dynamics`` over ``region`` (a Box in the
-    system's units; default X0). Returns ``(Verification, Partition)``."""
+    system's units; default X0). ``data``: the model's error on the data set, for what carries a
+    learned-loop guarantee over to the true system (:mod:`.transfer`). Returns ``(Verification, Partition)``."""
     t0 = time.perf_counter()
     region = region or system.initial_box
     scaling = metric.scaling
@@ -250,6 +257,11 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
                          f"forward-invariant set. rho < 1 is verified in the ball's set, not along the way")
     if guarantee is None and basin is not None:
         guarantee = basin_statement(basin, dynamics)
+    transfer = None
+    if dynamics == "learned" and data is not None and basin is not None:
+        cu, hu = (jnp.asarray(v, jnp.float64) for v in (system.control_box.center, system.control_box.half_width))
+        transfer = transfer_terms(loop, lambda z: (policy(scaling.from_scaled(z)) - cu) / hu, data, basin,
+                                  estimate.lt, constant_metric=bool(metric.constant), seed=config.seed)
 
     bad = leaves[verdicts == FALSIFIED]
     worst_bad = bad[np.argsort(-part.rho_center[bad])][: config.counterexamples]
@@ -273,7 +285,8 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
         guaranteed_starts=None if basin is None else basin.to_json(), x0_ball=x0_ball,
         reach_tubes=None if tubes is None else tubes.to_json(),
         attraction=None if attraction is None else attraction.to_json(),
-        lyapunov=None if lyapunov is None else lyapunov.to_json(), visited_in_verified=visited,
+        lyapunov=None if lyapunov is None else lyapunov.to_json(),
+        transfer=None if transfer is None else transfer.to_json(), visited_in_verified=visited,
         time_s={**timing, "total_s": time.perf_counter() - t0},
         config=config.replace(taylor=taylor, batch=batch).to_json())  # as run: the defaults resolved
     return result, part
