@@ -46,8 +46,8 @@ def _setting(radius=0.3, points=4000):
     rng = np.random.default_rng(0)
     xs = rng.uniform(-0.4, 0.4, (points, 2))
     us = rng.uniform(-1.0, 1.0, (points, 1))
-    data = ModelErrorData.of(_robot(), lambda x, u: jnp.asarray(a_m, jnp.float32) @ x + jnp.asarray(b_m, jnp.float32) @ u
-                             + jnp.asarray(C, jnp.float32), xs, us, xs @ A.T + us @ B.T)
+    data = ModelErrorData.of(_robot(), lambda x, u: jnp.asarray(a_m) @ x + jnp.asarray(b_m) @ u + jnp.asarray(C), xs, us,
+                             xs @ A.T + us @ B.T)
     return loop, basin, lt, data, (xs, us, a_cl, z_star, beta)
 
 
@@ -57,11 +57,11 @@ def test_the_estimates_recover_the_known_model_error_and_policy_gain():
     assert out.set_radius == pytest.approx(basin.radius)  # a = b, D = 0: R_p = r
     assert out.lipschitz_u == pytest.approx(np.linalg.norm(K, 2), rel=1e-9)
     assert out.lipschitz_metric == 0.0
-    # the residual next - f'(x, u) = E_A x + E_B u - C, by hand, at the data in the ball (float32 model: 1e-6)
+    # the residual next - f'(x, u) = E_A x + E_B u - C, by hand, at the data in the ball
     inside = np.linalg.norm((xs - z_star) @ lt.T, axis=1) <= basin.radius
     assert out.data_points == int(inside.sum()) > 100
     by_hand = np.linalg.norm(xs[inside] @ E_A.T + us[inside] @ E_B.T - C, axis=1).max()
-    assert out.e_max == pytest.approx(by_hand, abs=1e-6)
+    assert out.e_max == pytest.approx(by_hand, rel=1e-12)
     # L_{f-f'} is ||[E_A E_B]||: the sampled maximum is a lower bound, and close on data this dense
     exact_l = np.linalg.norm(np.concatenate([E_A, E_B], axis=1), 2)
     sampled = out.lipschitz_model_error["sampled"]
@@ -147,7 +147,7 @@ def test_verify_reports_the_transfer_of_a_learned_loop_whose_model_is_off_by_a_c
                                                   lyapunov_budget_s=0.0, starts=16))
     tr, basin = result.transfer, result.guaranteed_starts
     assert tr is not None and tr["data_points"] > 10
-    assert tr["lipschitz_model_error"]["sampled"] < 1e-4           # float32 rounding of the model only
+    assert tr["lipschitz_model_error"]["sampled"] < 1e-9           # float64 rounding only
     assert tr["e_max"] == pytest.approx(float(np.linalg.norm(c)) / 2, rel=1e-4)
     assert tr["epsilon"]["sampled"] == pytest.approx(float(np.linalg.norm(c)) / 2, rel=1e-3)
     assert tr["rate_true"]["sampled"] == pytest.approx(basin["rate"], abs=1e-3)

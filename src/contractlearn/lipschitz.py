@@ -192,11 +192,12 @@ def mlp_bound(mlp, activation: str, rows: np.ndarray | None = None) -> float:
 
 
 def pair_slopes(inputs: np.ndarray, outputs: np.ndarray, *, neighbours: int = 8, random_pairs: int = 20000,
-                seed: int = 0, period: np.ndarray | None = None) -> np.ndarray:
+                seed: int = 0, period: np.ndarray | None = None, min_distance: float = 1e-12) -> np.ndarray:
     """Slopes ||F(a) - F(b)|| / ||a - b|| over pairs of samples: each point with its nearest
     neighbours (scipy KD-tree) and uniformly random pairs. For a function known only at data points.
     Input coordinates with a positive ``period`` (angles, :func:`~contractlearn.angles.periodic`) are
-    on a circle: their distances go the short way round."""
+    on a circle: their distances go the short way round. Pairs closer than ``min_distance`` are left
+    out: there the outputs' rounding, not F, sets the slope."""
     from .angles import on_torus, periodic, periodic_tree
 
     a = np.asarray(inputs, np.float64)
@@ -209,5 +210,5 @@ def pair_slopes(inputs: np.ndarray, outputs: np.ndarray, *, neighbours: int = 8,
     ri, rj = rng.integers(0, len(a), random_pairs), rng.integers(0, len(a), random_pairs)
     i, j = np.concatenate([i, ri]), np.concatenate([j, rj])
     dist = np.linalg.norm(periodic(a[i] - a[j], period), axis=1)
-    keep = dist > 1e-12
+    keep = dist > min_distance
     return np.linalg.norm(f[i[keep]] - f[j[keep]], axis=1) / dist[keep]

@@ -66,6 +66,9 @@ def verify(
     from ..errors import InputError
     from ..study import RunFolder
     from .figure import plot_slices
+    import jax.numpy as jnp
+
+    from ..policy import cast_floats
     from .transfer import ModelErrorData
     from .verify import VerifyConfig, verify_policy
 
@@ -100,7 +103,7 @@ def verify(
         data = None
         if dynamics == "learned":  # the model's error on the data: what carries the guarantee to the robot
             ds = folder.load_dataset(system)
-            data = ModelErrorData.of(system, model, ds.states, ds.controls, ds.next_states)
+            data = ModelErrorData.of(system, cast_floats(model, jnp.float64), ds.states, ds.controls, ds.next_states)
         result, part = verify_policy(system, model, pol, met, dynamics=dynamics, region=box, config=cfg,
                                      progress=show, data=data)
     doc = json.loads(folder.verification.read_text()) if folder.verification.exists() else {}

@@ -50,6 +50,10 @@ from .rate import ClosedLoop
 
 #: the Lipschitz estimates reported side by side (the naive product of layer norms needs f, which is unknown)
 KINDS = ("sampled", "evt")
+#: pairs of data closer than this (box-scaled X x U) give no slope: a data set stored in float32 rounds its
+#: states by about 1e-7, which alone would make slopes of 1e-3 there, as large as the model error's own
+#: (converged trajectories put many near-identical states at x_r, inside the ball)
+MIN_PAIR_DISTANCE = 1e-4
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,12 +66,14 @@ class ModelErrorData:
 
     @classmethod
     def of(cls, system, predict: Callable, states, controls, next_states) -> "ModelErrorData":
-        """From a data set's arrays and ``predict(x, u)``, the learned model's next state (one transition)."""
+        """From a data set's arrays and ``predict(x, u)``, the learned model's next state (one transition),
+        evaluated in float64 (cast a float32 model with :func:`~contractlearn.policy.cast_floats`: the
+        verified loop is the stored weights' real-number function, and float32 would add its own error)."""
         states, controls, next_states = (np.asarray(a, np.float64) for a in (states, controls, next_states))
         cx, hx = np.asarray(system.state_box.center), np.asarray(system.state_box.half_width)
         cu, hu = np.asarray(system.control_box.center), np.asarray(system.control_box.half_width)
-        pred = np.asarray(jax.jit(jax.vmap(predict))(jnp.asarray(states, jnp.float32),
-                                                    jnp.asarray(controls, jnp.float32)), np.float64)
+        pred = np.asarray(jax.jit(jax.vmap(predict))(jnp.asarray(states, jnp.float64),
+                                                    jnp.asarray(controls, jnp.float64)), np.float64)
         angles = angles_of(system)
         return cls(np.concatenate([(states - cx) / hx, (controls - cu) / hu], axis=1),
                    difference(next_states, pred, angles) / hx,
@@ -86,6 +92,7 @@ class Transfer:
     lipschitz_u: float                 # L_u, sampled on the ball (scaled)
     lipschitz_metric: float            # L_Theta, sampled (0 for a constant metric)
     lipschitz_model_error: dict[str, float | None]  # L_{f-f'}
+    lipschitz_note: str                # what the reverse-Weibull fit of L_{f-f'} said of itself ("": a good fit)
     epsilon: dict[str, float | None]   # max over sampled states of (nearest residual + L_{f-f'} distance)
     rate_true: dict[str, float | None]  # the estimate of rho on the true loop over the ball
     ultimate_radius: dict[str, float | None]  # (b / a) delta / (1 - beta), E-norm about z*
@@ -125,7 +132,7 @@ def transfer_terms(loop: ClosedLoop, u_scaled: Callable, data: ModelErrorData, b
     inside = np.linalg.norm((data.inputs[:, :n] - p) @ lt.T, axis=1) <= big
     none = {k: None for k in KINDS}
     if np.count_nonzero(inside) < 2:
-        return Transfer(big, int(np.count_nonzero(inside)), None, None, l_u, l_theta, none, none, none, none, none,
+        return Transfer(big, int(np.count_nonzero(inside)), None, None, l_u, l_theta, none, "", none, none, none, none,
                         "not estimated: fewer than 2 data transitions lie in the learned loop's verified ball")
     tree = periodic_tree(data.inputs, data.period)
     dist, nearest = tree.query(on_torus(np.concatenate([zs, w], axis=1), data.period))
@@ -134,12 +141,12 @@ def transfer_terms(loop: ClosedLoop, u_scaled: Callable, data: ModelErrorData, b
     used = np.union1d(np.flatnonzero(inside), nearest)
     zw, res = data.inputs[used], data.residuals[used]
     e_max = float(np.max(np.linalg.norm(data.residuals[inside], axis=1)))
-    slopes = pair_slopes(zw, res, seed=seed, period=data.period)
+    slopes = pair_slopes(zw, res, seed=seed, period=data.period, min_distance=MIN_PAIR_DISTANCE)
     lips = {"sampled": float(np.max(slopes)) if slopes.size else None, "evt": None}
-    try:
-        lips["evt"] = max(float(reverse_weibull(rng.permutation(slopes), seed=seed).evt_upper), lips["sampled"])
-    except (ValueError, TypeError):  # too few pairs for the fit
-        pass
+    note = "no pairs"
+    if slopes.size:
+        fit = reverse_weibull(rng.permutation(slopes), seed=seed)
+        lips["evt"], note = max(float(fit.evt_upper), lips["sampled"]), fit.note
     kappa = norm_lt * norm_inv
     eps, rate, ultimate, starts = {}, {}, {}, {}
     for kind in KINDS:
@@ -154,11 +161,11 @@ def transfer_terms(loop: ClosedLoop, u_scaled: Callable, data: ModelErrorData, b
         delta = norm_lt * eps[kind]
         ultimate[kind] = ultimate_bound(beta, delta, sigma_hi=b, sigma_lo=a)  # in the E-norm, about z*
         starts[kind] = basin.radius - basin.fixed_point_within - delta / (1.0 - beta)
-    return Transfer(big, int(np.count_nonzero(inside)), e_max, float(np.max(dist)), l_u, l_theta, lips, eps, rate, ultimate, starts,
-                    _verdict(rate, starts, ultimate))
+    return Transfer(big, int(np.count_nonzero(inside)), e_max, float(np.max(dist)), l_u, l_theta, lips, note, eps, rate,
+                    ultimate, starts, _verdict(rate, starts, ultimate, note))
 
 
-def _verdict(rate: dict, starts: dict, ultimate: dict) -> str:
+def _verdict(rate: dict, starts: dict, ultimate: dict, note: str) -> str:
     def one(kind, label):
         if rate[kind] is None:
             return f"{label}: not estimated"
@@ -171,4 +178,4 @@ def _verdict(rate: dict, starts: dict, ultimate: dict) -> str:
     return ("if the model's error on the robot is as the data show (estimates, not bounds): "
             + "; ".join([one("sampled", "at the sampled values, lower bounds (a failure here is final for this "
                                         "argument)"),
-                         one("evt", "at the reverse-Weibull estimates")]))
+                         one("evt", "at the reverse-Weibull estimates" + (f" ({note})" if note else ""))]))
