@@ -136,6 +136,19 @@ def test_bad_csv_names_file_field_and_row(tmp_path, edit, field, message):
 
 def test_dataset_only_mode_on_an_independent_csv(tmp_path):
     """The whole pipeline from a CSV we did not generate: no true dynamics anywhere."""
+    _dataset_only_study(tmp_path)
+
+
+@pytest.mark.slow  # certify needs no true dynamics either way; its verdicts are test_certify.py's
+def test_certify_runs_on_a_dataset_only_study(tmp_path):
+    out = _dataset_only_study(tmp_path)
+    cert = runner.invoke(app, ["certify", "--run", str(out / "pend"), "--quick", "--policy", "contraction"])
+    assert cert.exit_code == 0, cert.output
+    c = json.loads((out / "pend" / "certificate.json").read_text())["contraction"]
+    _check_verdict_matches_its_numbers(c)
+
+
+def _dataset_only_study(tmp_path):
     _independent_csv(tmp_path / "pend.csv")
     out = tmp_path / "study"
     # one policy: the baselines on a data view are run by test_study.py (CQL) and test_data_view.py
@@ -164,12 +177,9 @@ def test_dataset_only_mode_on_an_independent_csv(tmp_path):
     assert check.passed
     np.testing.assert_allclose(card["x_ref"], check.x_ref, atol=1e-12)
     assert "Reference inferred from the data" in report and f"{check.episodes_near} of 24 episodes" in report
-    cert = runner.invoke(app, ["certify", "--run", str(out / "pend"), "--quick", "--policy", "contraction"])
-    assert cert.exit_code == 0, cert.output
-    c = json.loads((out / "pend" / "certificate.json").read_text())["contraction"]
-    _check_verdict_matches_its_numbers(c)
     # no true dynamics: u_r is the learned model's, with nothing true to compare it with
     assert np.isfinite(doc["equilibrium"]["residual"]) and doc["equilibrium"]["u_ref_true"] is None
+    return out
 
 
 def _check_verdict_matches_its_numbers(cert):

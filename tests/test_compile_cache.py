@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from contractlearn.compile_cache import cache_dir
 
@@ -28,6 +29,7 @@ def test_importing_the_library_leaves_jax_cache_settings_alone():
     assert out.stdout.strip() == "None"
 
 
+@pytest.mark.slow  # 40 s of cold iLQR compilation; the cache changes no result (tests/conftest.py runs the suite on it)
 def test_cli_fills_the_cache_and_a_cached_run_gives_the_same_data(tmp_path):
     cache = tmp_path / "xla"
     env = {**os.environ, "CONTRACTLEARN_XLA_CACHE": str(cache)}

@@ -1,5 +1,6 @@
 """The study's job graph as Ray tasks on a local Ray instance: the executor's order, results and events
-(in CI), and a whole study with the same metrics as local worker processes (`pytest -m slow`)."""
+and a whole study with the same metrics as local worker processes (both `pytest -m slow`: Ray is the
+optional engine, and the same contract runs in CI on the local executors, tests/test_executors.py)."""
 
 import json
 import math
@@ -15,6 +16,7 @@ from metrics_util import strip_times
 ray = pytest.importorskip("ray")
 
 
+@pytest.mark.slow  # 30 to 60 s on a loaded CI machine (module docstring)
 def test_ray_tasks_keep_the_graph_order_results_and_events():
     """The executor contract of test_executors.py, on Ray tasks: a job runs after those it needs and sees
     their results, a local job runs here, and a task's events reach the caller in order."""
