@@ -62,13 +62,13 @@ def verify(
                                             "X0, down to the guaranteed ball (0: skip)"),
 ):
     """Verify contraction soundly: bound rho over boxes of a region, split until verified or falsified."""
-    from .._io import write_json, write_npz
-    from ..errors import InputError
-    from ..study import RunFolder
-    from .figure import plot_slices
     import jax.numpy as jnp
 
+    from .._io import write_json, write_npz
+    from ..errors import InputError
     from ..policy import cast_floats
+    from ..study import RunFolder
+    from .figure import plot_slices
     from .transfer import ModelErrorData
     from .verify import VerifyConfig, verify_policy
 

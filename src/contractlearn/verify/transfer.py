@@ -42,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..angles import angles_of, difference, on_torus, periodic_tree, periods_in_scaled_units
+from ..certify import _scaled_input
 from ..lipschitz import pair_slopes, reverse_weibull, spectral_norms
 from ..tube import ultimate_bound
 from .basin import Basin
@@ -70,8 +71,7 @@ class ModelErrorData:
         evaluated in float64 (cast a float32 model with :func:`~contractlearn.policy.cast_floats`: the
         verified loop is the stored weights' real-number function, and float32 would add its own error)."""
         states, controls, next_states = (np.asarray(a, np.float64) for a in (states, controls, next_states))
-        cx, hx = np.asarray(system.state_box.center), np.asarray(system.state_box.half_width)
-        cu, hu = np.asarray(system.control_box.center), np.asarray(system.control_box.half_width)
+        cx, hx, cu, hu = _scaled_input(system)  # certify's units: the same residuals, the same L_{f-f'}
         pred = np.asarray(jax.jit(jax.vmap(predict))(jnp.asarray(states, jnp.float64),
                                                     jnp.asarray(controls, jnp.float64)), np.float64)
         angles = angles_of(system)

@@ -223,7 +223,7 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
     if guarantee is None and basin is not None and not basin.contains_x0 and config.lyapunov_budget_s > 0:
         lyapunov = lyapunov_certificate(loop, loop64.g, basin, estimate.lt, x0_lo, x0_hi, batch=batch,
                                         budget_s=config.lyapunov_budget_s, seed=config.seed,
-                                        progress=progress and (lambda d: progress({**d, "stage": "lyapunov"})))
+                                        progress=_staged(progress, "lyapunov"))
         if lyapunov.holds:
             guarantee = (f"every start in X0 converges, on the {dynamics} closed loop, to its one fixed point: "
                          f"with V(z) = (z - p)^T P (z - p), V(g(z)) <= {lyapunov.rate**2:.4f} V(z) on "
@@ -248,7 +248,7 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
         r_lo, r_hi = orbit_hull(loop64.g, x0_lo, x0_hi, int(getattr(system, "horizon", 100)), config.starts, config.seed)
         attraction = attraction_set(orbit_bounds(loop, config.reach_steps), basin, estimate.lt, r_lo, r_hi, x0_lo,
                                     x0_hi, batch=batch, budget_s=config.reach_budget_s,
-                                    progress=progress and (lambda d: progress({**d, "stage": "attraction"})))
+                                    progress=_staged(progress, "attraction"))
         if attraction.holds_x0:
             guarantee = (f"every start in X0 reaches, on the {dynamics} closed loop, the ball of guaranteed starts "
                          f"within {attraction.steps} steps (orbit bounds of {attraction.orbit_steps} steps over "
@@ -290,6 +290,11 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
         time_s={**timing, "total_s": time.perf_counter() - t0},
         config=config.replace(taylor=taylor, batch=batch).to_json())  # as run: the defaults resolved
     return result, part
+
+
+def _staged(progress: Callable[[dict], None] | None, stage: str) -> Callable[[dict], None] | None:
+    """``progress`` for a later stage's rounds, each tagged with the stage (the CLI's bar shows them apart)."""
+    return None if progress is None else (lambda d: progress({**d, "stage": stage}))
 
 
 def largest_centred_box(step, z_ref, lo, hi, settings: SearchSettings, budget_s: float,
