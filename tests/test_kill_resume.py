@@ -59,6 +59,7 @@ def car_data(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow  # 74 to 93 s of a loaded CI machine: three CLI runs; CI's SIGKILL test is test_executors.py's
 def test_data_generation(tmp_path):
     ref, run = tmp_path / "ref", tmp_path / "run"
     args = ["data", "--system", "car", "--episodes", "64", "--seed", "1", "--out"]
@@ -90,7 +91,7 @@ def test_dynamics_training(tmp_path, car_data):
     assert _no_temporaries(run) == []
 
 
-@pytest.mark.slow  # the same loop resumes bit for bit in test_contraction.py; SIGKILL is test_data_generation's
+@pytest.mark.slow  # the same loop resumes bit for bit in test_contraction.py
 def test_policy_training(tmp_path, car_data):
     dyn = tmp_path / "dyn"
     _run(["fit-dynamics", "--data", str(car_data), "--steps", "100", "--out", str(dyn)])
