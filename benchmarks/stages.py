@@ -169,7 +169,7 @@ def policy_rate(work: Path, quick: bool) -> dict:
 
 def certify_stage(work: Path, quick: bool) -> dict:
     """Total time of the certificate of a briefly trained drone policy, at the CLI's --quick sizes or full."""
-    from contractlearn.certify import CertifyConfig, certify
+    from contractlearn.certify import CertifyConfig, certify_policy
     from contractlearn.contraction import PolicyConfig, train_policy
     from contractlearn.systems import Drone
 
@@ -181,7 +181,7 @@ def certify_stage(work: Path, quick: bool) -> dict:
     cfg = CertifyConfig(coverage_samples=10000, state_samples=1024, data_points=1024, displacements=8) if quick \
         else CertifyConfig()
     t0 = time.perf_counter()
-    certify(sys_, model, res.policy, res.metric, train, val, cfg)
+    certify_policy(sys_, model, res.policy, res.metric, train, val, cfg)
     return {"system": "drone", "config": cfg.to_json(), "total_s": time.perf_counter() - t0, "peak_mib": _peak_mib()}
 
 

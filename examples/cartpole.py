@@ -55,7 +55,7 @@ def cartpole():
 def main(smoke: bool = False) -> dict:
     from contractlearn import (DynamicsConfig, PolicyConfig, PolicyController, RateLoss, data_view, evaluate,
                                fit_dynamics, train_policy)
-    from contractlearn.certify import CertifyConfig, certify
+    from contractlearn.certify import CertifyConfig, certify_policy
     from contractlearn.data.generate import ILQRDataConfig, generate_dataset
 
     system = cartpole()
@@ -79,7 +79,7 @@ def main(smoke: bool = False) -> dict:
     train, held_out, _ = data.split(seed=DynamicsConfig().split_seed)
     small = CertifyConfig(coverage_samples=2000, state_samples=256, data_points=256, displacements=4, refine_top=4,
                           refine_steps=5) if smoke else CertifyConfig()
-    cert = certify(system, model, trained.policy, trained.metric, train, held_out, small)
+    cert = certify_policy(system, model, trained.policy, trained.metric, train, held_out, small)
     for key, verdict in cert.verdict.items():
         print(f"{key}: {verdict}")
     return {"summary": summary, "certificate": cert.to_json()}

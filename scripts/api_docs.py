@@ -20,7 +20,7 @@ SECTIONS = {
     "contractlearn.mpc": ["MPCConfig", "MPCController", "LQRTerminal", "WeightTerminal"],
     "contractlearn.methods": ["Method", "PolicyMethod", "MPCMethod", "CQLMethod", "get", "from_cli"],
     "contractlearn.lipschitz": ["SampledMax", "ReverseWeibullUpper", "NaiveBound"],
-    "contractlearn.certify": ["CertifyConfig", "Certificate", "certify"],
+    "contractlearn.certify": ["CertifyConfig", "Certificate", "certify_policy"],
     "contractlearn.verify": ["VerifyConfig", "Verification", "verify_policy", "ClosedLoop", "rate_bound", "enclose",
                              "Enclosure", "Partition", "SearchSettings", "bounder", "search", "Basin",
                              "guaranteed_starts", "InvariantSet", "invariant_component", "ReachTubes", "close_tubes",

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import contractlearn  # noqa: F401
-from contractlearn.certify import CertifyConfig, certify, largest_passing_l_ffp, proposition2, theta_frobenius_bound
+from contractlearn.certify import CertifyConfig, certify_policy, largest_passing_l_ffp, proposition2, theta_frobenius_bound
 from contractlearn.data import Dataset
 from contractlearn.dynamics import DTYPE
 from contractlearn.lipschitz import mlp_bound, pair_slopes, reverse_weibull, spectral_norms
@@ -105,7 +105,7 @@ def test_certificate_says_not_contracting_where_the_averaged_criterion_passes():
     ds = Dataset.from_episodes(x[keep], u[keep])
     train, val, test = ds.split()
     # 1600 state samples: 32 batch maxima per Jacobian-norm fit, enough for the fast bootstrap (FEW_MAXIMA)
-    cert = certify(system, model, policy, metric, train, val, CertifyConfig(coverage_samples=2000, state_samples=1600,
+    cert = certify_policy(system, model, policy, metric, train, val, CertifyConfig(coverage_samples=2000, state_samples=1600,
                                                                           data_points=500, refine_steps=5))
     data = cert.contraction["data"]
     assert data["C_neg_fraction"] > 0.9  # the paper's criterion is met

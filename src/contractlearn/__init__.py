@@ -1,42 +1,53 @@
 """contractlearn: contraction policies, with honest certificates, from offline robot data.
 
-Importing contractlearn turns on JAX's float64 support, as diffilqrax (the iLQR solver) does on import
-anyway: the true dynamics and iLQR run in float64, while every network trains in float32 (``DTYPE``),
-about twice as fast on a CPU. Controllers run a trained policy in float64 (:class:`PolicyController`).
+Two process-wide settings come with the library, and nothing else changes on import:
 
-OpenBLAS runs single-threaded, so that its own thread pool does not compete with XLA's two worker
-threads, which call LAPACK (the contraction rate) on this 2-core CPU. This was the first suspect of
-a deadlock, which turned out to need its own fix (batched rates in chunks,
-:data:`contractlearn.contraction.LAPACK_CHUNK`; see docs/design.md).
+* **JAX runs with float64 enabled.** The true dynamics, iLQR and the certificates run in float64, and
+  diffilqrax (the iLQR solver) turns the same flag on when it is imported. Networks still train in
+  float32 (``contractlearn.dynamics.DTYPE``), about twice as fast on a CPU; controllers run a trained
+  policy in float64 (:class:`PolicyController`). Arrays you create with ``jnp.array(1.0)`` are then
+  float64 by default.
+* **OpenBLAS runs on one thread,** so that its thread pool does not compete with XLA's worker threads,
+  which call LAPACK (the contraction rate) on a small CPU (docs/design.md).
+
+Both take effect without importing JAX here: the import sets ``JAX_ENABLE_X64`` and
+``OPENBLAS_NUM_THREADS``, which JAX and OpenBLAS read when they load. Where either was loaded before
+contractlearn, the import sets the flag or the thread limit directly. Everything else loads on first use,
+so that ``contractlearn --help`` does not wait for JAX.
 """
 
-import os
+import importlib as _importlib
+import os as _os
+import sys as _sys
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # takes effect if numpy/scipy are not loaded yet
+_os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+_os.environ["JAX_ENABLE_X64"] = "1"
+if "jax" in _sys.modules:  # loaded before us: the variable came too late
+    _sys.modules["jax"].config.update("jax_enable_x64", True)
+if "numpy" in _sys.modules:  # its BLAS is loaded already and read the variable before it was set
+    from threadpoolctl import threadpool_limits as _limits
 
-import jax  # noqa: E402
-import scipy.linalg  # noqa: E402,F401  (loads the LAPACK that jaxlib's kernels call, so that it is limited below)
-from threadpoolctl import threadpool_limits  # noqa: E402
+    _limits(limits=1, user_api="blas")
 
-jax.config.update("jax_enable_x64", True)
-threadpool_limits(limits=1, user_api="blas")  # for libraries already loaded before this import
+__version__ = "0.1.0"
 
-from .contraction import (PaperLoss, PolicyConfig, PolicyObjective, PolicyTrainingResult, RateLoss, RatioLoss,  # noqa: E402
-                          TrackingOnly, contraction_rate, sample_ball, train_policy)
-from .controllers import AbstractController, PolicyController  # noqa: E402
-from .data import Dataset  # noqa: E402
-from .dynamics import DynamicsConfig, DynamicsReport, LearnedDynamics, fit_dynamics  # noqa: E402
-from .errors import CheckpointError, ContractLearnError, InputError, TrainingDiverged  # noqa: E402
-from .evaluation import Criterion, Evaluation, evaluate  # noqa: E402
-from .policy import ContractionMetric, Policy, load_policy, save_policy  # noqa: E402
-from .results import MethodResult, Skipped, StudyResult, SystemResult  # noqa: E402
-from .systems import AbstractSystem, Box, Car, DataSystem, DoublePendulum, Drone, define_system, load_system, make_system  # noqa: E402
-
-# heavier parts (the iLQR solver, the study, the certificate) load on first use
-_LAZY = {
+#: Each public name and the module that defines it; a name loads its module on first use.
+_API = {
+    "PaperLoss": "contraction", "PolicyConfig": "contraction", "PolicyObjective": "contraction",
+    "PolicyTrainingResult": "contraction", "RateLoss": "contraction", "RatioLoss": "contraction",
+    "TrackingOnly": "contraction", "contraction_rate": "contraction", "train_policy": "contraction",
+    "AbstractController": "controllers", "PolicyController": "controllers",
+    "Dataset": "data",
+    "DynamicsConfig": "dynamics", "DynamicsReport": "dynamics", "LearnedDynamics": "dynamics", "fit_dynamics": "dynamics",
+    "CheckpointError": "errors", "ContractLearnError": "errors", "InputError": "errors", "TrainingDiverged": "errors",
+    "Criterion": "evaluation", "Evaluation": "evaluation", "evaluate": "evaluation",
+    "ContractionMetric": "policy", "Policy": "policy", "load_policy": "policy", "save_policy": "policy",
+    "MethodResult": "results", "Skipped": "results", "StudyResult": "results", "SystemResult": "results",
+    "AbstractSystem": "systems", "Box": "systems", "Car": "systems", "DataSystem": "systems",
+    "DoublePendulum": "systems", "Drone": "systems", "define_system": "systems", "load_system": "systems",
     "ILQRDataConfig": "data.generate", "generate_dataset": "data.generate",
     "MPCConfig": "mpc", "MPCController": "mpc", "LQRTerminal": "mpc", "WeightTerminal": "mpc",
-    "CertifyConfig": "certify", "Certificate": "certify", "certify": "certify",
+    "CertifyConfig": "certify", "Certificate": "certify", "certify_policy": "certify",
     "VerifyConfig": "verify", "Verification": "verify", "verify_policy": "verify",
     "StudyConfig": "study", "run_study": "study", "RunFolder": "study",
     "data_view": "equilibrium", "estimate_u_ref": "equilibrium", "EquilibriumEstimate": "equilibrium",
@@ -44,19 +55,15 @@ _LAZY = {
 
 
 def __getattr__(name: str):
-    if name in _LAZY:
-        import importlib
-
-        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    if name in _API:
+        value = getattr(_importlib.import_module(f".{_API[name]}", __name__), name)
+        globals()[name] = value
+        return value
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-__all__ = [
-    "AbstractController", "AbstractSystem", "Box", "Car", "CheckpointError", "ContractLearnError",
-    "ContractionMetric", "Criterion", "DataSystem", "Dataset", "DoublePendulum", "Drone", "DynamicsConfig", "DynamicsReport",
-    "Evaluation", "InputError", "LearnedDynamics", "MethodResult", "PaperLoss", "Policy", "PolicyConfig",
-    "PolicyController", "PolicyObjective", "PolicyTrainingResult", "RateLoss", "RatioLoss", "Skipped", "StudyResult",
-    "SystemResult", "TrackingOnly", "TrainingDiverged", "contraction_rate", "define_system", "evaluate",
-    "fit_dynamics", "load_policy", "load_system", "make_system", "sample_ball", "save_policy", "train_policy",
-    *_LAZY,
-]
+def __dir__() -> list[str]:
+    return sorted(__all__)
+
+
+__all__ = sorted(_API) + ["__version__"]

@@ -147,7 +147,7 @@ def dynamics_bound(model: LearnedDynamics, system) -> float | None:
     return 1.0 + l_out * mlp_bound(model.mlp, model.activation) * l_in
 
 
-def certify(system, model: LearnedDynamics, policy: Policy, metric: ContractionMetric, train, held_out,
+def certify_policy(system, model: LearnedDynamics, policy: Policy, metric: ContractionMetric, train, held_out,
             config: CertifyConfig = CertifyConfig(), *, progress: Callable[[str], None] | None = None) -> Certificate:
     """Compute the certificate of ``policy`` with ``metric`` on ``model`` (see the module docstring).
 

@@ -12,8 +12,7 @@ from rich.console import Console
 from rich.markup import escape
 
 from .console import SYSTEM_HELP, console, print_certificate, progress_bar as _progress, results_table, run_app, system_option
-from .contraction import Tracking as TrackingForm
-from .methods import CONTRACTION, CONTRACTION_CEGIS, CONTRACTION_RATE, CQL, LOSSES, POLICIES
+from .methods import CONTRACTION, CONTRACTION_CEGIS, CONTRACTION_RATE, CQL, LOSSES, POLICIES, Tracking as TrackingForm
 from .export.command import export as export_command
 from .verify.command import verify as verify_command
 
@@ -21,12 +20,26 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
                   help="Learn contraction policies, with honest certificates, from offline robot data.")
 
 
+def _print_version(value: bool) -> None:
+    if value:
+        from . import __version__
+
+        print(f"contractlearn {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(version: bool = typer.Option(False, "--version", callback=_print_version, is_eager=True,
+                                       help="print the version and exit")) -> None:
+    """Learn contraction policies, with honest certificates, from offline robot data."""
+
+
 ACCEPT_REFERENCE = typer.Option(False, "--accept-reference", help="with --data and no system card: run on the "
                                 "inferred reference even where its check against the data fails")
 
 
 
-# typer's choice of L_tr's forms, from the one definition (contraction.Tracking)
+# typer's choice of L_tr's forms, from the one definition (methods.Tracking)
 Tracking = Enum("Tracking", {form: form for form in get_args(TrackingForm)}, type=str)
 
 
@@ -239,18 +252,25 @@ def train(
 @app.command()
 def certify(
     run: Path = typer.Option(..., help="a system folder of `reproduce` (holding data/, dynamics_0/, policy_*_0/)"),
-    policy: list[str] = typer.Option([CONTRACTION.name, CONTRACTION_RATE.name], help="which contraction policies"),
+    policy: Optional[list[str]] = typer.Option(None, "--method", "--policy", help="a contraction policy of the "
+                                               "folder; repeat for several (default: every policy with a metric "
+                                               "that the folder holds)"),
     quick: bool = typer.Option(False, help="smaller samples, for a first look"),
-    seed: int = typer.Option(0),
+    seed: int = typer.Option(0, help="seed of the samples"),
 ):
     """Certify trained contraction policies: Lipschitz estimates, Lemma 1's epsilon, Proposition 2, exact rates."""
     from ._io import write_json
-    from .certify import CertifyConfig, certify as run_certify
-    from .errors import InputError
+    from .certify import CertifyConfig, certify_policy
     from .lipschitz import CHOICES
     from .study import RunFolder
 
     folder = RunFolder(run)
+    if policy:
+        for name in policy:
+            folder.require_policy(name, "certify", with_metric=True)
+    else:
+        folder.default_policy("certify", with_metric=True)  # an error that lists the folder's policies
+        policy = list(folder.policies(with_metric=True))
     run_sys = folder.load_system()
     if run_sys is None:
         ds, sys_ = _load_dataset(folder.dataset_file, None, accept_reference=True)  # the run's own choice
@@ -264,12 +284,10 @@ def certify(
     doc = json.loads(folder.certificate.read_text()) if folder.certificate.exists() else {}
     for name in policy:
         pol, met, header = folder.load_policy(name, sys_)
-        if met is None:
-            raise InputError(folder.policy(name) / "policy.json", "metric", "this policy has no contraction metric to certify")
         cfg_n = cfg.replace(lambda_=float(header.get("config", {}).get("lambda_", cfg.lambda_)))
         with _progress() as bar:
             task = bar.add_task(f"certify {name}", total=6, info="")
-            cert = run_certify(sys_, model, pol, met, train, held, cfg_n,
+            cert = certify_policy(sys_, model, pol, met, train, held, cfg_n,
                                progress=lambda msg: bar.update(task, advance=1, info=msg))
         doc[name] = cert.to_json()
         write_json(folder.certificate, doc)

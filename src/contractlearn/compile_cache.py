@@ -16,6 +16,7 @@ environment). The library does not: importing it changes no cache setting.
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 from typing import Mapping
 
@@ -34,9 +35,10 @@ def cache_dir(environ: Mapping[str, str] = os.environ) -> Path | None:
 
 
 def enable() -> Path | None:
-    """Turn the cache on for this process and the processes it spawns; returns its folder, or None."""
-    import jax
+    """Turn the cache on for this process and the processes it spawns; returns its folder, or None.
 
+    JAX reads the two variables when it loads, so that a command that never needs JAX (``--help``)
+    does not load it here."""
     path = cache_dir()
     if path is None:
         return None
@@ -48,6 +50,8 @@ def enable() -> Path | None:
     # they are most of its compile time
     os.environ["JAX_COMPILATION_CACHE_DIR"] = str(path)
     min_s = os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
-    jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_s))
+    if "jax" in sys.modules:  # loaded already: the variables came too late
+        jax = sys.modules["jax"]
+        jax.config.update("jax_compilation_cache_dir", str(path))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_s))
     return path

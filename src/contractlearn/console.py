@@ -62,17 +62,50 @@ def print_certificate(name, cert, choices) -> None:
         Console().print(f"{k}: {v}")
 
 
+def _command_line_error(exc: Exception):
+    """The command-line library's own error class (a bad option, a missing value), or ``None``.
+
+    typer raises click's exceptions, or those of the copy of click it carries: both derive from the
+    ancestor of ``typer.BadParameter`` named ClickException."""
+    import typer
+
+    base = next((c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException"), None)
+    return exc if base is not None and isinstance(exc, base) else None
+
+
+def _flags_without_metavar(command) -> None:
+    """Flags take no value; some typer versions show them as ``<bool>``."""
+    for sub in [command, *getattr(command, "commands", {}).values()]:
+        for param in sub.params:
+            if getattr(param, "is_flag", False):
+                param.metavar = ""
+        made = sub.get_help_option
+
+        def help_option(ctx, made=made):
+            option = made(ctx)
+            if option is not None:
+                option.metavar = ""
+            return option
+
+        sub.get_help_option = help_option
+
+
 def run_app(app) -> None:
-    """Run the CLI: a user error prints one line and exits 2, an interrupt 130, an OS error 3."""
+    """Run the CLI. Every error prints one line, ``error: ...``: a user error (a bad option, a bad file)
+    exits 2, an interrupt 130, an OS error 3."""
+    import typer
+
     from .errors import ContractLearnError
 
+    command = typer.main.get_command(app)
+    _flags_without_metavar(command)
     try:
-        app()
+        code = command.main(prog_name="contractlearn", standalone_mode=False)
     except ContractLearnError as exc:
         # escape: rich would read "[cql]" in "pip install 'contractlearn[cql]'" as markup and drop it
         console.print(f"[red]error:[/red] {escape(str(exc))}", soft_wrap=True)
         sys.exit(2)
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, typer.Abort):
         console.print("interrupted; completed stages and checkpoints are kept")
         sys.exit(130)
     except OSError as exc:  # an unwritable folder, a full disk: the environment's fault, not a bug
@@ -81,6 +114,19 @@ def run_app(app) -> None:
                       "Files written before this point are complete and kept; nothing half-written was left.",
                       soft_wrap=True)
         sys.exit(3)
+    except Exception as exc:
+        if _command_line_error(exc) is None:
+            raise
+        ctx = getattr(exc, "ctx", None)
+        if type(exc).__name__ == "NoArgsIsHelpError" and ctx is not None:  # a bare command: its help
+            help_text = ctx.get_help()  # typer's rich help prints itself and returns ""
+            if help_text:
+                print(help_text)
+            sys.exit(0)
+        where = f" (see `{ctx.command_path} --help`)" if ctx is not None else ""
+        console.print(f"[red]error:[/red] {escape(exc.format_message())}{escape(where)}", soft_wrap=True)
+        sys.exit(2)
+    sys.exit(code if isinstance(code, int) else 0)
 
 
 SYSTEM_HELP = "car, drone, pendulum, an import path pkg.module:name, a file robots.py:name, or a system card .json"

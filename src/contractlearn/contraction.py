@@ -39,6 +39,7 @@ from .dynamics import DTYPE, LearnedDynamics
 from .policy import ContractionMetric, Policy
 from .scaling import StateScaling, ball_point, scaled_error
 from .scaling import safe_norm as _norm
+from .methods import Tracking
 from .training import chunk_length, run_training
 
 
@@ -130,9 +131,6 @@ ABLATION_TIME_S = 6.0
 def steps_in(seconds: float, dt: float) -> int:
     """The number of steps of ``dt`` closest to ``seconds`` (at least one)."""
     return max(1, round(seconds / dt))
-
-
-Tracking = Literal["final", "mean"]
 
 
 def default_tracking(system_name: str) -> Tracking:

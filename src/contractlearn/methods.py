@@ -10,9 +10,13 @@ The CLI's spellings map to methods here, in :func:`from_cli`, and nowhere else.
 from __future__ import annotations
 
 import dataclasses
+from typing import Literal
 
-from .contraction import PaperLoss, PolicyObjective, RateLoss, RatioLoss, TrackingOnly
 from .errors import InputError
+
+#: What the contraction policies' L_tr measures of each k-step rollout: its last error (the paper's)
+#: or its mean error. Here, not in :mod:`.contraction`, so that the command line names it without JAX.
+Tracking = Literal["final", "mean"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -27,13 +31,20 @@ class Method:
 
 @dataclasses.dataclass(frozen=True)
 class PolicyMethod(Method):
-    """A policy trained on the learned model with ``objective``."""
+    """A policy trained on the learned model with ``objective``: the class ``loss`` of
+    :mod:`contractlearn.contraction`, built with ``loss_args``. The class is named, not imported, so that
+    the registry (and ``contractlearn --help``) loads without JAX."""
 
-    objective: PolicyObjective = PaperLoss()
+    loss: str = "PaperLoss"
+    loss_args: tuple[tuple[str, object], ...] = ()
+    #: whether the objective learns a contraction metric Theta (its ``uses_metric``; a test checks they agree)
+    has_metric: bool = True
 
     @property
-    def has_metric(self) -> bool:
-        return self.objective.uses_metric
+    def objective(self):
+        from . import contraction
+
+        return getattr(contraction, self.loss)(**dict(self.loss_args))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,13 +57,14 @@ class CQLMethod(Method):
     """Conservative Q-learning on the same data (the ``cql`` extra)."""
 
 
-CONTRACTION = PolicyMethod("contraction", "contraction (paper loss)", in_family=True, objective=PaperLoss())
-CONTRACTION_RATE = PolicyMethod("contraction_rate", "contraction (rate variant)", objective=RateLoss())
+CONTRACTION = PolicyMethod("contraction", "contraction (paper loss)", in_family=True, loss="PaperLoss")
+CONTRACTION_RATE = PolicyMethod("contraction_rate", "contraction (rate variant)", loss="RateLoss")
 #: The rate variant trained also where a verifier must cover: X0, at points a falsifier found (RateLoss)
 CONTRACTION_CEGIS = PolicyMethod("contraction_cegis", "contraction (rate, counterexample-guided)",
-                                 objective=RateLoss(region_points=64))
-CONTRACTION_RATIO = PolicyMethod("contraction_ratio", "contraction (ratio variant)", objective=RatioLoss())
-NO_CONTRACTION = PolicyMethod("no_contraction", "no contraction", in_family=True, objective=TrackingOnly())
+                                 loss="RateLoss", loss_args=(("region_points", 64),))
+CONTRACTION_RATIO = PolicyMethod("contraction_ratio", "contraction (ratio variant)", loss="RatioLoss")
+NO_CONTRACTION = PolicyMethod("no_contraction", "no contraction", in_family=True, loss="TrackingOnly",
+                              has_metric=False)
 MPC = MPCMethod("mpc", "MPC (iLQR)", in_family=True)
 CQL = CQLMethod("cql", "CQL")
 

@@ -13,8 +13,9 @@ from ..methods import CONTRACTION_RATE, POLICIES
 
 def export(
     run: Path = typer.Option(..., help="a system folder of `reproduce`, or a `train` output folder"),
-    policy: str = typer.Option(CONTRACTION_RATE.name, help="with a reproduce folder: a policy method ("
-                                                          + ", ".join(POLICIES) + ")"),
+    policy: Optional[str] = typer.Option(None, "--method", "--policy", help="with a reproduce folder: a policy "
+                                         f"method ({', '.join(POLICIES)}); default: {CONTRACTION_RATE.name} where "
+                                         "the folder has it, else the first policy it holds"),
     format: str = typer.Option("numpy", help="numpy (dependency-free weights plus a NumPy forward function) or "
                                              "onnx (a policy.onnx graph; the onnx extra)"),
     out: Optional[Path] = typer.Option(None, help="output folder (default RUN/export/POLICY)"),

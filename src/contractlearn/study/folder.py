@@ -65,15 +65,68 @@ class RunFolder:
         slug = scenario.replace(":", "_").replace("%", "pct").replace("+", "plus").replace("/", "_")
         return Path(method_folder) / "scenarios" / slug
 
-    def policy_file(self, method: str) -> tuple[Path, str]:
-        """A policy's checkpoint and its label: this folder's own (a ``train`` folder), else method's."""
+    def policy_file(self, method: str | None = None) -> tuple[Path, str]:
+        """A policy's checkpoint and its label: this folder's own (a ``train`` folder), else method's
+        (``None``: :meth:`default_policy`)."""
         if (self.path / "policy.json").exists():
             return self.path / "policy", self.path.name
-        path = self.policy(method) / "policy"
-        if not path.with_suffix(".json").exists():
-            raise InputError(self.path, None, f"holds neither policy.json (a `train` folder) nor "
-                                              f"{self.policy(method).name}/ (a `reproduce` system folder)")
-        return path, method
+        method = method or self.default_policy("export")
+        return self.require_policy(method, "export") / "policy", method
+
+    # --- which policies it holds ----------------------------------------------------------------
+    def policies(self, with_metric: bool = False) -> tuple[str, ...]:
+        """The policy methods this folder holds (model 0), in the registry's order; ``with_metric``: only
+        those with a contraction metric (what ``certify`` and ``verify`` take)."""
+        from ..methods import POLICIES
+
+        found = []
+        for name in POLICIES:
+            header = self.policy(name) / "policy.json"
+            if header.exists() and (not with_metric or _has_metric(header)):
+                found.append(name)
+        return tuple(found)
+
+    def _not_a_system_folder(self) -> None:
+        """Raise the error for a folder that is not one system's: a study root names its systems."""
+        if not self.path.is_dir():
+            raise InputError(self.path, None, "no such folder; expected a system folder of `reproduce` (STUDY/SYSTEM)")
+        systems = sorted(p.name for p in self.path.iterdir() if (p / "system.json").exists())
+        if systems:
+            raise InputError(self.path, None, "is a study folder, not one system's; pass one of its systems: "
+                             + ", ".join(str(self.path / s) for s in systems))
+        if not (self.system_file.exists() or self.data.exists()):
+            raise InputError(self.path, None, "is not a folder of `reproduce` (it has no system.json) nor of `train` "
+                             "(no policy.json)")
+
+    def default_policy(self, command: str, with_metric: bool = False) -> str:
+        """The policy a command takes when none is named: the rate variant where the folder has it (the one
+        trained for rho < 1), else the first it holds."""
+        from ..methods import CONTRACTION_RATE
+
+        held = self.policies(with_metric)
+        if not held:
+            self._not_a_system_folder()
+            kind = "contraction policy (a policy with a metric)" if with_metric else "policy"
+            raise InputError(self.path, None, f"holds no trained {kind} for `{command}`; it holds "
+                             f"{_listing(self.policies())}. {self.train_hint(CONTRACTION_RATE.name)}")
+        return CONTRACTION_RATE.name if CONTRACTION_RATE.name in held else held[0]
+
+    def require_policy(self, method: str, command: str, with_metric: bool = False) -> Path:
+        """The folder of ``method``'s policy; an error listing what is there, and how to make it, otherwise."""
+        folder = self.policy(method)
+        if not (folder / "policy.json").exists():
+            self._not_a_system_folder()
+            raise InputError(self.path, None, f"holds no {folder.name}/ for `{command} --method {method}`; its "
+                             f"policies are {_listing(self.policies())}. {self.train_hint(method)}")
+        if with_metric and not _has_metric(folder / "policy.json"):
+            raise InputError(folder / "policy.json", "metric", f"{method} has no contraction metric for `{command}`; "
+                             f"the policies with one are {_listing(self.policies(True))}")
+        return folder
+
+    def train_hint(self, method: str) -> str:
+        """The command that trains ``method``'s policy into this folder."""
+        return (f"To train it here: contractlearn train --method {method} --dynamics {self.dynamics()} "
+                f"--data {self.dataset_file} --out {self.policy(method)}")
 
     def export(self, label: str) -> Path:
         return self.path / "export" / label
@@ -132,3 +185,14 @@ class RunFolder:
         held = dataclasses.replace(val, **{k: np.concatenate([getattr(val, k), getattr(test, k)])
                                            for k in ("states", "controls", "next_states", "episode_ids")})
         return train, held
+
+
+def _has_metric(header: Path) -> bool:
+    try:
+        return bool(json.loads(header.read_text()).get("metric"))
+    except (OSError, json.JSONDecodeError, AttributeError):
+        return False
+
+
+def _listing(names) -> str:
+    return ", ".join(names) if names else "none"

@@ -14,20 +14,32 @@
 * :mod:`.feedback`: the verifier's unverified boxes as a focus set for training.
 """
 
-from .attraction import AttractionSet, attraction_set
-from .basin import Basin, guaranteed_starts
-from .branch import Partition, SearchSettings, bounder, search
-from .enclosure import Enclosure, UnsupportedOperation, enclose
-from .feedback import FocusReport, verifier_focus
-from .invariance import InvariantSet, invariant_component
-from .lyapunov import LyapunovCertificate, lyapunov_certificate
-from .reach import ReachTubes, close_tubes
-from .rate import BoxBound, ClosedLoop, mean_value_rate_bound, rate_bound, taylor_rate_bound
-from .transfer import ModelErrorData, Transfer, transfer_terms
-from .verify import Verification, VerifyConfig, verify_policy
+import importlib as _importlib
 
-__all__ = ["AttractionSet", "Basin", "BoxBound", "ClosedLoop", "Enclosure", "FocusReport", "InvariantSet",
-           "LyapunovCertificate", "ModelErrorData", "Partition", "ReachTubes", "SearchSettings", "UnsupportedOperation", "Verification",
-           "VerifyConfig", "attraction_set", "bounder", "close_tubes", "enclose", "guaranteed_starts",
-           "invariant_component", "lyapunov_certificate", "mean_value_rate_bound", "rate_bound", "search",
-           "taylor_rate_bound", "Transfer", "transfer_terms", "verifier_focus", "verify_policy"]
+#: Each public name and its module; a name loads its module on first use, so that the command's options
+#: (:mod:`.command`) load without JAX.
+_API = {
+    "AttractionSet": "attraction", "attraction_set": "attraction",
+    "Basin": "basin", "guaranteed_starts": "basin",
+    "Partition": "branch", "SearchSettings": "branch", "bounder": "branch", "search": "branch",
+    "Enclosure": "enclosure", "UnsupportedOperation": "enclosure", "enclose": "enclosure",
+    "FocusReport": "feedback", "verifier_focus": "feedback",
+    "InvariantSet": "invariance", "invariant_component": "invariance",
+    "LyapunovCertificate": "lyapunov", "lyapunov_certificate": "lyapunov",
+    "ReachTubes": "reach", "close_tubes": "reach",
+    "BoxBound": "rate", "ClosedLoop": "rate", "mean_value_rate_bound": "rate", "rate_bound": "rate",
+    "taylor_rate_bound": "rate",
+    "ModelErrorData": "transfer", "Transfer": "transfer", "transfer_terms": "transfer",
+    "Verification": "verify", "VerifyConfig": "verify", "verify_policy": "verify",
+}
+
+
+def __getattr__(name: str):
+    if name in _API:
+        value = getattr(_importlib.import_module(f".{_API[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+__all__ = sorted(_API)

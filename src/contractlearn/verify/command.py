@@ -38,7 +38,9 @@ def _region(spec: str, system):
 
 def verify(
     run: Path = typer.Option(..., help="a system folder of `reproduce` (holding dynamics_0/, policy_*_0/)"),
-    policy: str = typer.Option(CONTRACTION_RATE.name, help="which contraction policy"),
+    policy: Optional[str] = typer.Option(None, "--method", "--policy", help="a contraction policy of the folder "
+                                         f"(default: {CONTRACTION_RATE.name} where the folder has it, else the "
+                                         "first policy with a metric)"),
     dynamics: str = typer.Option("learned", help="learned (the model's closed loop f'(x, u(x))) or true "
                                                   "(the system's own step, where the run has one)"),
     region: str = typer.Option("x0", help="x0, or BOX.json: {\"low\": [...], \"high\": [...]} in the system's units"),
@@ -77,14 +79,14 @@ def verify(
     if form not in ("taylor-model", "mean-value"):
         raise typer.BadParameter(f"expected taylor-model or mean-value, got {form!r}", param_hint="--form")
     folder = RunFolder(run)
+    policy = policy or folder.default_policy("verify", with_metric=True)
+    folder.require_policy(policy, "verify", with_metric=True)
     system = folder.load_system()
     if system is None:
         raise InputError(folder.system_file, None, "verify needs the run's system.json (a folder of `reproduce`)")
     box = _region(region, system)
     model = folder.load_dynamics(system)
     pol, met, _ = folder.load_policy(policy, system)
-    if met is None:
-        raise InputError(folder.policy(policy) / "policy.json", "metric", "this policy has no contraction metric")
     cfg = VerifyConfig(beta=beta, budget_s=budget_s, batch=batch, taylor=taylor, taylor_model=form == "taylor-model",
                        x0_ball_budget_s=x0_ball_budget_s, tube_budget_s=tube_budget_s,
                        reach_budget_s=reach_budget_s, lyapunov_budget_s=lyapunov_budget_s)
