@@ -308,3 +308,48 @@ def test_file_specs_are_recorded_absolute(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # a run folder's spec still loads from elsewhere
     assert make_system(spec).name == "cartpole"
     assert portable_spec("car") == "car" and portable_spec("pkg.mod:arm") == "pkg.mod:arm" and portable_spec(None) is None
+
+
+def _csv_at(path: Path, dt: float, episodes: int = 6, steps: int = 29) -> Path:
+    """A damped double integrator logged every ``dt`` seconds: ``steps`` transitions per episode, ending near 0."""
+    rng = np.random.default_rng(0)
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["episode", "t", "x_p", "x_v", "u_a"])
+        for e in range(episodes):
+            x = rng.uniform(-1, 1, 2)
+            for t in range(steps + 1):
+                u = float(-2.0 * x[0] - 1.5 * x[1]) if t < steps else ""
+                w.writerow([e, f"{t * dt:.4f}", x[0], x[1], u])
+                if t < steps:
+                    x = x + dt * np.array([x[1], u])
+    return path
+
+
+def test_a_dt_002_csv_runs_at_its_own_dt_with_and_without_a_card_and_the_log_says_where_fields_came_from(tmp_path):
+    from contractlearn.data.resolve import open_dataset
+
+    data = _csv_at(tmp_path / "logs.csv", dt=0.02)
+    card = tmp_path / "card.json"
+    card.write_text(json.dumps({"state_box": {"low": [-2, -3], "high": [2, 3]},
+                                "control_box": {"low": [-6], "high": [6]}, "x_ref": [0, 0]}))
+    bare = open_dataset(data, None, make_system, accept_reference=True)
+    carded = open_dataset(data, str(card), make_system)
+    firsts = np.stack([x[0] for x, _ in bare.dataset.episodes()])
+    for checked in (bare, carded):
+        s = checked.system
+        assert (s.dt, s.horizon, s.name) == (0.02, 29, "logs")
+        np.testing.assert_allclose(s.initial_box.low, firsts.min(0))
+        np.testing.assert_allclose(s.initial_box.high, firsts.max(0))
+    note = " ".join(carded.notes)
+    assert "state_box, control_box and x_ref from the card" in note
+    assert "dt 0.02 from the median step of the data's time column" in note
+    assert "horizon 29 from the median episode length" in note and "name logs from the data's file name" in note
+    assert "defaults: u_ref the centre of U" in note
+    # what the card gives, it keeps
+    card.write_text(json.dumps({**json.loads(card.read_text()), "dt": 0.05, "name": "arm"}))
+    own = open_dataset(data, str(card), make_system)
+    assert (own.system.dt, own.system.name) == (0.05, "arm") and "name, dt from the card" in " ".join(own.notes)
+    # a card without data: X0 is the middle half of X, as define_system's default
+    alone = make_system(str(card))
+    np.testing.assert_allclose(alone.initial_box.high, [1.0, 1.5])

@@ -69,3 +69,34 @@ def test_exploration_varies_inputs_yet_reaches_reference():
     assert du[:, : t_noise // 2].max() > 0.05  # exploration changed the inputs early on
     assert noisy.info["reached_fraction"] >= 0.75  # and the LQR feedback still brings them home
     assert (noisy.box_report(car)["controls"]["outside"] == 0) and (noisy.box_report(car)["states"]["outside"] == 0)
+
+
+def _escaping_system():
+    """x_{t+1} = 1.3 x + 0.1 u with |u| <= 0.1: over 10 steps a start leaves X = [-1, 1] unless
+    |x_0| < about 0.1, which few starts in X0 = [-0.9, 0.9] are."""
+    from contractlearn.systems import define_system
+
+    return define_system("escaping", lambda x, u: 1.3 * x + 0.1 * u, state_box=([-1.0], [1.0]),
+                         control_box=([-0.1], [0.1]), x_ref=[0.0], initial_box=([-0.9], [0.9]), dt=0.1,
+                         horizon=10, discrete=True)
+
+
+def test_data_whose_episodes_mostly_leave_x_stop_below_the_floor_with_what_to_change():
+    import pytest
+
+    from contractlearn.data.generate import DataGenerationFailed
+
+    # seed 2 keeps 3 episodes after 5 rounds (29 solves dropped); the default floor is half of the 8
+    with pytest.raises(DataGenerationFailed, match=r"kept 3 of the 8 episodes asked for.*29 solves in 5 rounds left "
+                                                   r"the state box X.*at least 4 must stay.*Widen X.*--min-kept 0"):
+        generate_dataset(_escaping_system(), ILQRDataConfig(episodes=8, seed=2, chunk=2, max_iter=20))
+
+
+def test_the_report_says_how_many_episodes_were_asked_for_kept_and_dropped():
+    from contractlearn.report import _data_text
+
+    text = _data_text({"episodes": 3, "episodes_asked": 8, "episodes_rejected_outside_box": 29,
+                       "reached_fraction": 2 / 3, "reach_tolerance": 0.1})
+    assert "3 of 8 iLQR episodes asked for kept (29 solves dropped for leaving X)" in text
+    assert "66.7% of those kept" in text and "Only 3 of 8" in text
+    assert "Only" not in _data_text({"episodes": 8, "episodes_asked": 8, "reached_fraction": 1.0})

@@ -39,6 +39,10 @@ ACCEPT_REFERENCE = typer.Option(False, "--accept-reference", help="with --data a
 
 
 
+MIN_KEPT = typer.Option(0.5, min=0.0, max=1.0, help="iLQR data: stop with an error when fewer than this fraction "
+                        "of the episodes asked for stay inside X (0: keep whatever stayed)")
+
+
 # typer's choice of L_tr's forms, from the one definition (methods.Tracking)
 Tracking = Enum("Tracking", {form: form for form in get_args(TrackingForm)}, type=str)
 
@@ -73,6 +77,7 @@ def data(
     episodes: int = typer.Option(200, min=1, help="number of iLQR episodes"),
     seed: int = typer.Option(0, help="seed of the initial states"),
     out: Path = typer.Option(..., help="output folder; writes dataset.npz and dataset.json"),
+    min_kept: float = MIN_KEPT,
 ):
     """Generate offline data with batched iLQR on the true dynamics."""
     from .data.generate import ILQRDataConfig, generate_dataset
@@ -80,13 +85,16 @@ def data(
     sys_ = system_option(system)
     with _progress() as bar:
         task = bar.add_task(f"iLQR {system}", total=episodes, info="")
-        ds = generate_dataset(sys_, ILQRDataConfig(episodes=episodes, seed=seed), checkpoint_dir=out,
+        ds = generate_dataset(sys_, ILQRDataConfig(episodes=episodes, seed=seed, min_kept=min_kept), checkpoint_dir=out,
                               progress=lambda done, total: bar.update(task, completed=done))
     from .systems.custom import portable_spec
 
     ds = type(ds)(**{**ds.__dict__, "system_name": portable_spec(system), "info": {**ds.info, "system_card": sys_.describe()}})
     ds.save(out)
     i = ds.info
+    if i["episodes"] < episodes:
+        console.print(f"[yellow]warning:[/yellow] kept {i['episodes']} of the {episodes} episodes asked for: "
+                      f"{i['episodes_rejected_outside_box']} solves left X and were dropped")
     console.print(f"wrote {out / 'dataset.npz'}: {i['episodes']} episodes, reached {i['reached_fraction']:.1%} "
                   f"(tolerance {i['reach_tolerance']}), {i['solves_per_s']:.2f} solves/s, {i['wall_time_s']:.1f} s")
 
@@ -319,6 +327,7 @@ def reproduce(
                                                        "delay); see docs/robustness.md"),
     tracking: Optional[Tracking] = TRACKING,
     seed: int = typer.Option(0),
+    min_kept: float = MIN_KEPT,
     seeds: int = typer.Option(1, min=1, help="full replicates, seeds SEED onwards, each in OUT/seed_S; the claims "
                                              "become paired tests across them (OUT/report.md)"),
     workers: Optional[int] = typer.Option(None, min=1, help="processes running independent stages side by side "
@@ -361,7 +370,7 @@ def reproduce(
             cfg = cfg.replace(baselines=tuple(b for b in (x.strip() for x in baselines.split(",")) if b))
         if not family:
             cfg = cfg.replace(family_systems=())
-        cfg = cfg.replace(tracking=tracking.value if tracking else None)
+        cfg = cfg.replace(tracking=tracking.value if tracking else None, data_min_kept=min_kept)
         if methods is not None:
             cfg = cfg.replace(methods=tuple(registry.from_cli(x).name for x in methods.split(",") if x.strip()))
     except InputError as exc:

@@ -250,12 +250,22 @@ def _tracking_text(tracking: str | None) -> list[str]:
     return [f"The contraction policies' L_tr measured each tracking rollout by {form}.", ""]
 
 
+def _data_text(data: dict) -> str:
+    """The data line: how many episodes were asked for, kept and dropped (leaving X), and how many reached x_r."""
+    if "reached_fraction" not in data:
+        return f"Data: {data.get('episodes')} given episodes. "
+    kept, asked = data.get("episodes"), data.get("episodes_asked", data.get("episodes"))
+    dropped = data.get("episodes_rejected_outside_box", 0)
+    short = f" **Only {kept} of {asked} asked for were kept.**" if kept != asked else ""
+    return (f"Data: {kept} of {asked} iLQR episodes asked for kept ({dropped} solves dropped for leaving X); "
+            f"{data['reached_fraction']:.1%} of those kept end within {data.get('reach_tolerance', 0.1)} of x_r.{short} ")
+
+
 def _system_section(name: str, r: SystemResult, note: str) -> list[str]:
     st = r.settings
     lines = [f"## {name}", "", f"Boxes and reference: `{st['state_box']}` (X), "
              f"`{st['control_box']}` (U), `{st['initial_box']}` (X0), x_r = `{st['x_ref']}`.", "",
-             (f"Data: {r.data.get('episodes')} iLQR episodes, reached fraction {r.data.get('reached_fraction', float('nan')):.3f}. "
-              if "reached_fraction" in r.data else f"Data: {r.data.get('episodes')} given episodes. ") +
+             _data_text(r.data) +
              f"Dynamics: one-step test MSE {r.dynamics['test_mse']:.3g}, {rollout_error_text(r.dynamics)} "
              "(open-loop, held-out test episodes).", "",
              *_tracking_text(st.get("tracking")),

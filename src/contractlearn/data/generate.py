@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import time
 from pathlib import Path
 from typing import Callable
@@ -40,7 +41,7 @@ from .dataset import Dataset
 
 
 class DataGenerationFailed(ContractLearnError, RuntimeError):
-    """No iLQR episode stayed inside X."""
+    """Too few iLQR episodes stayed inside X (fewer than ``min_kept`` of those asked for)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,6 +71,9 @@ class ILQRDataConfig(FrozenConfig):
     #: Solves per lax.map chunk ("map" strategy, measured fastest on this CPU).
     chunk: int = 8
     max_rounds: int = 5
+    #: The fewest episodes kept, as a fraction of ``episodes``, below which generation stops with an error
+    #: rather than hand a few episodes on as if they were the data asked for (0: keep whatever stayed in X).
+    min_kept: float = 0.5
 
 
 def _problem(system: AbstractSystem, config: ILQRDataConfig) -> System:
@@ -254,20 +258,24 @@ def generate_dataset(
                 progress(n_kept, config.episodes)
         round_, start = round_ + 1, 0
     elapsed = time.perf_counter() - t0
-    if n_kept == 0:
+    if n_kept == 0 or n_kept < config.min_kept * config.episodes:
         names = system.state_names or tuple(f"x{i}" for i in range(system.n))
         j = int(np.argmax(worst_excess))
         raise DataGenerationFailed(
-            f"iLQR produced no episode inside the state box X of system {system.name!r} ({rejected} solves, all "
-            f"rejected). The state most often out of bounds is {names[j]}, by up to {worst_excess[j]:.3g} beyond "
-            f"[{float(system.state_box.low[j]):.3g}, {float(system.state_box.high[j]):.3g}]: widen X, shrink X0, or "
-            "lower exploration_noise")
+            f"iLQR kept {n_kept} of the {config.episodes} episodes asked for on system {system.name!r}: {rejected} "
+            f"solves in {config.max_rounds} rounds left the state box X and were dropped, and at least "
+            f"{max(1, math.ceil(config.min_kept * config.episodes))} must stay. The state furthest out is "
+            f"{names[j]}, by up to {worst_excess[j]:.3g} beyond [{float(system.state_box.low[j]):.3g}, "
+            f"{float(system.state_box.high[j]):.3g}]. Widen X, shrink X0 (initial_box), shorten the horizon, or "
+            "lower the exploration noise" + ("; or accept fewer episodes (`--min-kept 0`, ILQRDataConfig.min_kept)"
+                                             if n_kept else ""))
     states = np.stack(kept_x)
     controls = np.stack(kept_u)
     info = {
         "generator": "ilqr",
         "generator_settings": config.to_json(),
         "episodes": n_kept,
+        "episodes_asked": config.episodes,
         "episodes_rejected_outside_box": rejected,
         "reached_fraction": reached / n_kept,
         "reach_tolerance": config.reach_tolerance,

@@ -31,14 +31,19 @@ def system_for_data(ds: Dataset, spec: str | None, data: Path, make_system: Call
     """
     from ..reference import infer_reference
     from ..systems import DataSystem
+    from ..systems.custom import data_fields
 
     notes: tuple[str, ...] = ()
-    if spec:
+    if spec and spec.endswith(".json"):
+        from ..systems.custom import read_card
+
+        system, notes = _carded(read_card(spec), spec, ds, data)
+    elif spec:
         system = make_system(spec)
     elif ds.system_name and not data_only:
         system = make_system(ds.system_name)
     elif isinstance(ds.info.get("system_card"), dict):
-        system = DataSystem.from_card(ds.info["system_card"], f"{data}: system_card")
+        system, notes = _carded(ds.info["system_card"], f"{data}: system_card", ds, data)
     else:
         check = infer_reference(ds)
         verdict = "" if check.passed else " The check FAILED; the reference was accepted as asked."
@@ -47,15 +52,43 @@ def system_for_data(ds: Dataset, spec: str | None, data: Path, make_system: Call
                              f"check: {check.text()}. Give a system card (--system card.json) with the fields "
                              "state_box, control_box, x_ref and u_ref (initial_box, dt and angle_indices optional), "
                              "or pass --accept-reference to run on this x_r anyway")
-        system = DataSystem.infer(ds, name=Path(data).stem if Path(data).suffix else Path(data).name,
+        system = DataSystem.infer(ds, name=_data_name(data),
                                   x_ref=list(check.x_ref), u_ref=list(check.u_ref),
-                                  reference_note=f"Reference inferred from the data: {check.text()}.{verdict}",
-                                  **({"dt": ds.info["dt"]} if isinstance(ds.info.get("dt"), float) else {}))
+                                  reference_note=f"Reference inferred from the data: {check.text()}.{verdict}")
+        derived = "; ".join(f"{k} {_shown(v)} from {why}" for k, (v, why) in data_fields(ds).items())
         notes = (f"{data}: no system given; boxes inferred from the data ranges, and {check.text()}.{verdict} "
-                 "Pass --system card.json to set them.",)
+                 f"From the data: {derived}. Pass --system card.json to set them (docs/byo.md, the system card).",)
     if data_only and system.has_true_dynamics:
         system = DataSystem.from_card(system.describe(), "system card")
     return system, notes
+
+
+def _carded(card: dict, source: str, ds: Dataset, data: Path):
+    """The system of a card, with the fields it leaves out taken from the data where the data determine
+    them (dt, horizon, X0; the name from the data's file), and a note of where each field came from."""
+    from ..systems import DataSystem
+    from ..systems.custom import data_fields
+
+    derived = {**data_fields(ds), "name": (_data_name(data), "the data's file name")}
+    filled = {**card, **{k: v for k, (v, _) in derived.items() if k not in card}}
+    from_card = [k for k in ("name", "dt", "horizon", "initial_box", "u_ref") if k in card]
+    from_data = [f"{k} {_shown(v)} from {why}" for k, (v, why) in derived.items() if k not in card]
+    defaults = [f"{k} {v}" for k, v in (("dt", 0.1), ("u_ref", "the centre of U")) if k not in filled]
+    note = (f"{source}: state_box, control_box and x_ref from the card"
+            + (f"; {', '.join(from_card)} from the card" if from_card else "")
+            + (f"; from the data: {'; '.join(from_data)}" if from_data else "")
+            + (f"; defaults: {', '.join(defaults)}" if defaults else "") + ".")
+    return DataSystem.from_card(filled, source), (note,)
+
+
+def _data_name(data: Path) -> str:
+    return Path(data).stem if Path(data).suffix else Path(data).name
+
+
+def _shown(value) -> str:
+    if isinstance(value, dict):
+        return "[" + ", ".join(f"{lo:.3g}..{hi:.3g}" for lo, hi in zip(value["low"], value["high"])) + "]"
+    return f"{value:.6g}" if isinstance(value, float) else str(value)
 
 
 def open_dataset(data: Path, spec: str | None, make_system: Callable, *, required: bool = True,

@@ -18,6 +18,8 @@ class StudyConfig(FrozenConfig):
     episodes: int = 200
     #: iLQR iterations per data episode (the solver's default; fewer give rougher but still feedback-tracked data)
     data_max_iter: int = 100
+    #: The fewest data episodes kept inside X, as a fraction of ``episodes`` (ILQRDataConfig.min_kept)
+    data_min_kept: float = 0.5
     dynamics_steps: int = 3000
     #: Windows per dynamics training step (None: :class:`DynamicsConfig`'s default).
     dynamics_batch: int | None = None

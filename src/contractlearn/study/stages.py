@@ -108,7 +108,8 @@ class DataStage(Stage):
         self.folder = folder.data
         self.label = (f"{system.name}: the given data" if given is not None else
                       f"{system.name}: iLQR data ({config.episodes} episodes)")
-        self.data_config = ILQRDataConfig(episodes=config.episodes, seed=config.seed, max_iter=config.data_max_iter)
+        self.data_config = ILQRDataConfig(episodes=config.episodes, seed=config.seed, max_iter=config.data_max_iter,
+                                          min_kept=config.data_min_kept)
 
     @property
     def key(self) -> str:

@@ -126,7 +126,12 @@ class DataSystem(AbstractSystem):
 
     @classmethod
     def from_card(cls, card: dict[str, Any], source: str = "system card") -> "DataSystem":
-        """Build from a card (the format of :meth:`AbstractSystem.describe`)."""
+        """Build from a card (the format of :meth:`AbstractSystem.describe`; docs/byo.md lists its fields).
+
+        A field the card leaves out takes its default: X0 the middle half of X (as :func:`define_system`),
+        u_r the centre of U, dt 0.1 s, a horizon of 100 steps, the name "data". With data at hand,
+        :func:`contractlearn.data.resolve.system_for_data` first fills dt, the horizon, X0 and the name
+        from the data (:func:`data_fields`)."""
         if not isinstance(card, dict):
             raise InputError(source, None, "expected a JSON object with state_box, control_box and x_ref")
 
@@ -142,7 +147,7 @@ class DataSystem(AbstractSystem):
                 raise InputError(source, key, str(exc)) from None
 
         X, U = box("state_box"), box("control_box")
-        X0 = box("initial_box", required=False) or X
+        X0 = box("initial_box", required=False) or _middle_half(X)
         x_ref = _vector(card.get("x_ref"), X.dim, source, "x_ref")
         u_ref = _vector(card.get("u_ref", list(np.asarray(U.center))), U.dim, source, "u_ref")
         for k in ("dt", "horizon"):
@@ -171,16 +176,45 @@ class DataSystem(AbstractSystem):
         ulo, uhi = dataset.controls.min(0), dataset.controls.max(0)
         uw = np.maximum(uhi - ulo, 1e-6)
         ulo, uhi = ulo - 0.01 * uw, uhi + 0.01 * uw  # inputs on the bound must map to a finite atanh
-        firsts = np.stack([x[0] for x, _ in dataset.episodes()])
         lasts = np.stack([x[-1] for x, _ in dataset.episodes()])
         last_u = np.stack([u[-1] for _, u in dataset.episodes()])
-        f_lo, f_hi = firsts.min(0), firsts.max(0)
-        f_hi = np.where(f_hi - f_lo < 1e-9, f_lo + 1e-6, f_hi)
+        fields = {k: value for k, (value, _) in data_fields(dataset).items()}
         card = {"name": name, "state_box": {"low": lo - margin * w, "high": hi + margin * w},
-                "control_box": {"low": ulo, "high": uhi}, "initial_box": {"low": f_lo, "high": f_hi},
-                "x_ref": lasts.mean(0), "u_ref": np.clip(last_u.mean(0), ulo, uhi),
-                "horizon": int(np.median([len(u) for _, u in dataset.episodes()])), **overrides}
+                "control_box": {"low": ulo, "high": uhi}, "x_ref": lasts.mean(0),
+                "u_ref": np.clip(last_u.mean(0), ulo, uhi), **fields, **overrides}
         return cls.from_card(json.loads(json.dumps(card, default=lambda a: np.asarray(a).tolist())), "inferred")
+
+
+def data_fields(dataset) -> dict[str, tuple[Any, str]]:
+    """The card fields a data set determines, each with where it came from: ``horizon`` (the median
+    episode length), ``initial_box`` (the box of the episodes' first states) and, where the data carry a
+    time column, ``dt`` (its median step)."""
+    firsts = np.stack([x[0] for x, _ in dataset.episodes()])
+    f_lo, f_hi = firsts.min(0), firsts.max(0)
+    f_hi = np.where(f_hi - f_lo < 1e-9, f_lo + 1e-6, f_hi)
+    fields = {"horizon": (int(np.median([len(u) for _, u in dataset.episodes()])), "the median episode length"),
+              "initial_box": ({"low": f_lo.tolist(), "high": f_hi.tolist()}, "the box of the episodes' first states")}
+    if isinstance(dataset.info.get("dt"), float):
+        fields["dt"] = (dataset.info["dt"], "the median step of the data's time column")
+    return fields
+
+
+def read_card(path: str | Path) -> dict:
+    """A system card's JSON object; errors name the file."""
+    path = Path(path)
+    try:
+        card = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(path, None, "system card not found") from None
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(path, None, f"not a readable JSON system card ({exc})") from None
+    if not isinstance(card, dict):
+        raise InputError(path, None, "expected a JSON object with state_box, control_box and x_ref")
+    return card
+
+
+def _middle_half(box: Box) -> Box:
+    return Box(box.center - 0.5 * box.half_width, box.center + 0.5 * box.half_width)
 
 
 def _vector(v, dim, source, field) -> jax.Array:
@@ -224,7 +258,7 @@ def define_system(name: str, f: Callable, *, state_box, control_box, x_ref, u_re
     """
     as_box = lambda b: b if isinstance(b, Box) else Box(*b)  # noqa: E731
     X, U = as_box(state_box), as_box(control_box)
-    X0 = as_box(initial_box) if initial_box is not None else Box(X.center - 0.5 * X.half_width, X.center + 0.5 * X.half_width)
+    X0 = as_box(initial_box) if initial_box is not None else _middle_half(X)
     system = CustomSystem(
         fn=f, state_box=X, control_box=U, initial_box=X0,
         x_ref=_vector(x_ref, X.dim, name, "x_ref"),
@@ -301,14 +335,7 @@ def load_system(spec: str) -> AbstractSystem:
     if spec in BUILTIN_SYSTEMS:
         return BUILTIN_SYSTEMS[spec]()
     if spec.endswith(".json"):
-        path = Path(spec)
-        try:
-            card = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise InputError(path, None, "system card not found") from None
-        except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise InputError(path, None, f"not a readable JSON system card ({exc})") from None
-        return DataSystem.from_card(card, str(path))
+        return DataSystem.from_card(read_card(spec), str(spec))
     if ":" not in spec:
         raise SystemSpecError(f"unknown system {spec!r}; expected one of {sorted(BUILTIN_SYSTEMS)}, an import path "
                            "'package.module:name', a file 'robots.py:name', or a system card 'card.json'")
