@@ -175,6 +175,10 @@ def train(
                           "over X0 and add the rate hinge at the centres of the boxes it could not verify"),
     verifier_budget_s: float = typer.Option(20.0, min=0.0, help="with --verifier-every: seconds of branch and "
                                                                 "bound per round (its compile comes on top)"),
+    config: Optional[Path] = typer.Option(None, help="a JSON object of the policy's settings (PolicyConfig's fields: "
+                                          "lambda_, alpha, k, policy_width, metric_constant, ...; \"objective\": "
+                                          "{\"margin\": ...} for the loss's own), such as a run's config.json; --steps "
+                                          "and --tracking override it (docs/byo.md)"),
 ):
     """Train a policy: Algorithm 1, the contraction-free ablation (both on a frozen learned model), or CQL."""
     from ._io import write_json
@@ -216,6 +220,8 @@ def train(
     model = LearnedDynamics.load(Path(dynamics) / "model", n=sys_.n, m=sys_.m)
     cfg = PolicyConfig(objective=chosen.objective, seed=seed, checkpoint_every=checkpoint_every,
                        tracking=tracking.value if tracking else default_tracking(sys_.name))
+    if config is not None:
+        cfg = _settings_file(config, cfg, tracking=tracking.value if tracking else None)
     if steps is not None:
         cfg = cfg.replace(steps=steps)
     if verifier_every is not None:
@@ -255,6 +261,31 @@ def train(
             console.print(f"verifier round: {r.boxes} boxes, {r.falsified} falsified, {r.undecided} undecided, "
                           f"{100 * r.verified_fraction:.2f}% of X0 verified ({r.time_s:.1f} s)")
     console.print(f"wrote {out / 'policy.eqx'} ({res.train_time_s:.1f} s)")
+
+
+def _settings_file(path: Path, cfg, **given):
+    """``cfg`` with the settings of a JSON file (a PolicyConfig's fields), then the options given on the
+    command line (those not ``None``; ``--steps`` comes after). The loss stays the method's; the file may
+    set its fields. The file's seed and checkpoint interval, where it names them, win over the options'
+    defaults."""
+    from ._io import read_json_object
+    from .errors import InputError
+
+    doc = read_json_object(path, what="a JSON object of PolicyConfig's fields")
+    fields = set(type(cfg).__dataclass_fields__)
+    unknown = sorted(set(doc) - fields)
+    if unknown:
+        raise InputError(path, unknown[0], f"not a setting of the policy; expected among {sorted(fields)}")
+    objective = doc.pop("objective", None) or {}
+    if not isinstance(objective, dict):
+        raise InputError(path, "objective", "expected a JSON object of the loss's fields")
+    kind = objective.pop("kind", cfg.objective.kind)
+    if kind != cfg.objective.kind:
+        raise InputError(path, "objective", f"is a {kind!r} loss, while the method trains a {cfg.objective.kind!r} "
+                                            "one; drop its kind or pick the matching --method")
+    merged = {**cfg.to_json(), **doc, "objective": {**cfg.objective.to_json(), **objective}}
+    merged.update({k: v for k, v in given.items() if v is not None})
+    return type(cfg).from_json(merged, source=str(path))
 
 
 @app.command()

@@ -1,0 +1,114 @@
+"""The command line as a newcomer meets it: every documented command and flag exists, help needs no JAX,
+every error is one line, and a settings file sets the policy's fields."""
+
+import json
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import typer
+
+from contractlearn.cli import app
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+COMMAND = typer.main.get_command(app)
+
+
+def _documented_commands():
+    """Every ``contractlearn ...`` line in a fenced block of the README and docs/, with its place."""
+    found = []
+    for doc in DOCS:
+        fenced, pending = False, None
+        for number, line in enumerate(doc.read_text().splitlines(), 1):
+            if line.lstrip().startswith("```"):
+                fenced, pending = not fenced, None
+                continue
+            text = line.strip().split("  #")[0].split(" # ")[0].strip()
+            if pending is not None:  # a line continued by a backslash
+                pending = (pending[0], pending[1] + " " + text.rstrip("\\"))
+            elif fenced and text.startswith("contractlearn "):
+                pending = (f"{doc.name}:{number}", text.rstrip("\\"))
+            if pending is not None and not text.endswith("\\"):
+                found.append(pending)
+                pending = None
+    return found
+
+
+def _options(tokens):
+    """The ``--flag`` tokens of a documented line, with ``[...]`` and ``{a,b}`` placeholders opened up."""
+    flat = " ".join(tokens).replace("[", " ").replace("]", " ")
+    return sorted({t.split("=")[0] for t in flat.split() if t.startswith("--")})
+
+
+def test_every_documented_command_and_flag_exists():
+    documented = _documented_commands()
+    assert len(documented) >= 20  # the README's and byo.md's commands are found
+    missing = []
+    for where, line in documented:
+        tokens = shlex.split(line.replace("|", " "))[1:]
+        if tokens[0].startswith("--"):  # contractlearn --version
+            sub = COMMAND
+        else:
+            sub = COMMAND.commands.get(tokens[0])
+            if sub is None:
+                missing.append(f"{where}: no command {tokens[0]!r}")
+                continue
+        names = {n for p in sub.params for n in (*p.opts, *p.secondary_opts)} | {"--help"}
+        missing += [f"{where}: `{tokens[0]}` has no {flag}" for flag in _options(tokens) if flag not in names]
+    assert not missing, "\n".join(missing)
+
+
+def _run(*args):
+    return subprocess.run([sys.executable, "-m", "contractlearn.cli", *args], capture_output=True, text=True,
+                          timeout=120)
+
+
+def test_help_loads_no_jax_and_version_prints():
+    probe = subprocess.run([sys.executable, "-c", "import sys, contractlearn.cli; print('jax' in sys.modules)"],
+                           capture_output=True, text=True, timeout=120)
+    assert probe.stdout.strip() == "False", probe.stderr
+    from contractlearn import __version__
+
+    assert _run("--version").stdout.strip() == f"contractlearn {__version__}"
+
+
+@pytest.mark.parametrize("args, message", [
+    (["export", "--run", "x", "--format", "bad"], "Invalid value for --format: expected numpy or onnx"),
+    (["export", "--bogus"], "No such option: --bogus"),
+    (["certify"], "Missing option '--run'"),
+    (["export", "--run", "no/such/folder"], "no/such/folder: no such folder; expected a system folder"),
+])
+def test_every_error_is_one_line_and_exits_2(args, message):
+    result = _run(*args)
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert result.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: "), result.stderr
+    assert message in lines[0]
+
+
+def test_flags_show_no_value_in_help():
+    result = _run("reproduce", "--help")
+    assert result.returncode == 0 and "--quick" in result.stdout and "<bool>" not in result.stdout
+
+
+def test_a_settings_file_sets_the_policys_fields_and_refuses_what_is_not_one(tmp_path):
+    from contractlearn.cli import _settings_file
+    from contractlearn.contraction import PolicyConfig, RateLoss
+    from contractlearn.errors import InputError
+
+    base = PolicyConfig(objective=RateLoss(), seed=3)
+    path = tmp_path / "policy.json"
+    path.write_text(json.dumps({"alpha": 2.0, "k": 25, "metric_constant": True, "objective": {"margin": 0.12}}))
+    cfg = _settings_file(path, base, tracking="mean")
+    assert (cfg.alpha, cfg.k, cfg.metric_constant, cfg.tracking, cfg.seed) == (2.0, 25, True, "mean", 3)
+    assert cfg.objective == RateLoss(margin=0.12)
+    # a run's own config.json is a settings file
+    path.write_text(json.dumps(cfg.to_json()))
+    assert _settings_file(path, base) == cfg
+    for doc, field in (({"alpah": 2.0}, "alpah"), ({"objective": {"kind": "paper"}}, "objective")):
+        path.write_text(json.dumps(doc))
+        with pytest.raises(InputError, match=re.escape(f"field {field!r}")):
+            _settings_file(path, base)
