@@ -44,7 +44,7 @@ from scipy.special import gammaln
 
 from .branch import OUTSIDE, VERIFIED, Partition, batched, largest_whole, search
 from .enclosure import F64, enclose
-from .rate import ROUNDING, ClosedLoop
+from .rate import ROUNDING, ClosedLoop, svdvals
 
 #: vertices visited for the box inscribed in the ball (above it, the triangle inequality per axis)
 MAX_VERTEX_DIM = 12
@@ -82,8 +82,8 @@ def _metric_batch(loop: ClosedLoop, t, c, r):
     def one(cc, rr):
         e = enclose(loop.theta, cc, rr)
         bm, br = e.mid @ t, e.rad @ jnp.abs(t)
-        sv = jnp.linalg.svd(bm, compute_uv=False)
-        spread = jnp.linalg.svd(br, compute_uv=False)[0]
+        sv = svdvals(bm)
+        spread = svdvals(br)[0]
         return sv[-1] * (1 - ROUNDING) - spread * (1 + ROUNDING), (sv[0] + spread) * (1 + ROUNDING)
     return jax.vmap(one)(c, r)
 

@@ -69,8 +69,15 @@ from .taylor_model import taylor_models
 ROUNDING = 1e-9
 
 
+def svdvals(a):
+    """The singular values of ``a``, largest first; NaN where ``a`` has a non-finite entry, as LAPACK's answer
+    would be, without handing it that matrix (it prints an error line for each one it refuses)."""
+    finite = jnp.all(jnp.isfinite(a))
+    return jnp.where(finite, jnp.linalg.svd(jnp.where(finite, a, 0.0), compute_uv=False), jnp.nan)
+
+
 def _norm2(a):
-    return jnp.linalg.svd(a, compute_uv=False)[0]
+    return svdvals(a)[0]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -151,7 +158,7 @@ def rate_bound(loop: ClosedLoop, center, radius, factored: bool = False, taylor:
     if taylor_model:
         return _taylor_model_bound(parts, center, radius)
     a, b, gz = enclose(parts, center, radius, factored=factored)
-    smin = jnp.linalg.svd(b.mid, compute_uv=False)[-1] * (1 - ROUNDING) - _norm2(b.rad) * (1 + ROUNDING)
+    smin = svdvals(b.mid)[-1] * (1 - ROUNDING) - _norm2(b.rad) * (1 + ROUNDING)
     smax = (_norm2(a.mid) + _norm2(a.rad)) * (1 + ROUNDING)
     bound = _ratio(smax, smin, jnp.all(jnp.isfinite(b.rad)))
     bound = jnp.minimum(bound, _mean_value_bound(a, b, radius))
@@ -177,7 +184,7 @@ def _mean_value_bound(a, b, radius):
 
     smax = (_vertex_norm(a.c, a.jc, radius) + remainder(a)) * (1 + ROUNDING)
     spread = _vertex_norm(jnp.zeros_like(b.c), b.jc, radius) + remainder(b)
-    smin = jnp.linalg.svd(b.c, compute_uv=False)[-1] * (1 - ROUNDING) - spread * (1 + ROUNDING)
+    smin = svdvals(b.c)[-1] * (1 - ROUNDING) - spread * (1 + ROUNDING)
     ok = jnp.all(jnp.isfinite(a.jc)) & jnp.all(jnp.isfinite(a.jr)) & jnp.all(jnp.isfinite(b.jr))
     return _ratio(smax, smin, ok)
 
@@ -190,7 +197,7 @@ def _taylor_model_bound(parts, center, radius) -> BoxBound:
 
     smax = (_vertex_norm(a.c, a.g, radius) + _norm2(rest(a))) * (1 + ROUNDING)
     spread = _vertex_norm(jnp.zeros_like(b.c), b.g, radius) + _norm2(rest(b))
-    smin = jnp.linalg.svd(b.c, compute_uv=False)[-1] * (1 - ROUNDING) - spread * (1 + ROUNDING)
+    smin = svdvals(b.c)[-1] * (1 - ROUNDING) - spread * (1 + ROUNDING)
     ok = jnp.all(jnp.isfinite(rest(a))) & jnp.all(jnp.isfinite(rest(b))) & jnp.all(jnp.isfinite(a.g))
     bound = _ratio(smax, smin, ok)
     # how much of A's spread each axis makes: the axis to split first
@@ -229,5 +236,5 @@ def _taylor_bound(parts, a0, b0, center, radius, factored):
 
     smax = (_vertex_norm(a0, ea.c, radius) + remainder(ea)) * (1 + ROUNDING)
     spread = _vertex_norm(jnp.zeros_like(b0), eb.c, radius) + remainder(eb)
-    smin = jnp.linalg.svd(b0, compute_uv=False)[-1] * (1 - ROUNDING) - spread * (1 + ROUNDING)
+    smin = svdvals(b0)[-1] * (1 - ROUNDING) - spread * (1 + ROUNDING)
     return _ratio(smax, smin)
