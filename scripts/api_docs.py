@@ -60,8 +60,10 @@ def render() -> str:
              "checks that it is current. The command line is documented by `contractlearn --help` and the README.", ""]
     for module_name, names in SECTIONS.items():
         module = importlib.import_module(module_name)
-        names = names or sorted(module.__all__)
-        lines += [f"## `{module_name}`", "", _doc(module), ""]
+        names = names or sorted(n for n in module.__all__ if not n.startswith("_"))
+        # the package's whole docstring: it opens with the settings the library makes for the process
+        intro = inspect.getdoc(module) if module_name == "contractlearn" else _doc(module)
+        lines += [f"## `{module_name}`", "", intro, ""]
         for name in names:
             obj = getattr(module, name)
             kind = "class" if inspect.isclass(obj) else "function"

@@ -153,7 +153,7 @@ def test_ilqr_that_never_stays_inside_x_says_which_state_left(tmp_path):
     # an unstable scalar system whose starts lie outside a tiny X: every episode is rejected
     system = define_system("unstable", lambda x, u: 3.0 * x + 0.01 * u, state_box=([-0.1], [0.1]),
                            control_box=([-1.0], [1.0]), x_ref=[0.0], initial_box=([0.05], [0.09]), horizon=20)
-    with pytest.raises(DataGenerationFailed, match=r"state most often out of bounds is x0, by up to"):
+    with pytest.raises(DataGenerationFailed, match=r"kept 0 of the 4 episodes asked for.*The state furthest out is x0, by up to"):
         generate_dataset(system, ILQRDataConfig(episodes=4, max_rounds=1))
 
 

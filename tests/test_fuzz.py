@@ -108,7 +108,7 @@ def test_random_bytes_give_input_error(blob, name):
     (folder / name).write_bytes(blob)
     with pytest.raises(InputError):
         if name == "card.json":
-            contractlearn.make_system(str(folder / name))
+            contractlearn.load_system(str(folder / name))
         else:
             Dataset.load(folder / name)
 
@@ -144,7 +144,7 @@ def test_corrupted_minari_files_give_input_error():
     pytest.importorskip("minari")
     ds = Dataset.from_episodes(np.zeros((3, 4, 4)), np.zeros((3, 3, 2)))
     folder = _tmp()
-    ds.to_minari(folder / "m", system=contractlearn.make_system("car"))
+    ds.to_minari(folder / "m", system=contractlearn.load_system("car"))
     h5 = next((folder / "m").rglob("main_data.hdf5"))
     meta = next((folder / "m").rglob("metadata.json"))
     original, original_meta = h5.read_bytes(), meta.read_bytes()

@@ -134,7 +134,7 @@ import contractlearn as cl
 from contractlearn.cql import CQLConfig, train_cql
 from contractlearn.data import Dataset
 out = sys.argv[1]
-system = cl.make_system("car")
+system = cl.load_system("car")
 ds = Dataset.load(sys.argv[2])
 cfg = CQLConfig(steps=600, checkpoint_every=100, batch_size=32, hidden=(32, 32), log_every=100)
 res = train_cql(ds, system, cfg, checkpoint_dir=out)
