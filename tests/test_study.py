@@ -1,5 +1,4 @@
 import json
-import time
 
 import pytest
 
@@ -17,12 +16,10 @@ def test_smoke_study_writes_valid_metrics_and_caches(tmp_path):
     twice, below, and test_ray.py), a whole study more than CI's time allows; each stage's own rerun
     is bit for bit in the suite (the data, dynamics, policy and CQL resume tests)."""
     first_run = tmp_path / "a"
-    t0 = time.perf_counter()
     # the car: a drone study once stopped making progress inside XLA on this CPU (see the notes)
     # one scenario (noise, which has the tube): each scenario's effect is test_robustness.py's
     config = StudyConfig.smoke().replace(family_systems=("car",), scenarios=("noise",))
     run_study(["car"], config, first_run)
-    first = time.perf_counter() - t0
     doc = json.loads((first_run / "metrics.json").read_text())
     result = StudyResult.from_json(doc)  # the schema
     assert result.to_json() == doc  # and metrics.json is exactly its document
@@ -40,22 +37,22 @@ def test_smoke_study_writes_valid_metrics_and_caches(tmp_path):
     assert json.loads((first_run / "car" / "policy_contraction_0" / "policy.json").read_text())["config"]["tracking"] == "final"
     assert "by its final error after k steps (the paper's)" in (first_run / "report.md").read_text()
 
-    def evaluation_markers():
-        paths = [*first_run.glob("car/*/evaluation/stage.json"), *first_run.glob("car/mpc_*/stage.json")]
-        return {p: p.stat().st_mtime_ns for p in paths}
+    def markers(pattern):
+        return {p: p.stat().st_mtime_ns for p in first_run.glob(pattern)}
 
-    evaluations = evaluation_markers()
+    evaluations = {**markers("car/*/evaluation/stage.json"), **markers("car/mpc_*/stage.json")}
     # every policy, both MPC models and CQL (when installed) were evaluated once
     assert len(evaluations) == 3 + 2 + 2 + ("cql" in doc["methods"])
     assert len(list(first_run.glob("car/*/scenarios/*/stage.json"))) == len(doc["methods"])
     assert "cql" in doc["methods"] or any("CQL skipped" in n for n in doc["notes"])
-    # nothing changed: every stage and every evaluation comes from the cache
-    t0 = time.perf_counter()
+    # nothing changed: every stage (data, models, policies, evaluations, scenarios) comes from the cache,
+    # so none of their stage records is written again
+    stages = markers("car/**/stage.json")
+    assert set(evaluations) <= set(stages) and len(stages) > len(evaluations)
     run_study(["car"], config, first_run)
-    assert time.perf_counter() - t0 < first
     again = json.loads((first_run / "metrics.json").read_text())
     assert again["methods"] == doc["methods"] and again["model_family"] == doc["model_family"]
-    assert evaluation_markers() == evaluations
+    assert markers("car/**/stage.json") == stages
 
 
 def test_schema_rejects_missing_keys_and_unknown_methods():
