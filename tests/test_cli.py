@@ -19,11 +19,14 @@ COMMAND = typer.main.get_command(app)
 
 
 def _documented_commands():
-    """Every ``contractlearn ...`` line in a fenced block of the README and docs/, with its place."""
+    """Every ``contractlearn ...`` line in a fenced block of the README and docs/, and every inline
+    `contractlearn ...` span, with its place."""
     found = []
     for doc in DOCS:
         fenced, pending = False, None
         for number, line in enumerate(doc.read_text().splitlines(), 1):
+            if not fenced:
+                found += [(f"{doc.name}:{number}", span) for span in re.findall(r"`(contractlearn [^`]+)`", line)]
             if line.lstrip().startswith("```"):
                 fenced, pending = not fenced, None
                 continue
@@ -77,7 +80,8 @@ def test_help_loads_no_jax_and_version_prints():
 
 
 @pytest.mark.parametrize("args, message", [
-    (["export", "--run", "x", "--format", "bad"], "Invalid value for --format: expected numpy or onnx"),
+    (["export", "--run", "x", "--format", "bad"], "'bad' is not one of"),
+    (["reproduce", "--methods", "contraction,mpc"], "mpc goes in --baselines, not here"),
     (["export", "--bogus"], "No such option: --bogus"),
     (["certify"], "Missing option '--run'"),
     (["export", "--run", "no/such/folder"], "no/such/folder: no such folder; expected a system folder"),

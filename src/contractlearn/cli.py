@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from enum import Enum
 from pathlib import Path
 from typing import Optional, get_args
 
@@ -11,7 +10,8 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from .console import SYSTEM_HELP, console, print_certificate, progress_bar as _progress, results_table, run_app, system_option
+from .console import (SYSTEM_HELP, choices, console, print_certificate, progress_bar as _progress, results_table, run_app,
+                      system_option)
 from .methods import CONTRACTION, CONTRACTION_CEGIS, CONTRACTION_RATE, CQL, LOSSES, POLICIES, Tracking as TrackingForm
 from .export.command import export as export_command
 from .verify.command import verify as verify_command
@@ -44,7 +44,9 @@ MIN_KEPT = typer.Option(0.5, min=0.0, max=1.0, help="iLQR data: stop with an err
 
 
 # typer's choice of L_tr's forms, from the one definition (methods.Tracking)
-Tracking = Enum("Tracking", {form: form for form in get_args(TrackingForm)}, type=str)
+Tracking = choices("Tracking", *get_args(TrackingForm))
+DataFormat = choices("DataFormat", "minari", "npz")
+Executor = choices("Executor", "local", "ray")
 
 
 TRACKING = typer.Option(None, help="what the contraction policies' L_tr measures of each k-step rollout: "
@@ -103,20 +105,18 @@ def data(
 def convert(
     data: Path = typer.Option(..., help="dataset.npz, its folder, or a Minari dataset folder"),
     out: Path = typer.Option(..., help="output folder"),
-    to: str = typer.Option("minari", help="minari or npz"),
+    to: DataFormat = typer.Option("minari", help="the format written: Minari (HDF5; the minari extra) or our npz"),
     system: Optional[str] = typer.Option(None, help="system, to check dimensions and set the spaces (default: from the card)"),
     dataset_id: Optional[str] = typer.Option(None, help="Minari dataset id (default: SYSTEM-contractlearn-v0)"),
 ):
     """Convert a data set between the npz format and Minari (HDF5)."""
 
-    if to not in ("minari", "npz"):
-        raise typer.BadParameter(f"expected minari or npz, got {to!r}", param_hint="--to")
     ds, sys_ = _load_dataset(data, system, required=False, accept_reference=True)  # x_r unused here
     if to == "minari":
         ds.to_minari(out, dataset_id=dataset_id, system=sys_)
     else:
         ds.save(out)
-    console.print(f"wrote {out} ({to}): {ds.num_episodes} episodes, {len(ds)} transitions")
+    console.print(f"wrote {out} ({to.value}): {ds.num_episodes} episodes, {len(ds)} transitions")
 
 
 @app.command("fit-dynamics")
@@ -127,7 +127,7 @@ def fit_dynamics_cmd(
     family: int = typer.Option(0, min=0, max=6, help="also train a graded family of this many models"),
     steps: Optional[int] = typer.Option(None, min=1, help="Adam steps (default from the config)"),
     checkpoint_every: int = typer.Option(500, min=1, help="steps between checkpoints (a rerun resumes from the last)"),
-    seed: int = typer.Option(0),
+    seed: int = typer.Option(0, help="seed of the network's weights and the data split's batches"),
 ):
     """Train the learned dynamics f'(x,u) with the discounted multi-step loss."""
     from ._io import write_json
@@ -164,11 +164,11 @@ def train(
     dynamics: Optional[Path] = typer.Option(None, help="folder holding a dynamics checkpoint (not for cql)"),
     data: Path = typer.Option(..., help="dataset.npz (or a Minari folder) whose states form D"),
     out: Path = typer.Option(..., help="output folder"),
-    system: Optional[str] = typer.Option(None),
-    steps: Optional[int] = typer.Option(None, min=1),
+    system: Optional[str] = typer.Option(None, help=SYSTEM_HELP + " (default: from the data set's card)"),
+    steps: Optional[int] = typer.Option(None, min=1, help="Adam steps (default: the method's config)"),
     checkpoint_every: int = typer.Option(500, min=1, help="steps between checkpoints (a rerun resumes from the last)"),
     tracking: Optional[Tracking] = TRACKING,
-    seed: int = typer.Option(0),
+    seed: int = typer.Option(0, help="seed of the networks' weights and of the starts drawn each step"),
     accept_reference: bool = ACCEPT_REFERENCE,
     verifier_every: Optional[int] = typer.Option(
         None, min=1, help="with a rate method: every this many steps, run the verifier on the learned closed loop "
@@ -263,6 +263,25 @@ def train(
     console.print(f"wrote {out / 'policy.eqx'} ({res.train_time_s:.1f} s)")
 
 
+def _name_list(text: str, option: str, allowed, other: tuple[str, tuple] | None = None,
+               none_ok: bool = True) -> tuple[str, ...]:
+    """A comma-separated list of names among ``allowed``; ``none`` or nothing is the empty list where
+    ``none_ok``. A name that belongs in the ``other`` option says so. Method names take a hyphen for an
+    underscore (``no-contraction``), as :func:`contractlearn.methods.from_cli` does."""
+    names = tuple(x.strip() for x in text.split(",") if x.strip())
+    if other is not None:
+        names = tuple(n.replace("-", "_") for n in names)
+    expected = f"expected names among {', '.join(allowed)}" + (", or none" if none_ok else "")
+    if none_ok and names in ((), ("none",)):
+        return ()
+    for name in names or ("",):
+        if other is not None and name in other[1]:
+            raise typer.BadParameter(f"{name} goes in {other[0]}, not here; {expected}", param_hint=option)
+        if name not in allowed:
+            raise typer.BadParameter(f"unknown name {name!r}; {expected}", param_hint=option)
+    return names
+
+
 def _settings_file(path: Path, cfg, **given):
     """``cfg`` with the settings of a JSON file (a PolicyConfig's fields), then the options given on the
     command line (those not ``None``; ``--steps`` comes after). The loss stays the method's; the file may
@@ -351,20 +370,20 @@ def reproduce(
     family: bool = typer.Option(True, help="train the graded model family (the drone's model-mismatch study)"),
     methods: Optional[str] = typer.Option(None, help="comma-separated policies, contraction among them (default: "
                                                      "all three; with --quick, no contraction_rate)"),
-    baselines: Optional[str] = typer.Option(None, help="comma-separated baselines: mpc, cql, or empty for none "
+    baselines: Optional[str] = typer.Option(None, help="comma-separated baselines: mpc, cql, or none "
                                                        "(default: both; with --quick, mpc)"),
     scenarios: Optional[str] = typer.Option(None, help="comma-separated perturbation scenarios: noise, shift, gain, "
                                                        "delay, wide, or none (default: all; with --quick, "
                                                        "delay); see docs/robustness.md"),
     tracking: Optional[Tracking] = TRACKING,
-    seed: int = typer.Option(0),
+    seed: int = typer.Option(0, help="seed of the data, the networks and the evaluation starts"),
     min_kept: float = MIN_KEPT,
     seeds: int = typer.Option(1, min=1, help="full replicates, seeds SEED onwards, each in OUT/seed_S; the claims "
                                              "become paired tests across them (OUT/report.md)"),
     workers: Optional[int] = typer.Option(None, min=1, help="processes running independent stages side by side "
                                                             "(default: 2 on a CPU with 2 or more cores, 1 on a GPU; "
                                                             "with --executor ray: at most this many tasks at once)"),
-    executor: str = typer.Option("local", help="local (this machine's processes) or ray (a Ray cluster; the ray extra)"),
+    executor: Executor = typer.Option("local", help="local (this machine's processes) or ray (a Ray cluster; the ray extra)"),
     address: Optional[str] = typer.Option(None, help="with --executor ray: the cluster's address (default: a local "
                                                      "Ray instance); the --out folder must be visible to every node"),
 ):
@@ -389,6 +408,7 @@ def reproduce(
         spec = None
         for n in names:
             system_option(n)
+    executor = executor.value
     if address is not None and executor != "ray":
         raise typer.BadParameter("--address needs --executor ray", param_hint="--address")
     try:
@@ -396,25 +416,22 @@ def reproduce(
     except InputError as exc:
         raise typer.BadParameter(exc.problem, param_hint="--executor") from None
     cfg = StudyConfig.smoke(seed=seed) if smoke else StudyConfig.quick(seed=seed) if quick else StudyConfig(seed=seed)
-    try:  # StudyConfig checks the names (the registry's)
-        if baselines is not None:
-            cfg = cfg.replace(baselines=tuple(b for b in (x.strip() for x in baselines.split(",")) if b))
-        if not family:
-            cfg = cfg.replace(family_systems=())
-        cfg = cfg.replace(tracking=tracking.value if tracking else None, data_min_kept=min_kept)
-        if methods is not None:
-            cfg = cfg.replace(methods=tuple(registry.from_cli(x).name for x in methods.split(",") if x.strip()))
-    except InputError as exc:
-        raise typer.BadParameter(exc.problem, param_hint="--baselines" if exc.field == "baselines" else "--methods") from None
-    if scenarios is not None:
-        from .scenarios import SCENARIOS
+    from .scenarios import SCENARIOS
 
-        picked = () if scenarios.strip() == "none" else tuple(s for s in (x.strip() for x in scenarios.split(",")) if s)
-        unknown = sorted(set(picked) - set(SCENARIOS))
-        if unknown:
-            raise typer.BadParameter(f"unknown scenario {unknown[0]!r}; expected names among {', '.join(SCENARIOS)} "
-                                     "or none", param_hint="--scenarios")
-        cfg = cfg.replace(scenarios=picked)
+    if not family:
+        cfg = cfg.replace(family_systems=())
+    cfg = cfg.replace(tracking=tracking.value if tracking else None, data_min_kept=min_kept)
+    if methods is not None:
+        picked = _name_list(methods, "--methods", registry.POLICIES, other=("--baselines", registry.BASELINES),
+                            none_ok=False)
+        if registry.CONTRACTION.name not in picked:
+            raise typer.BadParameter(f"the study needs {registry.CONTRACTION.name} among them", param_hint="--methods")
+        cfg = cfg.replace(methods=picked)
+    if baselines is not None:
+        cfg = cfg.replace(baselines=_name_list(baselines, "--baselines", registry.BASELINES,
+                                               other=("--methods", registry.POLICIES)))
+    if scenarios is not None:
+        cfg = cfg.replace(scenarios=_name_list(scenarios, "--scenarios", SCENARIOS))
     with _progress() as bar:
         task = bar.add_task("study", total=None, info="")
 

@@ -129,6 +129,14 @@ def run_app(app) -> None:
     sys.exit(code if isinstance(code, int) else 0)
 
 
+def choices(name: str, *values: str):
+    """A command-line choice among ``values``: typer lists them in the help and refuses any other. Its
+    members are strings, so they compare equal to their values."""
+    from enum import Enum
+
+    return Enum(name, {v: v for v in values}, type=str)
+
+
 SYSTEM_HELP = "car, drone, pendulum, an import path pkg.module:name, a file robots.py:name, or a system card .json"
 
 

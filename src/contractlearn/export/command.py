@@ -7,8 +7,12 @@ from typing import Optional
 
 import typer
 
-from ..console import SYSTEM_HELP, console, system_option
+from ..console import SYSTEM_HELP, choices, console, system_option
 from ..methods import CONTRACTION_RATE, POLICIES
+
+
+Format = choices("Format", "numpy", "onnx")
+Precision = choices("Precision", "float64", "float32")
 
 
 def export(
@@ -16,13 +20,13 @@ def export(
     policy: Optional[str] = typer.Option(None, "--method", "--policy", help="with a reproduce folder: a policy "
                                          f"method ({', '.join(POLICIES)}); default: {CONTRACTION_RATE.name} where "
                                          "the folder has it, else the first policy it holds"),
-    format: str = typer.Option("numpy", help="numpy (dependency-free weights plus a NumPy forward function) or "
+    format: Format = typer.Option("numpy", help="numpy (dependency-free weights plus a NumPy forward function) or "
                                              "onnx (a policy.onnx graph; the onnx extra)"),
     out: Optional[Path] = typer.Option(None, help="output folder (default RUN/export/POLICY)"),
     system: Optional[str] = typer.Option(None, help=SYSTEM_HELP + " (default: the run's)"),
     with_metric: bool = typer.Option(True, "--metric/--no-metric", help="export Theta(x) beside u(x) where the "
                                                                         "policy has a metric"),
-    precision: str = typer.Option("float64", help="onnx: float64 (as contractlearn's controllers run the policy, "
+    precision: Precision = typer.Option("float64", help="onnx: float64 (as contractlearn's controllers run the policy, "
                                                   "which the study evaluated) or float32 (as the networks train)"),
 ):
     """Export a trained policy (and its metric) for deployment without JAX or contractlearn."""
@@ -34,10 +38,7 @@ def export(
     from ..checkpoint import read_header
     from ..study import RunFolder
 
-    if format not in ("numpy", "onnx"):
-        raise typer.BadParameter(f"expected numpy or onnx, got {format!r}", param_hint="--format")
-    if precision not in ("float32", "float64"):
-        raise typer.BadParameter(f"expected float32 or float64, got {precision!r}", param_hint="--precision")
+    format, precision = format.value, precision.value
     folder = RunFolder(run)
     path, label = folder.policy_file(policy)
     sys_ = system_option(system) if system else folder.load_system()

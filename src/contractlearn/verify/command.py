@@ -8,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from ..console import console, progress_bar
+from ..console import choices, console, progress_bar
 from ..methods import CONTRACTION_RATE
 
 
@@ -36,19 +36,23 @@ def _region(spec: str, system):
     return Box(doc["low"], doc["high"])
 
 
+Dynamics = choices("Dynamics", "learned", "true")
+Form = choices("Form", "taylor-model", "mean-value")
+
+
 def verify(
     run: Path = typer.Option(..., help="a system folder of `reproduce` (holding dynamics_0/, policy_*_0/)"),
     policy: Optional[str] = typer.Option(None, "--method", "--policy", help="a contraction policy of the folder "
                                          f"(default: {CONTRACTION_RATE.name} where the folder has it, else the "
                                          "first policy with a metric)"),
-    dynamics: str = typer.Option("learned", help="learned (the model's closed loop f'(x, u(x))) or true "
+    dynamics: Dynamics = typer.Option("learned", help="learned (the model's closed loop f'(x, u(x))) or true "
                                                   "(the system's own step, where the run has one)"),
     region: str = typer.Option("x0", help="x0, or BOX.json: {\"low\": [...], \"high\": [...]} in the system's units"),
     budget_s: float = typer.Option(600.0, min=1.0, help="seconds of branch and bound (compilation not counted)"),
     beta: float = typer.Option(0.999, min=0.0, max=1.0, help="verified means rho <= beta on the whole box"),
     batch: Optional[int] = typer.Option(None, min=1, help="boxes bounded per compiled call (default 64; 4 for the "
                                         "second-order form above 6 states: larger batches hung XLA on a 2-core CPU)"),
-    form: str = typer.Option("taylor-model", help="the bound on rho: taylor-model (second-order Taylor models "
+    form: Form = typer.Option("taylor-model", help="the bound on rho: taylor-model (second-order Taylor models "
                              "through the closed loop) or mean-value (interval Jacobians; docs/certificate.md)"),
     taylor: Optional[bool] = typer.Option(None, "--taylor/--no-taylor", help="with --form mean-value: also bound rho "
                                           "by the second-order form; default: on the learned loop only"),
@@ -74,10 +78,7 @@ def verify(
     from .transfer import ModelErrorData
     from .verify import VerifyConfig, verify_policy
 
-    if dynamics not in ("learned", "true"):
-        raise typer.BadParameter(f"expected learned or true, got {dynamics!r}", param_hint="--dynamics")
-    if form not in ("taylor-model", "mean-value"):
-        raise typer.BadParameter(f"expected taylor-model or mean-value, got {form!r}", param_hint="--form")
+    dynamics, form = dynamics.value, form.value
     folder = RunFolder(run)
     policy = policy or folder.default_policy("verify", with_metric=True)
     folder.require_policy(policy, "verify", with_metric=True)
