@@ -49,7 +49,8 @@ def verify(
                                                   "(the system's own step, where the run has one)"),
     region: str = typer.Option("x0", help="x0, or BOX.json: {\"low\": [...], \"high\": [...]} in the system's units"),
     budget_s: float = typer.Option(600.0, min=1.0, help="seconds of branch and bound (compilation not counted)"),
-    beta: float = typer.Option(0.999, min=0.0, max=1.0, help="verified means rho <= beta on the whole box"),
+    beta: float = typer.Option(0.999, min=0.0, max=1.0, help="verified means rho <= beta on the whole box; "
+                               "a rate in (0, 1)"),
     batch: Optional[int] = typer.Option(None, min=1, help="boxes bounded per compiled call (default 64; 4 for the "
                                         "second-order form above 6 states: larger batches hung XLA on a 2-core CPU)"),
     form: Form = typer.Option("taylor-model", help="the bound on rho: taylor-model (second-order Taylor models "
@@ -79,6 +80,8 @@ def verify(
     from .verify import VerifyConfig, verify_policy
 
     dynamics, form = dynamics.value, form.value
+    if not 0.0 < beta < 1.0:  # the guaranteed ball's radius divides by 1 - beta
+        raise typer.BadParameter(f"expected a rate in (0, 1), got {beta}", param_hint="--beta")
     folder = RunFolder(run)
     policy = policy or folder.default_policy("verify", with_metric=True)
     folder.require_policy(policy, "verify", with_metric=True)

@@ -50,7 +50,11 @@ class _Interpreter:
     def tighten(self, c, lo, hi, jc, jr, terms=()):
         e = Enclosure(c, lo, hi, jc, jr, tuple(terms))
         width = jnp.sum((jnp.abs(jc) + e.jac_radius) * self.r, axis=-1)
-        return dataclasses.replace(e, lo=jnp.maximum(lo, c - width), hi=jnp.minimum(hi, c + width))
+        lo, hi = jnp.maximum(lo, c - width), jnp.minimum(hi, c + width)
+        # an unbounded factor's midpoint is inf - inf: what is NaN is unknown, so it becomes unbounded
+        bad_j = jnp.isnan(jc) | jnp.isnan(jr)
+        return dataclasses.replace(e, lo=jnp.where(jnp.isnan(lo), -INF, lo), hi=jnp.where(jnp.isnan(hi), INF, hi),
+                                   jc=jnp.where(bad_j, 0.0, jc), jr=jnp.where(bad_j, INF, jr))
 
     def const(self, x):
         x = jnp.asarray(x)
@@ -174,9 +178,9 @@ class _Interpreter:
         name = eqn.primitive.name
         params = self._params(eqn)
         if name in ("jit", "pjit", "closed_call", "core_call"):
-            if params.get("name") == "silu" and len(ins) == 1 and len(eqn.outvars) == 1 and isinstance(ins[0], self.V):
-                return [self.elementwise("silu", ins[0])]
             closed = params["jaxpr"]
+            if len(ins) == 1 and isinstance(ins[0], self.V) and _is_silu(closed.jaxpr):
+                return [self.elementwise("silu", ins[0])]
             return self.run(closed.jaxpr, closed.consts, ins)
         if name in ("custom_jvp_call", "custom_vjp_call", "custom_vjp_call_jaxpr"):
             closed = params.get("call_jaxpr") or params.get("fun_jaxpr")
@@ -196,7 +200,9 @@ class _Interpreter:
         if name == "div":
             a, b = ins
             if isinstance(b, self.V):
-                a = a if isinstance(a, self.V) else self.lift(a, b.c.shape)
+                # a constant numerator may have another shape (a vector over a scalar): broadcast both first
+                a, b, shape = self._broadcast(a, b)
+                a = a if isinstance(a, self.V) else self.lift(a, shape)
                 return self.times(a, self.reciprocal(b))
             return self.mul(a, 1.0 / self.const(b))
         if name == "dot_general":
@@ -231,6 +237,8 @@ class _Interpreter:
             return self.lift(jnp.ones_like(e.c))
         if k == 1:
             return e
+        if k < 0:  # pow_range and the slope hold for k > 0 only; x^-k = 1 / x^k, unbounded where x^k can be 0
+            return self.reciprocal(self.power(e, -k))
         lo, hi = pow_range(k)(e.lo, e.hi)
         dlo, dhi = pow_range(k - 1)(e.lo, e.hi)
         jc, jr, terms = self.slope(e, jnp.minimum(k * dlo, k * dhi), jnp.maximum(k * dlo, k * dhi))
@@ -408,3 +416,14 @@ def enclose(fn: Callable, center, radius, collapse: bool = True, factored: bool 
     return jax.tree_util.tree_unflatten(out_tree, outs)
 
 
+def _is_silu(jaxpr) -> bool:
+    """Whether a called function is x * logistic(x), as ``jax.nn.silu``'s body is: then it is enclosed as
+    one elementwise function, far tighter than the product. The body is checked, not the name, since a
+    user's system may call its own function ``silu``."""
+    if len(jaxpr.invars) != 1 or len(jaxpr.outvars) != 1 or len(jaxpr.eqns) != 2:
+        return False
+    first, second = jaxpr.eqns
+    x = jaxpr.invars[0]
+    return (first.primitive.name == "logistic" and list(first.invars) == [x]
+            and second.primitive.name == "mul" and set(map(id, second.invars)) == {id(x), id(first.outvars[0])}
+            and list(second.outvars) == list(jaxpr.outvars))

@@ -147,6 +147,15 @@ def _parts(loop: ClosedLoop, center):
     return parts
 
 
+def _checked(out: BoxBound, *enclosures) -> BoxBound:
+    """``out`` where every enclosure's value range is ordered (lo <= hi, no NaN); where one is not, the
+    rule that made it was wrong, and the box gets no bound and an unbounded image (never verified,
+    never inside anything)."""
+    ok = jnp.all(jnp.stack([jnp.all(e.lo <= e.hi) for e in enclosures]))
+    return BoxBound(jnp.where(ok, out.bound, jnp.inf), jnp.where(ok, out.g_lo, -jnp.inf),
+                    jnp.where(ok, out.g_hi, jnp.inf), out.sensitivity)
+
+
 def rate_bound(loop: ClosedLoop, center, radius, factored: bool = False, taylor: bool = True,
                taylor_model: bool = False) -> BoxBound:
     """Sound upper bound on rho over the box ``center +- radius`` (scaled coordinates); vmap it over boxes.
@@ -166,7 +175,7 @@ def rate_bound(loop: ClosedLoop, center, radius, factored: bool = False, taylor:
         bound = jnp.minimum(bound, _taylor_bound(parts, a.c, b.c, center, radius, factored))
     # how much of A's spread each axis makes: the axis to split first
     sens = jnp.sum(jnp.abs(a.jc) + a.jr, axis=(0, 1)) * radius
-    return BoxBound(bound, gz.lo, gz.hi, jnp.where(jnp.isfinite(sens), sens, radius))
+    return _checked(BoxBound(bound, gz.lo, gz.hi, jnp.where(jnp.isfinite(sens), sens, radius)), a, b, gz)
 
 
 def mean_value_rate_bound(loop: ClosedLoop, center, radius, factored: bool = False) -> jax.Array:
@@ -203,7 +212,7 @@ def _taylor_model_bound(parts, center, radius) -> BoxBound:
     # how much of A's spread each axis makes: the axis to split first
     sens = (jnp.sum(jnp.abs(a.g), axis=(0, 1)) * radius
             + 0.5 * jnp.einsum("klij,i,j->i", jnp.abs(a.H), radius, radius))
-    return BoxBound(bound, gz.lo, gz.hi, jnp.where(jnp.isfinite(sens), sens, radius))
+    return _checked(BoxBound(bound, gz.lo, gz.hi, jnp.where(jnp.isfinite(sens), sens, radius)), a, b, gz)
 
 
 def taylor_model_rate_bound(loop: ClosedLoop, center, radius) -> jax.Array:

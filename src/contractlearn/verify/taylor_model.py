@@ -119,7 +119,12 @@ class _TMInterpreter(_Interpreter):
         """A Taylor model, its bounds tightened by its polynomial's range."""
         t = TaylorModel(c, lo, hi, g, H, e)
         dev = self.linear_size(t) + self.quadratic_size(t) + e
-        return TaylorModel(c, jnp.maximum(lo, c - dev), jnp.minimum(hi, c + dev), g, H, e)
+        lo, hi = jnp.maximum(lo, c - dev), jnp.minimum(hi, c + dev)
+        # a product with an unbounded factor makes inf * 0 or inf - inf: what is NaN is unknown, so unbounded
+        bad = jnp.isnan(e) | jnp.any(jnp.isnan(g), -1) | jnp.any(jnp.isnan(H), (-2, -1))
+        return TaylorModel(c, jnp.where(jnp.isnan(lo), -INF, lo), jnp.where(jnp.isnan(hi), INF, hi),
+                           jnp.where(bad[..., None], 0.0, g), jnp.where(bad[..., None, None], 0.0, H),
+                           jnp.where(bad, INF, e))
 
     def lift(self, x, shape=None):
         x = self.const(x)

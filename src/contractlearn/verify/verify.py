@@ -84,6 +84,12 @@ class VerifyConfig(FrozenConfig):
     taylor_model: bool = True
     seed: int = 0
 
+    def __post_init__(self):
+        if not 0.0 < self.beta < 1.0:  # the basin's radius and the tube divide by 1 - beta
+            from ..errors import InputError
+
+            raise InputError("VerifyConfig", "beta", f"expected a rate in (0, 1), got {self.beta}")
+
 
 @dataclasses.dataclass(frozen=True)
 class Verification:
