@@ -30,6 +30,7 @@ def _step_flops(system, model, states, config, k: int) -> float:
     from contractlearn.dynamics import DTYPE
     from contractlearn.training import stack_runs
 
+    config = config.resolved(system.dt)  # the horizons in steps, as train_policy records them (lax.scan needs k)
     opt = _optimiser(config)
     batch = min(config.batch_size, len(states))
     data = jnp.asarray(states, DTYPE)
