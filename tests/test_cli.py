@@ -116,3 +116,14 @@ def test_a_settings_file_sets_the_policys_fields_and_refuses_what_is_not_one(tmp
         path.write_text(json.dumps(doc))
         with pytest.raises(InputError, match=re.escape(f"field {field!r}")):
             _settings_file(path, base)
+
+
+def test_the_package_shows_its_api_and_nothing_else():
+    import contractlearn
+
+    assert set(dir(contractlearn)) == set(contractlearn.__all__)
+    assert not {"jax", "os", "scipy", "threadpool_limits", "make_system", "sample_ball"} & set(dir(contractlearn))
+    # the function and the module keep apart: certify_policy is the function, contractlearn.certify the module
+    import contractlearn.certify as module
+
+    assert contractlearn.certify_policy is module.certify_policy and callable(contractlearn.certify_policy)

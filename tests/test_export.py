@@ -81,7 +81,7 @@ def test_export_command_writes_onnx_without_the_metric(tmp_path):
     np.testing.assert_allclose(outs[0], np.asarray(jax.vmap(policy)(xs)), atol=8 * np.spacing(np.float32(5.0)))
     bad = CliRunner().invoke(app, ["export", "--run", str(tmp_path / "run"), "--format", "onnx",
                                    "--precision", "float16"])
-    assert bad.exit_code != 0 and "float32 or float64" in bad.output
+    assert bad.exit_code != 0 and "is not one of" in bad.output and "float32" in bad.output
 
 
 def test_a_constant_metric_exports_as_the_same_constant(tmp_path):

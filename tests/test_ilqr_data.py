@@ -1,6 +1,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 import scipy.linalg
 
 import contractlearn  # noqa: F401
@@ -44,8 +45,10 @@ def test_ilqr_with_the_dare_terminal_cost_applies_the_stationary_lqr_gain():
     np.testing.assert_allclose(np.asarray(us), -np.asarray(xs[:-1]) @ k.T, atol=1e-6)
 
 
-def test_generated_data_respect_boxes_and_reach_reference():
-    for system in (Car(), Drone()):
+# the car's boxes and reach are also checked in the exploration test below, on its own compile
+@pytest.mark.parametrize("make", [pytest.param(Car, marks=pytest.mark.slow), Drone])
+def test_generated_data_respect_boxes_and_reach_reference(make):
+    for system in (make(),):
         ds = generate_dataset(system, ILQRDataConfig(episodes=6, seed=3))
         report = ds.box_report(system)
         assert report["states"]["outside"] == 0 and report["controls"]["outside"] == 0
@@ -82,8 +85,6 @@ def _escaping_system():
 
 
 def test_data_whose_episodes_mostly_leave_x_stop_below_the_floor_with_what_to_change():
-    import pytest
-
     from contractlearn.data.generate import DataGenerationFailed
 
     # seed 2 keeps 3 episodes after 5 rounds (29 solves dropped); the default floor is half of the 8

@@ -25,7 +25,7 @@ def _linear_mpc(horizon, constraint="none", terminal=WeightTerminal(300.0), half
     return mpc, hx, hu, cfg
 
 
-@pytest.mark.parametrize("strategy", ["vmap", "map"])
+@pytest.mark.parametrize("strategy", ["vmap", pytest.param("map", marks=pytest.mark.slow)])  # vmap: the default
 def test_first_mpc_control_equals_finite_horizon_lqr(strategy):
     horizon = 15
     mpc, hx, hu, cfg = _linear_mpc(horizon)

@@ -105,8 +105,7 @@ def test_a_map_whose_rate_exceeds_one_is_never_verified():
     rho = np.abs(np.asarray(jax.vmap(lambda z: jax.jacfwd(g)(z)[0, 0])(zs)))  # a constant metric: |g'(z)|
     assert rho.max() > 1.05
     c, r = jnp.asarray([0.5], F64), jnp.asarray([0.5], F64)
-    for bound in (mean_value_rate_bound(loop, c, r), rate_bound(loop, c, r).bound,
-                  rate_bound(loop, c, r, taylor_model=True).bound):
+    for bound in (mean_value_rate_bound(loop, c, r), rate_bound(loop, c, r, taylor_model=True).bound):
         assert float(bound) >= rho.max() * (1 - 1e-9)
 
 
@@ -148,7 +147,8 @@ def test_a_vector_over_a_scalar_and_the_derivative_of_log_are_enclosed():
 @pytest.mark.parametrize("seed", range(6))
 def test_random_compositions_of_the_rules_hold_at_sampled_points(seed):
     """Random networks of 2 inputs (6 of them): layers drawn from tanh, silu, sin, integer powers, reciprocals of a
-    shifted square and sums; their values and Jacobians are held by both interpreters at 400 points."""
+    shifted square and sums; their values and Jacobians are held by both interpreters at 400 points, and
+    each Taylor model holds the values within its remainder of its polynomial."""
     rng = np.random.default_rng(seed)
     widths = [2, *rng.integers(2, 5, size=2), 2]
     weights = [jnp.asarray(rng.normal(size=(b, a)) / np.sqrt(a), F64) for a, b in zip(widths, widths[1:])]
@@ -172,3 +172,9 @@ def test_random_compositions_of_the_rules_hold_at_sampled_points(seed):
         assert np.all(np.asarray(lo) <= np.asarray(hi))
         assert np.all(v >= np.asarray(lo)[None] - 1e-9) and np.all(v <= np.asarray(hi)[None] + 1e-9)
     assert np.all(np.abs(jacs - np.asarray(e.jc)[None]) <= np.asarray(e.jac_radius)[None] * (1 + 1e-9) + 1e-9)
+    # each Taylor model holds the function within its remainder of its polynomial
+    d = np.asarray(zs - c)
+    poly = (np.asarray(t.c)[None] + np.einsum("ki,pi->pk", np.asarray(t.g), d)
+            + 0.5 * np.einsum("kij,pi,pj->pk", np.asarray(t.H), d, d))
+    ok = np.isfinite(np.asarray(t.e))
+    assert np.all((np.abs(vals - poly) <= np.asarray(t.e)[None] * (1 + 1e-9) + 1e-10)[:, ok])

@@ -91,6 +91,7 @@ def _bound_and_enclosures(params, centre, radius):
             mean_value_rate_bound(loop, centre, radius), taylor_model_rate_bound(loop, centre, radius), g_enc, j_enc)
 
 
+@pytest.mark.slow  # 50 to 80 s; the same rules' remainders are sampled per primitive and on random compositions in test_soundness.py
 @settings(max_examples=N_CASES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2**31 - 1), log_r=st.floats(-4.0, -0.3))
 def test_taylor_models_hold_their_polynomial_within_the_remainder_at_sampled_points(seed, log_r):
@@ -291,6 +292,7 @@ def test_elementwise_ranges_contain_the_function_and_its_slope(name):
     assert np.all(third <= sup * (1 + 1e-12)) and np.all(sup - third < 1e-3 * np.maximum(1.0, sup))
 
 
+@pytest.mark.slow  # 30 to 55 s; the same search and its verdicts run on the known systems above
 def test_the_car_admits_no_verified_box_at_its_reference():
     """Brockett: no smooth static feedback makes the car's x_r exponentially stable. With x_r a fixed point
     (u(x_r) = u_r), the lateral position's row of the true closed loop's Jacobian is e_y whatever the

@@ -50,11 +50,7 @@ class _Interpreter:
     def tighten(self, c, lo, hi, jc, jr, terms=()):
         e = Enclosure(c, lo, hi, jc, jr, tuple(terms))
         width = jnp.sum((jnp.abs(jc) + e.jac_radius) * self.r, axis=-1)
-        lo, hi = jnp.maximum(lo, c - width), jnp.minimum(hi, c + width)
-        # an unbounded factor's midpoint is inf - inf: what is NaN is unknown, so it becomes unbounded
-        bad_j = jnp.isnan(jc) | jnp.isnan(jr)
-        return dataclasses.replace(e, lo=jnp.where(jnp.isnan(lo), -INF, lo), hi=jnp.where(jnp.isnan(hi), INF, hi),
-                                   jc=jnp.where(bad_j, 0.0, jc), jr=jnp.where(bad_j, INF, jr))
+        return dataclasses.replace(e, lo=jnp.maximum(lo, c - width), hi=jnp.minimum(hi, c + width))
 
     def const(self, x):
         x = jnp.asarray(x)
@@ -412,8 +408,16 @@ def enclose(fn: Callable, center, radius, collapse: bool = True, factored: bool 
     outs = interp.run(closed.jaxpr, closed.consts, [x])
     outs = [o if isinstance(o, Enclosure) else interp.lift(o) for o in outs]
     if collapse:
-        outs = [o.collapsed() for o in outs]
+        outs = [_unbounded_where_nan(o.collapsed()) for o in outs]
     return jax.tree_util.tree_unflatten(out_tree, outs)
+
+
+def _unbounded_where_nan(e: Enclosure) -> Enclosure:
+    """An unbounded factor's midpoint is inf - inf, and NaN then runs through every rule that follows
+    (each propagates it): what is NaN is unknown, so it becomes unbounded. Done once, on the outputs."""
+    bad_j = jnp.isnan(e.jc) | jnp.isnan(e.jr)
+    return dataclasses.replace(e, lo=jnp.where(jnp.isnan(e.lo), -INF, e.lo), hi=jnp.where(jnp.isnan(e.hi), INF, e.hi),
+                               jc=jnp.where(bad_j, 0.0, e.jc), jr=jnp.where(bad_j, INF, e.jr))
 
 
 def _is_silu(jaxpr) -> bool:

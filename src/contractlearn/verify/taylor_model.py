@@ -119,12 +119,7 @@ class _TMInterpreter(_Interpreter):
         """A Taylor model, its bounds tightened by its polynomial's range."""
         t = TaylorModel(c, lo, hi, g, H, e)
         dev = self.linear_size(t) + self.quadratic_size(t) + e
-        lo, hi = jnp.maximum(lo, c - dev), jnp.minimum(hi, c + dev)
-        # a product with an unbounded factor makes inf * 0 or inf - inf: what is NaN is unknown, so unbounded
-        bad = jnp.isnan(e) | jnp.any(jnp.isnan(g), -1) | jnp.any(jnp.isnan(H), (-2, -1))
-        return TaylorModel(c, jnp.where(jnp.isnan(lo), -INF, lo), jnp.where(jnp.isnan(hi), INF, hi),
-                           jnp.where(bad[..., None], 0.0, g), jnp.where(bad[..., None, None], 0.0, H),
-                           jnp.where(bad, INF, e))
+        return TaylorModel(c, jnp.maximum(lo, c - dev), jnp.minimum(hi, c + dev), g, H, e)
 
     def lift(self, x, shape=None):
         x = self.const(x)
@@ -309,9 +304,17 @@ def taylor_models(fn: Callable, center, radius) -> Any:
                     jnp.zeros(n, F64))
     interp = _TMInterpreter(radius)
     outs = interp.run(closed.jaxpr, closed.consts, [x])
-    outs = [o if isinstance(o, TaylorModel) else interp.lift(o) for o in outs]
+    outs = [_unbounded_where_nan(o) if isinstance(o, TaylorModel) else interp.lift(o) for o in outs]
     return jax.tree_util.tree_unflatten(out_tree, outs)
 
+
+def _unbounded_where_nan(t: TaylorModel) -> TaylorModel:
+    """A product with an unbounded factor makes inf * 0 or inf - inf, and NaN then runs through every rule
+    that follows: what is NaN is unknown, so it becomes unbounded. Done once, on the outputs."""
+    bad = jnp.isnan(t.e) | jnp.any(jnp.isnan(t.g), -1) | jnp.any(jnp.isnan(t.H), (-2, -1)) | jnp.isnan(t.c)
+    return TaylorModel(t.c, jnp.where(jnp.isnan(t.lo), -INF, t.lo), jnp.where(jnp.isnan(t.hi), INF, t.hi),
+                       jnp.where(bad[..., None], 0.0, t.g), jnp.where(bad[..., None, None], 0.0, t.H),
+                       jnp.where(bad, INF, t.e))
 
 
 def taylor_model_orbit(fn: Callable, center, radius, steps: int) -> tuple[jax.Array, jax.Array]:
@@ -338,7 +341,7 @@ def taylor_model_orbit(fn: Callable, center, radius, steps: int) -> tuple[jax.Ar
         x = TaylorModel(c, c - dev, c + dev, G, jnp.zeros((n, n, n), F64), jnp.zeros(n, F64))
         interp = _TMInterpreter(r)
         out = interp.run(closed.jaxpr, closed.consts, [x])[0]
-        out = out if isinstance(out, TaylorModel) else interp.lift(out, (n,))
+        out = _unbounded_where_nan(out) if isinstance(out, TaylorModel) else interp.lift(out, (n,))
         q = interp.quadratic_size(out) + out.e
         grow = jnp.abs(jnp.linalg.inv(out.g)) @ q
         r_next = jnp.where(jnp.all(jnp.isfinite(grow)), r + grow, jnp.inf)
