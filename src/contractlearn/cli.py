@@ -4,16 +4,15 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional, get_args
+from typing import Optional
 
 import typer
-from rich.console import Console
-from rich.markup import escape
 
-from .console import (SYSTEM_HELP, choices, console, print_certificate, progress_bar as _progress, results_table, run_app,
-                      system_option)
-from .methods import CONTRACTION, CONTRACTION_CEGIS, CONTRACTION_RATE, CQL, LOSSES, POLICIES, Tracking as TrackingForm
+from .console import SYSTEM_HELP, console, print_certificate, progress_bar as _progress, run_app, system_option
+from .methods import CONTRACTION, CONTRACTION_CEGIS, CQL, LOSSES, POLICIES
 from .export.command import export as export_command
+from .options import ACCEPT_REFERENCE, MIN_KEPT, TRACKING, DataFormat, Tracking, load_dataset as _load_dataset
+from .reproduce_command import reproduce as reproduce_command
 from .verify.command import verify as verify_command
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
@@ -32,41 +31,6 @@ def _print_version(value: bool) -> None:
 def _main(version: bool = typer.Option(False, "--version", callback=_print_version, is_eager=True,
                                        help="print the version and exit")) -> None:
     """Learn contraction policies, with honest certificates, from offline robot data."""
-
-
-ACCEPT_REFERENCE = typer.Option(False, "--accept-reference", help="with --data and no system card: run on the "
-                                "inferred reference even where its check against the data fails")
-
-
-
-MIN_KEPT = typer.Option(0.5, min=0.0, max=1.0, help="iLQR data: stop with an error when fewer than this fraction "
-                        "of the episodes asked for stay inside X (0: keep whatever stayed)")
-
-
-# typer's choice of L_tr's forms, from the one definition (methods.Tracking)
-Tracking = choices("Tracking", *get_args(TrackingForm))
-DataFormat = choices("DataFormat", "minari", "npz")
-Executor = choices("Executor", "local", "ray")
-
-
-TRACKING = typer.Option(None, help="what the contraction policies' L_tr measures of each k-step rollout: "
-                        "final (its last error, the paper's) or mean (its mean error: steadier training; see "
-                        "docs/results.md, real-robot data). Default: final on the paper's systems (car, drone, "
-                        "pendulum), mean on any other")
-
-
-def _load_dataset(data: Path, system: Optional[str], *, required: bool = True, data_only: bool = False,
-                  accept_reference: bool = False):
-    """The data set and its system (:func:`contractlearn.data.resolve.open_dataset`), its notes printed."""
-    from .data.resolve import open_dataset
-
-    checked = open_dataset(data, system, system_option, required=required, data_only=data_only,
-                           accept_reference=accept_reference)
-    for note in checked.notes:
-        console.print(f"[yellow]note:[/yellow] {escape(note)}")
-    for warning in checked.warnings:
-        console.print(f"[yellow]warning:[/yellow] {escape(warning)}")
-    return checked.dataset, checked.system
 
 
 def _fmt(info: dict) -> str:
@@ -263,25 +227,6 @@ def train(
     console.print(f"wrote {out / 'policy.eqx'} ({res.train_time_s:.1f} s)")
 
 
-def _name_list(text: str, option: str, allowed, other: tuple[str, tuple] | None = None,
-               none_ok: bool = True) -> tuple[str, ...]:
-    """A comma-separated list of names among ``allowed``; ``none`` or nothing is the empty list where
-    ``none_ok``. A name that belongs in the ``other`` option says so. Method names take a hyphen for an
-    underscore (``no-contraction``), as :func:`contractlearn.methods.from_cli` does."""
-    names = tuple(x.strip() for x in text.split(",") if x.strip())
-    if other is not None:
-        names = tuple(n.replace("-", "_") for n in names)
-    expected = f"expected names among {', '.join(allowed)}" + (", or none" if none_ok else "")
-    if none_ok and names in ((), ("none",)):
-        return ()
-    for name in names or ("",):
-        if other is not None and name in other[1]:
-            raise typer.BadParameter(f"{name} goes in {other[0]}, not here; {expected}", param_hint=option)
-        if name not in allowed:
-            raise typer.BadParameter(f"unknown name {name!r}; {expected}", param_hint=option)
-    return names
-
-
 def _settings_file(path: Path, cfg, **given):
     """``cfg`` with the settings of a JSON file (a PolicyConfig's fields), then the options given on the
     command line (those not ``None``; ``--steps`` comes after). The loss stays the method's; the file may
@@ -354,103 +299,7 @@ def certify(
                   "rho soundly over boxes")
 
 
-@app.command()
-def reproduce(
-    system: Optional[str] = typer.Option(None, help=SYSTEM_HELP + ", or all (the three built-in systems); "
-                                                    "default car, or with --data the data card's system"),
-    data: Optional[Path] = typer.Option(None, help="start from these trajectories (.npz, .csv or a Minari folder) "
-                                                   "instead of generating iLQR data"),
-    data_only: bool = typer.Option(False, "--data-only", help="with --data: ignore any true dynamics; evaluate on "
-                                                              "the learned model and held-out episodes"),
-    accept_reference: bool = ACCEPT_REFERENCE,
-    quick: bool = typer.Option(False, help="a small, fast variant for a first look"),
-    smoke: bool = typer.Option(False, hidden=True, help="a tiny study whose numbers mean nothing (for tests)"),
-    out: Path = typer.Option(Path("study"), help="output folder"),
-    force: bool = typer.Option(False, help="redo every stage, ignoring the cache"),
-    family: bool = typer.Option(True, help="train the graded model family (the drone's model-mismatch study)"),
-    methods: Optional[str] = typer.Option(None, help="comma-separated policies, contraction among them (default: "
-                                                     "all three; with --quick, no contraction_rate)"),
-    baselines: Optional[str] = typer.Option(None, help="comma-separated baselines: mpc, cql, or none "
-                                                       "(default: both; with --quick, mpc)"),
-    scenarios: Optional[str] = typer.Option(None, help="comma-separated perturbation scenarios: noise, shift, gain, "
-                                                       "delay, wide, or none (default: all; with --quick, "
-                                                       "delay); see docs/robustness.md"),
-    tracking: Optional[Tracking] = TRACKING,
-    seed: int = typer.Option(0, help="seed of the data, the networks and the evaluation starts"),
-    min_kept: float = MIN_KEPT,
-    seeds: int = typer.Option(1, min=1, help="full replicates, seeds SEED onwards, each in OUT/seed_S; the claims "
-                                             "become paired tests across them (OUT/report.md)"),
-    workers: Optional[int] = typer.Option(None, min=1, help="processes running independent stages side by side "
-                                                            "(default: 2 on a CPU with 2 or more cores, 1 on a GPU; "
-                                                            "with --executor ray: at most this many tasks at once)"),
-    executor: Executor = typer.Option("local", help="local (this machine's processes) or ray (a Ray cluster; the ray extra)"),
-    address: Optional[str] = typer.Option(None, help="with --executor ray: the cluster's address (default: a local "
-                                                     "Ray instance); the --out folder must be visible to every node"),
-):
-    """Run the whole study: data, dynamics (family), policies, baselines, evaluation and report."""
-    from . import methods as registry
-    from .errors import InputError
-    from .study import StudyConfig, make_executor, run_study
-
-    given = None
-    if data is not None:
-        if system == "all":
-            raise typer.BadParameter("a data set belongs to one system; pass its spec or leave --system out",
-                                     param_hint="--system")
-        given, sys_ = _load_dataset(data, system, data_only=data_only, accept_reference=accept_reference)
-        names = [sys_]
-        spec = None if data_only or not sys_.has_true_dynamics else (system or given.system_name)
-    else:
-        if data_only:
-            raise typer.BadParameter("--data-only needs --data", param_hint="--data-only")
-        system = system or "car"
-        names = ["car", "drone", "pendulum"] if system == "all" else [system]
-        spec = None
-        for n in names:
-            system_option(n)
-    executor = executor.value
-    if address is not None and executor != "ray":
-        raise typer.BadParameter("--address needs --executor ray", param_hint="--address")
-    try:
-        runner = make_executor(workers, kind=executor, address=address)
-    except InputError as exc:
-        raise typer.BadParameter(exc.problem, param_hint="--executor") from None
-    cfg = StudyConfig.smoke(seed=seed) if smoke else StudyConfig.quick(seed=seed) if quick else StudyConfig(seed=seed)
-    from .scenarios import SCENARIOS
-
-    if not family:
-        cfg = cfg.replace(family_systems=())
-    cfg = cfg.replace(tracking=tracking.value if tracking else None, data_min_kept=min_kept)
-    if methods is not None:
-        picked = _name_list(methods, "--methods", registry.POLICIES, other=("--baselines", registry.BASELINES),
-                            none_ok=False)
-        if registry.CONTRACTION.name not in picked:
-            raise typer.BadParameter(f"the study needs {registry.CONTRACTION.name} among them", param_hint="--methods")
-        cfg = cfg.replace(methods=picked)
-    if baselines is not None:
-        cfg = cfg.replace(baselines=_name_list(baselines, "--baselines", registry.BASELINES,
-                                               other=("--methods", registry.POLICIES)))
-    if scenarios is not None:
-        cfg = cfg.replace(scenarios=_name_list(scenarios, "--scenarios", SCENARIOS))
-    with _progress() as bar:
-        task = bar.add_task("study", total=None, info="")
-
-        def show(p) -> None:
-            bar.update(task, completed=p.done, total=p.total, description="study", info=p.message)
-
-        if seeds > 1:
-            from .study import run_replicates
-
-            replicated = run_replicates(names, cfg, out, seeds, force=force, progress_fn=show, dataset=given,
-                                        spec=spec, executor=runner)
-            result = replicated.replicates[replicated.seeds[0]]
-        else:
-            result = run_study(names, cfg, out, force=force, progress_fn=show, dataset=given, spec=spec,
-                               executor=runner)
-    Console().print(results_table(result))
-    console.print(f"report: {out / 'report.md'}")
-
-
+app.command("reproduce")(reproduce_command)
 app.command("verify")(verify_command)
 app.command("export")(export_command)
 

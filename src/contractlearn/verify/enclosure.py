@@ -31,7 +31,7 @@ import numpy as np
 from jax import lax
 from jax.extend import core as jcore
 
-from .ranges import ELEMENTWISE, pow_range
+from .ranges import ELEMENTWISE, is_silu, pow_range
 from .values import F64, INF, Enclosure, Term, Tri, UnsupportedOperation, tri_logic, tri_of
 
 __all__ = ["ELEMENTWISE", "F64", "Enclosure", "Term", "UnsupportedOperation", "enclose"]
@@ -175,7 +175,7 @@ class _Interpreter:
         params = self._params(eqn)
         if name in ("jit", "pjit", "closed_call", "core_call"):
             closed = params["jaxpr"]
-            if len(ins) == 1 and isinstance(ins[0], self.V) and _is_silu(closed.jaxpr):
+            if len(ins) == 1 and isinstance(ins[0], self.V) and is_silu(closed.jaxpr):
                 return [self.elementwise("silu", ins[0])]
             return self.run(closed.jaxpr, closed.consts, ins)
         if name in ("custom_jvp_call", "custom_vjp_call", "custom_vjp_call_jaxpr"):
@@ -408,26 +408,5 @@ def enclose(fn: Callable, center, radius, collapse: bool = True, factored: bool 
     outs = interp.run(closed.jaxpr, closed.consts, [x])
     outs = [o if isinstance(o, Enclosure) else interp.lift(o) for o in outs]
     if collapse:
-        outs = [_unbounded_where_nan(o.collapsed()) for o in outs]
+        outs = [o.collapsed().nan_unbounded() for o in outs]
     return jax.tree_util.tree_unflatten(out_tree, outs)
-
-
-def _unbounded_where_nan(e: Enclosure) -> Enclosure:
-    """An unbounded factor's midpoint is inf - inf, and NaN then runs through every rule that follows
-    (each propagates it): what is NaN is unknown, so it becomes unbounded. Done once, on the outputs."""
-    bad_j = jnp.isnan(e.jc) | jnp.isnan(e.jr)
-    return dataclasses.replace(e, lo=jnp.where(jnp.isnan(e.lo), -INF, e.lo), hi=jnp.where(jnp.isnan(e.hi), INF, e.hi),
-                               jc=jnp.where(bad_j, 0.0, e.jc), jr=jnp.where(bad_j, INF, e.jr))
-
-
-def _is_silu(jaxpr) -> bool:
-    """Whether a called function is x * logistic(x), as ``jax.nn.silu``'s body is: then it is enclosed as
-    one elementwise function, far tighter than the product. The body is checked, not the name, since a
-    user's system may call its own function ``silu``."""
-    if len(jaxpr.invars) != 1 or len(jaxpr.outvars) != 1 or len(jaxpr.eqns) != 2:
-        return False
-    first, second = jaxpr.eqns
-    x = jaxpr.invars[0]
-    return (first.primitive.name == "logistic" and list(first.invars) == [x]
-            and second.primitive.name == "mul" and set(map(id, second.invars)) == {id(x), id(first.outvars[0])}
-            and list(second.outvars) == list(jaxpr.outvars))

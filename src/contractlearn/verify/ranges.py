@@ -113,3 +113,16 @@ ELEMENTWISE: dict[str, tuple[Callable, Callable, Callable]] = {
     "sqrt": (jnp.sqrt, _positive_only(_monotone(jnp.sqrt)),
              _positive_only(lambda lo, hi: (0.5 / jnp.sqrt(hi), 0.5 / jnp.sqrt(lo)))),
 }
+
+
+def is_silu(jaxpr) -> bool:
+    """Whether a called function is x * logistic(x), as ``jax.nn.silu``'s body is: then it is enclosed as
+    one elementwise function, far tighter than the product. The body is checked, not the name, since a
+    user's system may call its own function ``silu``."""
+    if len(jaxpr.invars) != 1 or len(jaxpr.outvars) != 1 or len(jaxpr.eqns) != 2:
+        return False
+    first, second = jaxpr.eqns
+    x = jaxpr.invars[0]
+    return (first.primitive.name == "logistic" and list(first.invars) == [x]
+            and second.primitive.name == "mul" and set(map(id, second.invars)) == {id(x), id(first.outvars[0])}
+            and list(second.outvars) == list(jaxpr.outvars))

@@ -52,6 +52,15 @@ class Enclosure:
     def rad(self):
         return 0.5 * (self.hi - self.lo)
 
+    def nan_unbounded(self) -> "Enclosure":
+        """An unbounded factor's midpoint is inf - inf, and NaN then runs through every rule that follows
+        (each propagates it): what is NaN is unknown, so it becomes unbounded (the interpreter does this
+        once, on its outputs)."""
+        bad_j = jnp.isnan(self.jc) | jnp.isnan(self.jr)
+        return dataclasses.replace(self, lo=jnp.where(jnp.isnan(self.lo), -INF, self.lo),
+                                   hi=jnp.where(jnp.isnan(self.hi), INF, self.hi),
+                                   jc=jnp.where(bad_j, 0.0, self.jc), jr=jnp.where(bad_j, INF, self.jr))
+
     @property
     def jac_radius(self):
         """The whole Jacobian radius: ``jr`` plus every term's."""
