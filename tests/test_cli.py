@@ -127,3 +127,12 @@ def test_the_package_shows_its_api_and_nothing_else():
     import contractlearn.certify as module
 
     assert contractlearn.certify_policy is module.certify_policy and callable(contractlearn.certify_policy)
+
+
+@pytest.mark.slow  # about 100 s: data, a model and a policy at the README's sizes
+def test_the_readmes_python_quick_start_runs_and_its_policy_stabilises(tmp_path):
+    text = (ROOT / "README.md").read_text()
+    code = text.split("```python\n", 1)[1].split("```", 1)[0]
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=900, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "'stabilized_fraction': 1.0" in result.stdout

@@ -16,7 +16,6 @@ contractlearn, the import sets the flag or the thread limit directly. Everything
 so that ``contractlearn --help`` does not wait for JAX.
 """
 
-import importlib as _importlib
 import os as _os
 import sys as _sys
 
@@ -54,12 +53,9 @@ _API = {
 }
 
 
-def __getattr__(name: str):
-    if name in _API:
-        value = getattr(_importlib.import_module(f".{_API[name]}", __name__), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+from ._lazy import lazy_getattr as _lazy_getattr  # noqa: E402
+
+__getattr__ = _lazy_getattr(__name__, _API, globals())
 
 
 def __dir__() -> list[str]:

@@ -14,8 +14,6 @@
 * :mod:`.feedback`: the verifier's unverified boxes as a focus set for training.
 """
 
-import importlib as _importlib
-
 #: Each public name and its module; a name loads its module on first use, so that the command's options
 #: (:mod:`.command`) load without JAX.
 _API = {
@@ -34,12 +32,9 @@ _API = {
 }
 
 
-def __getattr__(name: str):
-    if name in _API:
-        value = getattr(_importlib.import_module(f".{_API[name]}", __name__), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+from .._lazy import lazy_getattr as _lazy_getattr  # noqa: E402
+
+__getattr__ = _lazy_getattr(__name__, _API, globals())
 
 
 __all__ = sorted(_API)
