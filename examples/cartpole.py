@@ -1,7 +1,7 @@
 """Tutorial: bring your own robot. A cart-pole, from its equations to a certificate.
 
 The system is defined in the 30 lines between the two rulers below; everything after them is the
-pipeline: offline iLQR data, the learned dynamics f'(x,u), a contraction policy (the certifying rate
+pipeline: offline iLQR data, the learned dynamics f'(x,u), a contraction policy (the rate
 variant), closed-loop evaluation on the true dynamics, and the certificate.
 
     python examples/cartpole.py            # a small run, a few minutes on a laptop CPU

@@ -37,7 +37,9 @@ from .config import FrozenConfig
 from .angles import angles_of, difference, on_torus, periodic, periodic_tree, periods_in_scaled_units
 from .contraction import LAPACK_CHUNK, closed_loop, contraction_rates, contraction_terms, sample_ball
 from .dynamics import DTYPE, LearnedDynamics
-from .lipschitz import CHOICES, LipschitzEstimate, NaiveBound, mlp_bound, pair_slopes, reverse_weibull, spectral_norms
+from .lipschitz import (CHOICES, MIN_PAIR_DISTANCE, LipschitzEstimate, NaiveBound, mlp_bound, pair_slopes, reverse_weibull,
+                        spectral_norms)
+from .policy import cast_floats
 from .policy import ContractionMetric, Policy
 from .scaling import StateScaling
 
@@ -161,7 +163,9 @@ def certify_policy(system, model: LearnedDynamics, policy: Policy, metric: Contr
     cx, hx, cu, hu = _scaled_input(system)
     scaling = StateScaling.from_box(system.state_box)
     lam = config.lambda_
-    f_b = jax.jit(jax.vmap(lambda x, u: model(x, u)))
+    # the residuals in float64: float32 rounding of near-identical states would set L_{f-f'} (verify/transfer.py)
+    model64 = cast_floats(model, jnp.float64)
+    f_b = jax.jit(jax.vmap(lambda x, u: model64(x, u)))
     g = closed_loop(model, policy)
 
     # --- data fit ---------------------------------------------------------------------------------
@@ -169,7 +173,7 @@ def certify_policy(system, model: LearnedDynamics, policy: Policy, metric: Contr
     fit = {}
     residuals = {}
     for label, ds in (("train", train), ("held_out", held_out)):
-        pred = np.asarray(f_b(jnp.asarray(ds.states, DTYPE), jnp.asarray(ds.controls, DTYPE)), np.float64)
+        pred = np.asarray(f_b(jnp.asarray(ds.states, jnp.float64), jnp.asarray(ds.controls, jnp.float64)), np.float64)
         r = difference(ds.next_states, pred, angles_of(system)) / hx
         residuals[label] = r
         fit[f"e_max_{label}"] = float(np.linalg.norm(r, axis=1).max())
@@ -204,7 +208,8 @@ def certify_policy(system, model: LearnedDynamics, policy: Policy, metric: Contr
     us_u = cu + hu * rng.uniform(-1, 1, (config.state_samples, m))
     lips: dict[str, LipschitzEstimate] = {}
     lips["f_minus_fprime"] = reverse_weibull(rng.permutation(pair_slopes(
-        data_zw[: len(train.states)], residuals["train"], seed=config.seed, period=period_zw)), seed=config.seed)
+        data_zw[: len(train.states)], residuals["train"], seed=config.seed, period=period_zw,
+        min_distance=MIN_PAIR_DISTANCE)), seed=config.seed)
 
     def f_scaled(zw):
         x = jnp.asarray(cx, DTYPE) + jnp.asarray(hx, DTYPE) * zw[:n]

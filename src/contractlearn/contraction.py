@@ -1,4 +1,4 @@
-"""Deep contraction policy learning (the paper's Algorithm 1), its certifying variant and the ablation.
+"""Deep contraction policy learning (the paper's Algorithm 1), its rate variant (rho < 1 enforced at training samples) and the ablation.
 
 Everything is in box-scaled coordinates z (see :mod:`contractlearn.scaling`).
 

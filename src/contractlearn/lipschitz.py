@@ -191,6 +191,12 @@ def mlp_bound(mlp, activation: str, rows: np.ndarray | None = None) -> float:
     return bound * ACTIVATION_LIPSCHITZ[activation] ** (len(weights) - 1)
 
 
+#: Pairs of data closer than this (box-scaled X x U) give no slope: a data set stored in float32 rounds its
+#: states by about 1e-7, which alone would make slopes of 1e-3 there, as large as a model error's own
+#: (converged trajectories put many near-identical states at x_r).
+MIN_PAIR_DISTANCE = 1e-4
+
+
 def pair_slopes(inputs: np.ndarray, outputs: np.ndarray, *, neighbours: int = 8, random_pairs: int = 20000,
                 seed: int = 0, period: np.ndarray | None = None, min_distance: float = 1e-12) -> np.ndarray:
     """Slopes ||F(a) - F(b)|| / ||a - b|| over pairs of samples: each point with its nearest

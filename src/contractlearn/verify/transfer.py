@@ -43,7 +43,7 @@ import numpy as np
 
 from ..angles import angles_of, difference, on_torus, periodic_tree, periods_in_scaled_units
 from ..certify import _scaled_input
-from ..lipschitz import pair_slopes, reverse_weibull, spectral_norms
+from ..lipschitz import MIN_PAIR_DISTANCE, pair_slopes, reverse_weibull, spectral_norms
 from ..tube import ultimate_bound
 from .basin import Basin
 from .enclosure import F64
@@ -51,10 +51,6 @@ from .rate import ClosedLoop
 
 #: the Lipschitz estimates reported side by side (the naive product of layer norms needs f, which is unknown)
 KINDS = ("sampled", "evt")
-#: pairs of data closer than this (box-scaled X x U) give no slope: a data set stored in float32 rounds its
-#: states by about 1e-7, which alone would make slopes of 1e-3 there, as large as the model error's own
-#: (converged trajectories put many near-identical states at x_r, inside the ball)
-MIN_PAIR_DISTANCE = 1e-4
 
 
 @dataclasses.dataclass(frozen=True)
