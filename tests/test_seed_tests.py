@@ -50,14 +50,15 @@ def test_noise_is_not_a_finding_and_one_seed_is_not_tested():
 def test_seed_claims_use_every_seed_and_say_both_fail_where_both_are_na():
     reps = []
     for s in range(5):
-        family = [FamilyRow(1e-4, {"contraction": _m(1.0 + 0.01 * s), "no_contraction": _m(1.5 + 0.01 * s)}),
+        family = [FamilyRow(1e-4, {"contraction": _m(1.0 + 0.01 * s), "no_contraction": _m(1.5 + 0.02 * s)}),
                   FamilyRow(1e-3, {"contraction": _m(9.0, stab=0.1), "no_contraction": _m(8.0 + s, stab=0.2)})]
-        reps.append(_system(_m(1.0 + 0.01 * s, conv=1e-3), _m(1.2 + 0.02 * s, conv=1e-2), family))
+        reps.append(_system(_m(1.0 + 0.01 * s, conv=1e-3), _m(1.2 + 0.02 * s, conv=1e-2 * (1 + 0.2 * s)), family))
     claims = {t.claim: t for t in seed_claims(reps)}
     rmse = claims["lower tracking RMSE than no contraction"]
     assert rmse.a == pytest.approx([1.0, 1.01, 1.02, 1.03, 1.04]) and rmse.verdict == "holds"
     conv = claims["lower converged error (log10 of the median)"]
-    assert conv.difference == pytest.approx(1.0) and conv.verdict == "holds"
+    assert conv.difference == pytest.approx(np.mean([1 + math.log10(1 + 0.2 * s) for s in range(5)]))
+    assert conv.verdict == "holds"
     assert claims["model 1 of the family: lower RMSE"].verdict == "holds"
     assert claims["model 2 of the family: lower RMSE"].verdict.startswith("both fail")
     assert claims["model 2 of the family: stabilises more starts"].verdict.startswith("both fail")
@@ -75,7 +76,7 @@ def test_replicates_are_full_studies_and_their_claims_are_written(tmp_path, monk
 
     def fake_run_plans(plans, executor, results, progress_fn=None):
         runs.append(list(plans))
-        return [StudyResult({"toy": _system(_m(1.0 + 0.1 * s), _m(2.0 + 0.1 * s))}, {"total": 1.0}) for s in plans]
+        return [StudyResult({"toy": _system(_m(1.0 + 0.1 * s), _m(2.0 + 0.15 * s))}, {"total": 1.0}) for s in plans]
 
     import contractlearn.study.replicates as replicates
 
@@ -93,7 +94,7 @@ def test_replicates_are_full_studies_and_their_claims_are_written(tmp_path, monk
     first = doc["claims"]["toy"][0]
     assert first["claim"] == "lower tracking RMSE than no contraction" and first["verdict"] == "holds"
     assert "paired t" in (tmp_path / "report.md").read_text()
-    assert result.claims["toy"][0].difference == pytest.approx(1.0)
+    assert result.claims["toy"][0].difference == pytest.approx(np.mean([1.0 + 0.05 * s for s in (3, 4, 5, 6)]))
 
 
 def test_a_batch_of_seeds_trains_each_seed_as_it_would_train_alone():
@@ -168,3 +169,14 @@ def test_a_batch_of_dynamics_seeds_fits_each_as_alone_early_stopping_included():
         assert rep.test_mse == pytest.approx(report.test_mse, rel=1e-4)
         steps.append(rep.steps_run)
     assert min(steps) < 300  # early stopping did happen
+
+
+def test_the_same_difference_in_every_seed_is_untestable_not_a_finding():
+    """Stabilised fractions move in steps of 1/256: five seeds can differ by exactly 1/256 each. With no
+    spread, t is not finite and no p-value is shown; the verdict says why."""
+    a = np.array([0.5, 0.6, 0.7, 0.8, 0.9])
+    t = paired_test("x", a, a + 1 / 256)
+    assert t.verdict.startswith("untestable") and t.t_p is None and t.t_statistic is None
+    assert t.difference == pytest.approx(1 / 256) and t.interval == pytest.approx((1 / 256, 1 / 256))
+    assert paired_test("x", a, a).verdict.startswith("untestable")
+    assert json.dumps(t.to_json())

@@ -14,7 +14,9 @@ methods seed by seed, and tests the differences:
 
 Converged errors span decades, so they are compared as log10 of each seed's median. Degradation
 with model error is compared model by model, by the stabilised fraction and the RMSE. Where both
-methods are N/A in every seed, the verdict is "both fail", not a comparison.
+methods are N/A in every seed, the verdict is "both fail", not a comparison. Where every seed gives
+the same difference (stabilised fractions move in steps of 1/256), there is no spread to test it
+against: the verdict is "untestable", with no t or p.
 """
 
 from __future__ import annotations
@@ -71,11 +73,14 @@ def paired_test(claim: str, a: Sequence[float], b: Sequence[float], detail: str 
                           "not tested (one seed; run reproduce --seeds K)", detail)
     sd = float(np.std(d, ddof=1))
     half = float(stats.t.ppf(1 - alpha / 2, k - 1) * sd / math.sqrt(k))
-    if sd <= 1e-12 * abs(mean):  # identical differences: the t statistic is infinite, not a rounding artefact
-        t_stat, t_p = (math.inf if mean > 0 else -math.inf if mean < 0 else 0.0), (0.0 if mean != 0 else 1.0)
-    else:
-        res = stats.ttest_rel(b, a)
-        t_stat, t_p = float(res.statistic), float(res.pvalue)
+    if sd <= 1e-12 * max(abs(mean), 1e-300):
+        # identical differences (easy with fractions in steps of 1/256): no spread to test against, so
+        # nothing is shown; t would be infinite and p = 0, a verdict no test supports
+        return PairedTest(claim, tuple(a), tuple(b), mean, (mean, mean), None, None, None, None,
+                          f"untestable (the same difference, {mean:.3g}, in every one of {k} seeds: no spread "
+                          "to test it against)", detail)
+    res = stats.ttest_rel(b, a)
+    t_stat, t_p = float(res.statistic), float(res.pvalue)
     if np.all(d == 0):
         w_stat, w_p = None, 1.0
     else:
