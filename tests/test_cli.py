@@ -136,3 +136,29 @@ def test_the_readmes_python_quick_start_runs_and_its_policy_stabilises(tmp_path)
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=900, cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-2000:]
     assert "'stabilized_fraction': 1.0" in result.stdout
+
+
+def test_commands_take_the_policies_the_folder_holds_and_errors_list_them(tmp_path):
+    from contractlearn.errors import InputError
+    from contractlearn.study import RunFolder
+
+    study = tmp_path / "study"
+    run = study / "car"
+    for name, metric in (("contraction", {"width": 8}), ("no_contraction", None)):
+        (run / f"policy_{name}_0").mkdir(parents=True)
+        (run / f"policy_{name}_0" / "policy.json").write_text(json.dumps({"kind": "policy", "metric": metric}))
+    (run / "system.json").write_text(json.dumps({"spec": "car", "card": {}}))
+    folder = RunFolder(run)
+    assert folder.policies() == ("contraction", "no_contraction")
+    assert folder.policies(with_metric=True) == ("contraction",)
+    # without the rate variant, the first policy held (with a metric, where the command needs one)
+    assert folder.default_policy("export") == "contraction" == folder.default_policy("verify", with_metric=True)
+    with pytest.raises(InputError, match=r"holds no policy_contraction_rate_0/ for `export --method contraction_rate`; "
+                                         r"its policies are contraction, no_contraction\. To train it here: "
+                                         r"contractlearn train --method contraction_rate --dynamics .*dynamics_0"):
+        folder.require_policy("contraction_rate", "export")
+    with pytest.raises(InputError, match="no_contraction has no contraction metric for `verify`; the policies with "
+                                         "one are contraction"):
+        folder.require_policy("no_contraction", "verify", with_metric=True)
+    with pytest.raises(InputError, match=r"is a study folder, not one system's; pass one of its systems: .*study/car"):
+        RunFolder(study).default_policy("certify", with_metric=True)
