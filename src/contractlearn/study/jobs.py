@@ -429,7 +429,7 @@ def summary_job(ref, config_json, folder, force, results: dict[str, Any], tag: s
                                    sc, lambda: CQLController(load_cql(run.cql / "cql", system), system))
             robustness.setdefault(sc.name, {})[CQL.name] = MethodResult(**stage.get(ctx)[0])
         timings["robustness"] = timings.get("robustness", 0.0) + time.perf_counter() - t
-    from ..report import system_figures
+    from ..figures import system_figures
 
     robust = (Robustness({s.name: s.describe(system) for s in scenarios}, robustness, tubes) if scenarios
               else None)
