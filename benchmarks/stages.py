@@ -186,13 +186,13 @@ def certify_stage(work: Path, quick: bool) -> dict:
 
 
 def cql_stage(work: Path, quick: bool) -> dict:
-    from contractlearn.cql import CQLConfig, train_cql
+    from contractlearn.offline_rl import CQLConfig, train_offline
     from contractlearn.systems import Drone
 
     ds = _drone_data(work, quick)
     cfg = CQLConfig(steps=300 if quick else 1500, log_every=100, checkpoint_every=10**9)
     clock = _Clock()
-    train_cql(ds, Drone(), cfg, progress=clock)
+    train_offline(ds, Drone(), cfg, progress=clock)
     r = clock.rates()
     return {"system": "drone", "steps": cfg.steps, "batch": cfg.batch_size, "hidden": list(cfg.hidden),
             "steps_per_s": r["median_rate"], "first_interval_extra_s": r["compile_s"], "torch_threads": 1,

@@ -18,7 +18,7 @@ SECTIONS = {
     "contractlearn.data.generate": ["ILQRDataConfig", "generate_dataset"],
     "contractlearn.data.csv_io": ["load_csv", "save_csv"],
     "contractlearn.mpc": ["MPCConfig", "MPCController", "LQRTerminal", "WeightTerminal"],
-    "contractlearn.methods": ["Method", "PolicyMethod", "MPCMethod", "CQLMethod", "get", "from_cli"],
+    "contractlearn.methods": ["Method", "PolicyMethod", "MPCMethod", "OfflineRLMethod", "get", "from_cli"],
     "contractlearn.lipschitz": ["SampledMax", "ReverseWeibullUpper", "NaiveBound"],
     "contractlearn.certify": ["CertifyConfig", "Certificate", "certify_policy"],
     "contractlearn.verify": ["VerifyConfig", "Verification", "verify_policy", "ClosedLoop", "rate_bound", "enclose",

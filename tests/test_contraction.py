@@ -380,3 +380,29 @@ def test_verifier_rounds_refocus_at_round_ends_and_resume_to_the_same_networks(t
     assert [e["step"] for e in resumed.log] == [20, 40, 60, 80]
     with pytest.raises(ValueError, match="RateLoss"):
         train_policy(system, model, xs, cfg.replace(objective=PaperLoss()), refocus=make_refocus([]))
+
+
+def test_paper_ablation_is_the_paper_loss_with_its_penalty_weighted_zero_to_the_bit():
+    """The paper's ablation (NoContraction) trains the policy that the paper loss trains with its penalty
+    weight set to 0, bit for bit: the same L_tr, k, Y, initial weights and optimiser. With the penalty
+    (weight 1) the policy differs, so the comparison isolates the penalty."""
+    from contractlearn.contraction import NoContraction, PaperLoss, PolicyConfig, train_policy
+
+    system = _DoubleIntegrator()
+    model = _LinearModel(jnp.asarray(A_DI, DTYPE), jnp.asarray(B_DI, DTYPE))
+    xs = np.asarray(jax.random.uniform(jax.random.PRNGKey(0), (256, 2), DTYPE, -1.5, 1.5))
+    base = PolicyConfig(steps=60, batch_size=64, k=5, n_starts=8, policy_width=16, metric_width=16, log_every=20)
+
+    def policy_leaves(objective):
+        res = train_policy(system, model, xs, base.replace(objective=objective))
+        return res, [np.asarray(a) for a in jax.tree.leaves(eqx.filter(res.policy, eqx.is_array))]
+
+    ablation, a = policy_leaves(NoContraction())
+    _, b = policy_leaves(PaperLoss(penalty_weight=0.0))
+    paper, c = policy_leaves(PaperLoss())
+    assert ablation.metric is None and paper.metric is not None
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
+    assert any(not np.array_equal(x, y) for x, y in zip(a, c))
+    assert [e["L_tr"] for e in ablation.log] != [e["L_tr"] for e in paper.log]
+    assert NoContraction().to_json() == {"kind": "no_contraction"}

@@ -1,6 +1,7 @@
 """CQL baseline: the MDP built from our data, a short fit whose actions lie in U, safe loading, and
 the message when the extra is missing."""
 
+import json
 import sys
 
 import numpy as np
@@ -22,11 +23,11 @@ def _tiny(episodes=4, t=10, seed=0):
 
 
 def test_missing_extra_says_what_to_install(monkeypatch):
-    from contractlearn import cql
+    from contractlearn import offline_rl
 
     monkeypatch.setitem(sys.modules, "d3rlpy", None)  # makes `import d3rlpy` raise ImportError
     with pytest.raises(MissingExtra) as err:
-        cql.train_cql(*_tiny())
+        offline_rl.train_offline(*_tiny())
     assert "pip install 'contractlearn[cql]'" in str(err.value)
 
 
@@ -48,7 +49,7 @@ d3rlpy = pytest.importorskip("d3rlpy")
 
 
 def test_mdp_rewards_and_episode_ends():
-    from contractlearn.cql import to_mdp_dataset
+    from contractlearn.offline_rl import to_mdp_dataset
 
     ds, car = _tiny(episodes=3, t=5)
     mdp = to_mdp_dataset(ds, car)
@@ -62,43 +63,43 @@ def test_mdp_rewards_and_episode_ends():
 def test_short_fit_acts_inside_u_and_reloads_identically(tmp_path):
     import torch
 
-    from contractlearn.cql import CQLConfig, CQLController, load_cql, save_cql, train_cql
+    from contractlearn.offline_rl import CQLConfig, OfflineController, load_offline, save_offline, train_offline
 
     assert torch.get_num_threads() == 1
     ds, car = _tiny()
     cfg = CQLConfig(steps=200, batch_size=32, hidden=(32, 32), log_every=100)
     calls = []
-    res = train_cql(ds, car, cfg, progress=lambda s, t, i: calls.append(s))
+    res = train_offline(ds, car, cfg, progress=lambda s, t, i: calls.append(s))
     assert calls == [100, 200]
     rng = np.random.default_rng(1)
     # states far outside X as well: the policy must still answer inside U
     xs = 3.0 * np.asarray(car.state_box.high) * rng.uniform(-1, 1, size=(64, car.n))
-    ctrl = CQLController(res.algo, car)
+    ctrl = OfflineController(res.algo, car)
     u, _ = ctrl.act(ctrl.reset(xs), xs)
     lo, hi = np.asarray(car.control_box.low), np.asarray(car.control_box.high)
     assert ((u >= lo) & (u <= hi)).all()
     raw = res.algo.predict(xs.astype(np.float32))
     assert ((raw >= lo - 1e-5) & (raw <= hi + 1e-5)).all()  # in U by construction, before any clip
-    save_cql(tmp_path / "cql", res.algo, car, cfg)
-    again = load_cql(tmp_path / "cql", car)
+    save_offline(tmp_path / "cql", res.algo, car, cfg)
+    again = load_offline(tmp_path / "cql", car)
     np.testing.assert_array_equal(again.predict(xs.astype(np.float32)), raw)
 
 
 def test_tampered_model_file_is_refused(tmp_path):
-    from contractlearn.cql import CQLConfig, load_cql, save_cql, train_cql
+    from contractlearn.offline_rl import CQLConfig, load_offline, save_offline, train_offline
     from contractlearn.systems import Drone
 
     ds, car = _tiny()
     cfg = CQLConfig(steps=2, batch_size=8, hidden=(8,))
-    save_cql(tmp_path / "cql", train_cql(ds, car, cfg).algo, car, cfg)
+    save_offline(tmp_path / "cql", train_offline(ds, car, cfg).algo, car, cfg)
     with open(tmp_path / "cql.pt", "ab") as f:
         f.write(b"tampered")
     with pytest.raises(CheckpointError, match="sha256|does not match"):
-        load_cql(tmp_path / "cql", car)
+        load_offline(tmp_path / "cql", car)
     with pytest.raises(CheckpointError, match="n = 4, the system 10"):
         (tmp_path / "cql.pt").unlink()
-        save_cql(tmp_path / "cql", train_cql(ds, car, cfg).algo, car, cfg)
-        load_cql(tmp_path / "cql", Drone())
+        save_offline(tmp_path / "cql", train_offline(ds, car, cfg).algo, car, cfg)
+        load_offline(tmp_path / "cql", Drone())
 
 
 class _RunsCode:
@@ -119,11 +120,11 @@ def test_a_planted_pickle_is_refused_without_running(tmp_path):
     import pickle
 
     from contractlearn._io import file_sha256
-    from contractlearn.cql import CQLConfig, load_cql, save_cql, train_cql
+    from contractlearn.offline_rl import CQLConfig, load_offline, save_offline, train_offline
 
     ds, car = _tiny()
     cfg = CQLConfig(steps=2, batch_size=8, hidden=(8,), checkpoint_every=1)
-    save_cql(tmp_path / "cql", train_cql(ds, car, cfg, checkpoint_dir=tmp_path).algo, car, cfg)
+    save_offline(tmp_path / "cql", train_offline(ds, car, cfg, checkpoint_dir=tmp_path).algo, car, cfg)
     marker = tmp_path / "marker"
     for weights, header in ((tmp_path / "cql.pt", tmp_path / "cql.json"),
                             (tmp_path / "cql_train.pt", tmp_path / "cql_train.json")):
@@ -131,20 +132,54 @@ def test_a_planted_pickle_is_refused_without_running(tmp_path):
         doc = json.loads(header.read_text())
         header.write_text(json.dumps({**doc, "sha256": file_sha256(weights)}))
     with pytest.raises(CheckpointError, match="weights-only"):
-        load_cql(tmp_path / "cql", car)
+        load_offline(tmp_path / "cql", car)
     with pytest.raises(CheckpointError, match="weights-only"):
-        train_cql(ds, car, cfg, checkpoint_dir=tmp_path)
+        train_offline(ds, car, cfg, checkpoint_dir=tmp_path)
     assert not marker.exists()
 
 
 def test_same_seed_gives_the_same_cql_policy():
-    from contractlearn.cql import CQLConfig, train_cql
+    from contractlearn.offline_rl import CQLConfig, train_offline
 
     ds, car = _tiny()
     cfg = CQLConfig(steps=20, batch_size=16, hidden=(16,), seed=3)
     xs = np.asarray(ds.states[:8], np.float32)
-    a = train_cql(ds, car, cfg).algo.predict(xs)
-    b = train_cql(ds, car, cfg).algo.predict(xs)
-    c = train_cql(ds, car, cfg.replace(seed=4)).algo.predict(xs)
+    a = train_offline(ds, car, cfg).algo.predict(xs)
+    b = train_offline(ds, car, cfg).algo.predict(xs)
+    c = train_offline(ds, car, cfg.replace(seed=4)).algo.predict(xs)
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
+
+
+def test_behaviour_cloning_reproduces_a_linear_expert_on_a_linear_system(tmp_path):
+    """Episodes of a double integrator under a linear expert u = -K x (inside U, never saturated): BC
+    recovers the expert's law on held-out states of the same distribution, to a few percent of U, and
+    its saved model reloads to the same actions."""
+    import jax.numpy as jnp
+
+    from contractlearn.offline_rl import BCConfig, OfflineController, load_offline, save_offline, train_offline
+    from contractlearn.systems import define_system
+
+    a, b = np.array([[1.0, 0.1], [0.0, 1.0]]), np.array([[0.005], [0.1]])
+    k = np.array([[0.8, 1.2]])
+    system = define_system("di", lambda x, u: jnp.asarray(a) @ x + jnp.asarray(b) @ u, discrete=True,
+                           state_box=([-2.0, -2.0], [2.0, 2.0]), control_box=([-4.0], [4.0]), x_ref=[0.0, 0.0])
+    rng = np.random.default_rng(0)
+    x = np.zeros((60, 21, 2))
+    x[:, 0] = rng.uniform(-1.0, 1.0, (60, 2))
+    for t in range(20):
+        x[:, t + 1] = x[:, t] @ a.T - x[:, t] @ k.T @ b.T
+    u = -x[:, :-1] @ k.T
+    ds = Dataset.from_episodes(x, u, system_name="di")
+    cfg = BCConfig(steps=1500, batch_size=64, hidden=(64, 64), log_every=500)
+    res = train_offline(ds, system, cfg)
+    xs = rng.uniform(-1.0, 1.0, (256, 2))
+    ctrl = OfflineController(res.algo, system)
+    got, _ = ctrl.act(ctrl.reset(xs), xs)
+    rms = float(np.sqrt(np.mean((got - (-xs @ k.T)) ** 2)))
+    assert rms < 0.005 * 4.0, rms  # half a percent of U's half-width; the expert's actions span about +-2
+    assert rms < 0.2 * float(np.std(-xs @ k.T))  # and far below the spread of what it must predict
+    save_offline(tmp_path / "bc", res.algo, system, cfg)
+    assert json.loads((tmp_path / "bc.json").read_text())["kind"] == "bc"
+    np.testing.assert_array_equal(load_offline(tmp_path / "bc", system).predict(xs.astype(np.float32)),
+                                  res.algo.predict(xs.astype(np.float32)))

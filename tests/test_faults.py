@@ -165,7 +165,7 @@ def test_ilqr_that_does_not_converge_is_counted(small_data):
 
 
 def test_no_reader_unpickles():
-    """Every np.load refuses pickles; torch.load appears only in cql.py, and only weights-only; nothing
+    """Every np.load refuses pickles; torch.load appears only in offline_rl.py, and only weights-only; nothing
     uses d3rlpy's pickle loader or its own load_model (whose torch.load trusts the default)."""
     unpicklers = re.compile(r"import pickle|pickle\.loads?\(|torch\.load\(|load_learnable\(|allow_pickle=True|"
                             r"import dill|joblib\.load|load_model\(")
@@ -174,7 +174,7 @@ def test_no_reader_unpickles():
         for call in re.findall(r"np\.load\([^)]*\)", text):
             assert "allow_pickle=False" in call, f"{path}: {call}"
         found = unpicklers.findall(text)
-        if path.name == "cql.py":
+        if path.name == "offline_rl.py":
             assert sorted(found) == ["import pickle", "torch.load("], found
             assert re.findall(r"torch\.load\([^)]*\)", text) == ['torch.load(path, map_location="cpu", weights_only=True)']
         else:

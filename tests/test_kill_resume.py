@@ -131,13 +131,13 @@ CQL_SCRIPT = """
 import sys
 import numpy as np
 import contractlearn as cl
-from contractlearn.cql import CQLConfig, train_cql
+from contractlearn.offline_rl import CQLConfig, train_offline
 from contractlearn.data import Dataset
 out = sys.argv[1]
 system = cl.load_system("car")
 ds = Dataset.load(sys.argv[2])
 cfg = CQLConfig(steps=600, checkpoint_every=100, batch_size=32, hidden=(32, 32), log_every=100)
-res = train_cql(ds, system, cfg, checkpoint_dir=out)
+res = train_offline(ds, system, cfg, checkpoint_dir=out)
 x = np.linspace(np.asarray(system.state_box.low), np.asarray(system.state_box.high), 50).astype(np.float32)
 np.save(out + "/pred.npy", res.algo.predict(x))
 """

@@ -41,10 +41,12 @@ def test_smoke_study_writes_valid_metrics_and_caches(tmp_path):
         return {p: p.stat().st_mtime_ns for p in first_run.glob(pattern)}
 
     evaluations = {**markers("car/*/evaluation/stage.json"), **markers("car/mpc_*/stage.json")}
-    # every policy, both MPC models and CQL (when installed) were evaluated once
-    assert len(evaluations) == 3 + 2 + 2 + ("cql" in doc["methods"])
+    # every policy, the in-family ones on model 2 too, both MPC models, BC and CQL (when installed) were
+    # evaluated once
+    offline = [m for m in ("bc", "cql") if m in doc["methods"]]
+    assert len(evaluations) == len(config.methods) + 2 + 2 + len(offline)
     assert len(list(first_run.glob("car/*/scenarios/*/stage.json"))) == len(doc["methods"])
-    assert "cql" in doc["methods"] or any("CQL skipped" in n for n in doc["notes"])
+    assert offline == ["bc", "cql"] or any("skipped" in n for n in doc["notes"])
     # nothing changed: every stage (data, models, policies, evaluations, scenarios) comes from the cache,
     # so none of their stage records is written again
     stages = markers("car/**/stage.json")
@@ -99,7 +101,7 @@ def test_a_reduced_study_says_so_in_its_report():
     assert _budget_note(StudyConfig(seed=3)) == []  # another seed is not a smaller budget
     note = " ".join(_budget_note(StudyConfig.quick()))
     assert "policy_steps 200 (full study: 2000)" in note and "cql_steps 20 (full study: 5000)" in note
-    assert "baselines ['mpc'] (full study: ['mpc', 'cql'])" in note
+    assert "baselines ['mpc'] (full study: ['mpc', 'bc', 'cql'])" in note and "bc_steps 500 (full study: 5000)" in note
     assert "policy_batch 256 (full study: 1024)" in note  # a default left to the training config, shown
     assert "methods ['contraction', 'no_contraction']" in note
 

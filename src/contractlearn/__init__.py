@@ -32,7 +32,7 @@ __version__ = "0.1.0"
 
 #: Each public name and the module that defines it; a name loads its module on first use.
 _API = {
-    "PaperLoss": "contraction", "PolicyConfig": "contraction", "PolicyObjective": "contraction",
+    "NoContraction": "contraction", "PaperLoss": "contraction", "PolicyConfig": "contraction", "PolicyObjective": "contraction",
     "PolicyTrainingResult": "contraction", "RateLoss": "contraction", "RatioLoss": "contraction",
     "TrackingOnly": "contraction", "contraction_rate": "contraction", "train_policy": "contraction",
     "AbstractController": "controllers", "PolicyController": "controllers",

@@ -9,7 +9,7 @@ from typing import Optional
 import typer
 
 from .console import SYSTEM_HELP, console, print_certificate, progress_bar as _progress, run_app, system_option
-from .methods import CONTRACTION, CONTRACTION_CEGIS, CQL, LOSSES, POLICIES
+from .methods import BC, CONTRACTION, CONTRACTION_CEGIS, CQL, LOSSES, POLICIES
 from .export.command import export as export_command
 from .options import ACCEPT_REFERENCE, MIN_KEPT, TRACKING, DataFormat, Tracking, load_dataset as _load_dataset
 from .reproduce_command import reproduce as reproduce_command
@@ -122,10 +122,10 @@ def fit_dynamics_cmd(
 
 @app.command()
 def train(
-    method: str = typer.Option(CONTRACTION.name, help=f"a policy method ({', '.join(POLICIES)}) or {CQL.name}"),
+    method: str = typer.Option(CONTRACTION.name, help=f"a policy method ({', '.join(POLICIES)}), {BC.name} or {CQL.name}"),
     loss: Optional[str] = typer.Option(None, help=f"with --method {CONTRACTION.name}: one of {', '.join(LOSSES)} "
                                                   f"(the same as --method {', '.join(m.name for m in LOSSES.values())})"),
-    dynamics: Optional[Path] = typer.Option(None, help="folder holding a dynamics checkpoint (not for cql)"),
+    dynamics: Optional[Path] = typer.Option(None, help=f"folder holding a dynamics checkpoint (not for {BC.name} or {CQL.name})"),
     data: Path = typer.Option(..., help="dataset.npz (or a Minari folder) whose states form D"),
     out: Path = typer.Option(..., help="output folder"),
     system: Optional[str] = typer.Option(None, help=SYSTEM_HELP + " (default: from the data set's card)"),
@@ -144,34 +144,34 @@ def train(
                                           "{\"margin\": ...} for the loss's own), such as a run's config.json; --steps "
                                           "and --tracking override it (docs/byo.md)"),
 ):
-    """Train a policy: Algorithm 1, the contraction-free ablation (both on a frozen learned model), or CQL."""
+    """Train a policy: Algorithm 1, its ablations (all on a frozen learned model), behaviour cloning or CQL."""
     from ._io import write_json
     from .errors import InputError
-    from .methods import CQLMethod, PolicyMethod, from_cli
+    from .methods import OfflineRLMethod, PolicyMethod, from_cli
 
     try:
         chosen = from_cli(method, loss)
     except InputError as exc:
         raise typer.BadParameter(exc.problem, param_hint=exc.source) from None
-    if isinstance(chosen, CQLMethod):
-        from .cql import CQLConfig, require_extra, save_cql, train_cql
+    if isinstance(chosen, OfflineRLMethod):
+        from .offline_rl import BCConfig, CQLConfig, require_extra, save_offline, train_offline
 
         require_extra()  # a missing extra is reported before any work
         ds, sys_ = _load_dataset(data, system, accept_reference=accept_reference)
-        cfg = CQLConfig(seed=seed, checkpoint_every=checkpoint_every)
+        cfg = {"cql": CQLConfig, "bc": BCConfig}[chosen.algorithm](seed=seed, checkpoint_every=checkpoint_every)
         if steps is not None:
             cfg = cfg.replace(steps=steps)
         out.mkdir(parents=True, exist_ok=True)
         write_json(out / "config.json", cfg.to_json())
         with _progress() as bar:
-            task = bar.add_task("CQL", total=cfg.steps, info="")
-            res = train_cql(ds, sys_, cfg, checkpoint_dir=out,
-                            progress=lambda s, t, i: bar.update(task, completed=s, info=_fmt(i)))
-        path = save_cql(out / "cql", res.algo, sys_, cfg, {"data": str(data)})
+            task = bar.add_task(chosen.label, total=cfg.steps, info="")
+            res = train_offline(ds, sys_, cfg, checkpoint_dir=out,
+                                progress=lambda s, t, i: bar.update(task, completed=s, info=_fmt(i)))
+        path = save_offline(out / chosen.name, res.algo, sys_, cfg, {"data": str(data)})
         console.print(f"wrote {path} ({res.train_time_s:.1f} s, {res.steps_per_s:.1f} steps/s)")
         return
     if not isinstance(chosen, PolicyMethod):
-        raise typer.BadParameter(f"{chosen.name} needs no training; expected a policy method or cql",
+        raise typer.BadParameter(f"{chosen.name} needs no training; expected a policy method, bc or cql",
                                  param_hint="--method")
     from .contraction import PolicyConfig, default_tracking, train_policy
     from .dynamics import LearnedDynamics

@@ -1,4 +1,4 @@
-"""Deep contraction policy learning (the paper's Algorithm 1), its rate variant (rho < 1 enforced at training samples) and the ablation.
+"""Deep contraction policy learning (the paper's Algorithm 1), its rate variant (rho < 1 enforced at training samples) and the ablations.
 
 Everything is in box-scaled coordinates z (see :mod:`contractlearn.scaling`).
 
@@ -13,8 +13,10 @@ The objective is a strategy (:class:`PolicyObjective`), holding only its own par
   rate rho(x) = sigma_max(Theta(g(x)) J(x) Theta(x)^+) above ``1 - margin`` at every sample, a hinge on
   rho^2, instead of the averaged difference of norms (which can be met while rho > 1 everywhere).
 * :class:`RatioLoss`: hinge on ||Theta' delta'|| / ||Theta delta|| above ``1 - margin`` at every sample.
-* :class:`TrackingOnly`: the ablation, the same policy with no metric, trained on a discounted
-  cumulative tracking loss of rollouts (paper Section 6.2) from the same starts Y as L_tr.
+* :class:`NoContraction`: the paper's ablation (Section 6.2), the paper loss without its penalty:
+  alpha L_tr alone, the same k and form, and no metric.
+* :class:`TrackingOnly`: a second baseline with no metric, trained on the discounted mean tracking
+  error of longer rollouts from the same starts Y.
 """
 
 from __future__ import annotations
@@ -172,13 +174,19 @@ class PolicyObjective(Strategy):
 
 
 class ContractionObjective(PolicyObjective):
-    """A contraction penalty on D' plus alpha L_tr; members differ in the penalty only."""
+    """``penalty_weight`` times a contraction penalty on D', plus alpha L_tr; members differ in the
+    penalty only. A weight of 0 (a Python number, so known when the step compiles) leaves the penalty out
+    of the program: L_tr alone, computed as it is with the penalty."""
+
+    penalty_weight: ClassVar[float] = 1.0
 
     def loss(self, policy, metric, dynamics, scaling, z_ref, x_data, x0s, dz, config, x_focus=None, x_region=None):
-        g = closed_loop(dynamics, policy)
         angles = angles_of(dynamics)
         traj = jax.vmap(lambda x: tracking_rollout(dynamics, policy, x, config.k))(x0s)
         l_tr = jnp.mean(scaled_error(scaling, traj[:, -1] if config.tracking == "final" else traj, z_ref, angles))
+        if self.penalty_weight == 0:
+            return config.alpha * l_tr, {"L_tr": l_tr}
+        g = closed_loop(dynamics, policy)
         after, before = jax.vmap(lambda x, d: contraction_terms(metric, g, scaling, x, d, angles))(x_data, dz)
         l_u = jnp.mean(after - before)
         info = {"L_u": l_u, "L_tr": l_tr, "frac_C_neg": jnp.mean(after < before)}
@@ -186,6 +194,8 @@ class ContractionObjective(PolicyObjective):
         starts = x0s if x_region is None else x_region
         search = lambda k, steps, size: falsify(metric, g, scaling, starts[:k], steps, size)  # noqa: E731
         penalty = self.penalty(l_u, after, before, rates, x_data, info, search, x_focus)
+        if self.penalty_weight != 1:
+            penalty = self.penalty_weight * penalty
         return penalty + config.alpha * l_tr, info
 
     @abc.abstractmethod
@@ -213,12 +223,28 @@ def falsify(metric, g, scaling: StateScaling, xs, steps: int, size: float):
 
 @dataclasses.dataclass(frozen=True)
 class PaperLoss(ContractionObjective):
-    """The paper's L_u, E_{D'}[||Theta' delta'|| - ||Theta delta||], plus alpha L_tr."""
+    """The paper's L_u, E_{D'}[||Theta' delta'|| - ||Theta delta||], plus alpha L_tr; L_u weighted by
+    ``penalty_weight`` (1, the paper's; 0 is :class:`NoContraction`'s loss, with a metric beside it)."""
 
     kind: ClassVar[str] = "paper"
+    penalty_weight: float = 1.0
 
     def penalty(self, l_u, after, before, rates, x_data, info, search, focus=None):
         return l_u
+
+
+@dataclasses.dataclass(frozen=True)
+class NoContraction(ContractionObjective):
+    """The paper's ablation (Section 6.2): the paper loss without its contraction penalty, so alpha L_tr
+    with the same k, the same form of L_tr, the same Y and the same policy initialisation, and no
+    metric to learn. The comparison with :class:`PaperLoss` then isolates the penalty."""
+
+    kind: ClassVar[str] = "no_contraction"
+    uses_metric: ClassVar[bool] = False
+    penalty_weight: ClassVar[float] = 0.0
+
+    def penalty(self, l_u, after, before, rates, x_data, info, search, focus=None):
+        raise AssertionError("a penalty weight of 0 leaves the penalty out")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -282,9 +308,10 @@ class RateLoss(ContractionObjective):
 
 @dataclasses.dataclass(frozen=True)
 class TrackingOnly(PolicyObjective):
-    """The ablation: no metric; the discounted mean tracking error of ``horizon``-step rollouts from the
-    same fresh set Y of starts in X0 as the contraction policy's L_tr (equal conditions: the same starts,
-    the same number of rollouts per step)."""
+    """A second baseline beside the paper's ablation: no metric; the discounted mean tracking error of
+    ``horizon``-step rollouts (by default 6 s, longer than L_tr's k) from the same fresh set Y of starts in
+    X0 as the contraction policy's L_tr. Its loss is close to the evaluation's RMSE, so it differs from
+    the paper loss in more than the penalty; :class:`NoContraction` is the ablation that isolates it."""
 
     kind: ClassVar[str] = "tracking"
     uses_metric: ClassVar[bool] = False

@@ -1,7 +1,7 @@
 """The registry of methods: every name the study, the CLI, the report and the docs use.
 
 A method is a policy trained on the learned model (an objective, :mod:`contractlearn.contraction`) or a
-baseline (MPC on each learned model; CQL on the data). Its ``name`` is its key in ``metrics.json``
+baseline (MPC on each learned model; CQL and behaviour cloning on the data). Its ``name`` is its key in ``metrics.json``
 and in the run folder; ``label`` is how the report and the figures say it.
 
 The CLI's spellings map to methods here, in :func:`from_cli`, and nowhere else.
@@ -53,8 +53,11 @@ class MPCMethod(Method):
 
 
 @dataclasses.dataclass(frozen=True)
-class CQLMethod(Method):
-    """Conservative Q-learning on the same data (the ``cql`` extra)."""
+class OfflineRLMethod(Method):
+    """A d3rlpy algorithm trained on the same data (the ``cql`` extra): ``algorithm`` is the ``kind`` of
+    its config in :mod:`contractlearn.offline_rl`. Its folder in a run is its ``name``."""
+
+    algorithm: str = "cql"
 
 
 CONTRACTION = PolicyMethod("contraction", "contraction (paper loss)", in_family=True, loss="PaperLoss")
@@ -63,15 +66,20 @@ CONTRACTION_RATE = PolicyMethod("contraction_rate", "contraction (rate variant)"
 CONTRACTION_CEGIS = PolicyMethod("contraction_cegis", "contraction (rate, counterexample-guided)",
                                  loss="RateLoss", loss_args=(("region_points", 64),))
 CONTRACTION_RATIO = PolicyMethod("contraction_ratio", "contraction (ratio variant)", loss="RatioLoss")
-NO_CONTRACTION = PolicyMethod("no_contraction", "no contraction", in_family=True, loss="TrackingOnly",
-                              has_metric=False)
+#: The paper's ablation: the paper loss without its contraction penalty (the same L_tr, k and Y)
+NO_CONTRACTION = PolicyMethod("no_contraction", "no contraction (paper's ablation)", in_family=True,
+                              loss="NoContraction", has_metric=False)
+#: A second ablation: no metric, the mean tracking error of 6 s rollouts (close to the evaluation's RMSE)
+TRACKING_ONLY = PolicyMethod("tracking_only", "tracking only (mean error, 6 s)", loss="TrackingOnly",
+                             has_metric=False)
 MPC = MPCMethod("mpc", "MPC (iLQR)", in_family=True)
-CQL = CQLMethod("cql", "CQL")
+CQL = OfflineRLMethod("cql", "CQL", algorithm="cql")
+BC = OfflineRLMethod("bc", "behaviour cloning", algorithm="bc")
 
 REGISTRY: dict[str, Method] = {m.name: m for m in (CONTRACTION, CONTRACTION_RATE, CONTRACTION_CEGIS, CONTRACTION_RATIO,
-                                                    NO_CONTRACTION, MPC, CQL)}
+                                                    NO_CONTRACTION, TRACKING_ONLY, MPC, BC, CQL)}
 #: The policies a full study trains, in this order.
-STUDY_POLICIES: tuple[str, ...] = (CONTRACTION.name, CONTRACTION_RATE.name, NO_CONTRACTION.name)
+STUDY_POLICIES: tuple[str, ...] = (CONTRACTION.name, CONTRACTION_RATE.name, NO_CONTRACTION.name, TRACKING_ONLY.name)
 POLICIES: tuple[str, ...] = tuple(n for n, m in REGISTRY.items() if isinstance(m, PolicyMethod))
 BASELINES: tuple[str, ...] = tuple(n for n, m in REGISTRY.items() if not isinstance(m, PolicyMethod))
 #: The contraction objectives by their ``--loss`` spelling.

@@ -217,7 +217,7 @@ def _budget_note(config) -> list[str]:
                   for c in (type(config)(seed=config.seed), config))
     cut = [f"{k} {mine[k]} (full study: {full[k]})" for k in
            ("episodes", "data_max_iter", "dynamics_steps", "dynamics_batch", "policy_steps", "policy_batch",
-            "policy_starts", "family_size", "family_shared_network", "n_starts", "cql_steps", "methods", "scenarios",
+            "policy_starts", "family_size", "family_shared_network", "n_starts", "cql_steps", "bc_steps", "methods", "scenarios",
             "baselines") if mine[k] != full[k]]
     if not cut:
         return []

@@ -8,7 +8,7 @@ from .. import methods as registry
 from ..config import FrozenConfig
 from ..contraction import Tracking, default_tracking
 from ..errors import InputError
-from ..methods import CQLMethod, MPCMethod, PolicyMethod
+from ..methods import MPCMethod, OfflineRLMethod, PolicyMethod
 from ..mpc import MPCConfig
 from ..scenarios import SCENARIOS
 
@@ -38,11 +38,12 @@ class StudyConfig(FrozenConfig):
     #: (:func:`~contractlearn.dynamics.family_configs`); the full study grades the network too.
     family_shared_network: bool = False
     n_starts: int = 256
-    #: Baselines, among the registry's: "mpc" (on each learned model) and "cql" (needs the cql extra;
-    #: skipped, with a note, without it).
+    #: Baselines, among the registry's: "mpc" (on each learned model), "bc" and "cql" (both need the cql
+    #: extra; skipped, with a note, without it).
     baselines: tuple[str, ...] = registry.BASELINES
     mpc: MPCConfig = MPCConfig()
     cql_steps: int = 5000
+    bc_steps: int = 5000
     seed: int = 0
     #: The policies trained, among the registry's policies; the paper's contraction policy is required.
     methods: tuple[str, ...] = registry.STUDY_POLICIES
@@ -74,8 +75,16 @@ class StudyConfig(FrozenConfig):
         return next((m for m in self.baseline_methods if isinstance(m, MPCMethod)), None)
 
     @property
-    def cql_method(self) -> CQLMethod | None:
-        return next((m for m in self.baseline_methods if isinstance(m, CQLMethod)), None)
+    def offline_methods(self) -> list[OfflineRLMethod]:
+        """The baselines trained by d3rlpy on the data (BC, CQL), in the order given."""
+        return [m for m in self.baseline_methods if isinstance(m, OfflineRLMethod)]
+
+    def offline_config(self, method: OfflineRLMethod):
+        """The d3rlpy settings of ``method`` in this study: its steps, and the study's seed."""
+        from ..offline_rl import BCConfig, CQLConfig
+
+        cls, steps = {"cql": (CQLConfig, self.cql_steps), "bc": (BCConfig, self.bc_steps)}[method.algorithm]
+        return cls(steps=steps, seed=self.seed)
 
     @property
     def baseline_methods(self) -> list:
@@ -93,7 +102,7 @@ class StudyConfig(FrozenConfig):
     def smoke(cls, seed: int = 0) -> "StudyConfig":
         """A tiny study for tests: exercises every stage in about a minute, results meaningless."""
         return cls(episodes=6, dynamics_steps=100, policy_steps=20, family_size=2, n_starts=16, cql_steps=20,
-                   mpc=MPCConfig(horizon=5, max_iter=1), scenarios=(), seed=seed)
+                   bc_steps=20, mpc=MPCConfig(horizon=5, max_iter=1), scenarios=(), seed=seed)
 
     @classmethod
     def quick(cls, seed: int = 0) -> "StudyConfig":
@@ -103,5 +112,5 @@ class StudyConfig(FrozenConfig):
         ``cql_steps`` is kept for ``--baselines mpc,cql``."""
         return cls(episodes=24, data_max_iter=40, dynamics_steps=400, dynamics_batch=256, policy_steps=200,
                    policy_batch=256, policy_starts=16, family_size=2, family_shared_network=True, n_starts=64,
-                   baselines=(registry.MPC.name,), cql_steps=20,
+                   baselines=(registry.MPC.name,), cql_steps=20, bc_steps=500,
                    methods=(registry.CONTRACTION.name, registry.NO_CONTRACTION.name), scenarios=("delay",), seed=seed)

@@ -8,7 +8,7 @@ STUDY/SYSTEM/               system.json (how to rebuild the system), certificate
     dynamics_I/             model.eqx/.json, dynamics.json, stage.json   (I: the model of the family)
     policy_METHOD_I/        policy.eqx/.json, stage.json, evaluation/{stage.json, curves.npz}
     mpc_I/                  stage.json, curves.npz
-    cql/                    cql.pt/.json (weights only), stage.json, evaluation/
+    bc/, cql/               bc.pt/.json, cql.pt/.json (weights only), stage.json, evaluation/
     .../scenarios/NAME/     one method under one perturbation scenario: stage.json, curves.npz
 ```
 """
@@ -32,7 +32,6 @@ class RunFolder:
     path: Path
     data: Path = dataclasses.field(init=False)
     dataset_file: Path = dataclasses.field(init=False)
-    cql: Path = dataclasses.field(init=False)
     system_file: Path = dataclasses.field(init=False)
     certificate: Path = dataclasses.field(init=False)
     verification: Path = dataclasses.field(init=False)
@@ -41,7 +40,7 @@ class RunFolder:
     def __post_init__(self):
         root = Path(self.path)
         where = {"path": root, "data": root / "data", "dataset_file": root / "data" / "dataset.npz",
-                 "cql": root / "cql", "system_file": root / "system.json", "certificate": root / "certificate.json",
+                 "system_file": root / "system.json", "certificate": root / "certificate.json",
                  "verification": root / "verification.json",
                  "figures": root.parent / "figures"}
         for name, value in where.items():
@@ -59,9 +58,13 @@ class RunFolder:
     def mpc(self, index: int = 0) -> Path:
         return self.path / f"mpc_{index}"
 
+    def offline(self, method: str) -> Path:
+        """The folder of a d3rlpy baseline (``bc``, ``cql``); its model is ``method.pt``/``.json`` in it."""
+        return self.path / method
+
     @staticmethod
     def scenario(method_folder: Path, scenario: str) -> Path:
-        """Where a method (its folder: a policy's, ``mpc_I`` or ``cql``) is evaluated under a scenario."""
+        """Where a method (its folder: a policy's, ``mpc_I``, ``bc`` or ``cql``) is evaluated under a scenario."""
         slug = scenario.replace(":", "_").replace("%", "pct").replace("+", "plus").replace("/", "_")
         return Path(method_folder) / "scenarios" / slug
 

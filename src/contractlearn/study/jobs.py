@@ -2,8 +2,8 @@
 
 ``data`` -> ``models`` (learned model 0) -> a ``policy`` job per method, and ``MPC``, on it, each
 evaluated -> the rest of the graded ``family``, whose models ``family models`` fits beside them;
-beside them too, after ``data``, ``CQL``; then ``summary`` (CQL's evaluation, the figures, the
-:class:`SystemResult`) in the calling process.
+beside them too, after ``data``, the d3rlpy baselines (:mod:`.offline_jobs`); then ``summary`` (their
+evaluation, the figures, the :class:`SystemResult`) in the calling process.
 A job takes plain arguments (a system spec, the config as JSON, a folder) so that it runs unchanged
 in this process, on a worker process or as a Ray task; it finds its inputs in the run folder.
 """
@@ -22,9 +22,8 @@ from ..controllers import PolicyController
 from ..data import Dataset
 from ..dynamics import DTYPE, DynamicsConfig, family_configs
 from ..equilibrium import data_view
-from ..errors import MissingExtra
 from ..evaluation import Criterion, evaluate, rollout
-from ..methods import CONTRACTION, CQL, PolicyMethod
+from ..methods import CONTRACTION, PolicyMethod
 from ..mpc import MPCController
 from ..results import FamilyRow, MethodResult, Robustness, Skipped, SystemResult
 from ..contraction import PolicyConfig
@@ -32,7 +31,8 @@ from ..scenarios import ProcessNoise, Scenario, disturbance_of, evaluate_scenari
 from .config import StudyConfig
 from .executors import Job, emit
 from .folder import RunFolder
-from .stages import (Context, CQLStage, DataStage, DynamicsStage, EvaluationStage, PolicyStage, curves_of, key_of,
+from .offline_jobs import evaluate_offline, job_name, offline_job
+from .stages import (Context, DataStage, DynamicsStage, EvaluationStage, PolicyStage, curves_of, key_of,
                      rate_on_data)
 
 
@@ -54,9 +54,10 @@ def stage_count(system, config: StudyConfig) -> int:
     n_models = config.family_size_of(system.name)
     family_policies = [m for m in config.policies if m.in_family]
     per_extra_model = 2 * len(family_policies) + (config.mpc_method is not None and config.mpc_method.in_family)
-    per_scenario = len(config.policies) + (config.mpc_method is not None) + (config.cql_method is not None)
+    n_offline = len(config.offline_methods)
+    per_scenario = len(config.policies) + (config.mpc_method is not None) + n_offline
     return (1 + n_models + 2 * len(config.policies) + (config.mpc_method is not None)
-            + (n_models - 1) * per_extra_model + 2 * (config.cql_method is not None)
+            + (n_models - 1) * per_extra_model + 2 * n_offline
             + len(scenarios_of(system, config)) * per_scenario)
 
 
@@ -341,35 +342,8 @@ def _traces(system, model, policy, seed) -> dict[str, np.ndarray]:
     return {"true": np.asarray(true), "learned": np.asarray(learned)}
 
 
-@dataclasses.dataclass(frozen=True)
-class CQLOutput:
-    train_time_s: float
-    config: dict[str, Any]
-    stage_time_s: float
-    key: str
-
-
-def cql_job(ref, config_json, folder, force) -> CQLOutput | Skipped:
-    """Train CQL (or find it cached); :class:`Skipped` says why it was not."""
-    system, config, ctx = _context(ref, config_json, folder, force)
-    t = time.perf_counter()
-    try:
-        from ..cql import CQLConfig, require_extra
-
-        require_extra()
-    except MissingExtra as exc:
-        ctx.advance(2 + len(scenarios_of(system, config)))  # its training, evaluation and scenarios
-        return Skipped(CQL.name, str(exc))
-    run = ctx.folder
-    ds, data_key = run.load_dataset(system), run.stage_key(run.data)
-    cfg = CQLConfig(steps=config.cql_steps, seed=config.seed)
-    stage = CQLStage(system, ds, data_key, cfg, run)
-    train_time = stage.get(ctx)
-    return CQLOutput(train_time, cfg.to_json(), time.perf_counter() - t, stage.key)
-
-
 def summary_job(ref, config_json, folder, force, results: dict[str, Any], tag: str = "") -> SystemResult:
-    """Evaluate CQL, draw the figures and assemble the system's result, from the other jobs' results
+    """Evaluate the d3rlpy baselines, draw the figures and assemble the system's result, from the other jobs' results
     (named with ``tag``, :func:`system_jobs`)."""
     system, config, ctx = _context(ref, config_json, folder, force)
     run, name = ctx.folder, system.name
@@ -399,36 +373,8 @@ def summary_job(ref, config_json, folder, force, results: dict[str, Any], tag: s
         in_family = [m for m in config.policies if m.in_family] + ([mpc] if mpc is not None and mpc.in_family else [])
         model_family = [FamilyRow(core.dynamics["test_mse"], {m.name: methods[m.name] for m in in_family})]
         model_family += results[f"{name} family"].family
-    cql = results.get(f"{name} CQL")
-    if isinstance(cql, Skipped):
-        skipped.append(cql)
-    elif cql is not None:
-        t = time.perf_counter()
-
-        def go():
-            from ..cql import CQLController, load_cql
-
-            model0 = None if system.has_true_dynamics else run.load_dynamics(system)
-            eval_kw, _ = eval_setup(system, config, ds, model0)
-            ev, traj = evaluate(system, CQLController(load_cql(run.cql / "cql", system), system),
-                                criterion=Criterion.from_json(core.criterion), **eval_kw)
-            return ev.summary(), curves_of(ev, traj)
-
-        summary, curves[CQL.name] = EvaluationStage(run.cql / "evaluation", key_of(cql.key, core.eval_id),
-                                                    f"{name}: evaluating CQL", go).get(ctx)
-        methods[CQL.name] = MethodResult(**summary, train_time_s=cql.train_time_s, config=cql.config)
-        timings["cql"] = cql.stage_time_s + time.perf_counter() - t
+    evaluate_offline(system, config, ctx, ds, core, results, methods, curves, robustness, timings, skipped)
     scenarios = scenarios_of(system, config)
-    if scenarios and cql is not None and not isinstance(cql, Skipped):
-        from ..cql import CQLController, load_cql
-
-        t = time.perf_counter()
-        criterion = Criterion.from_json(core.criterion)
-        for sc in scenarios:
-            stage = scenario_stage(system, config, criterion, run.cql, key_of(cql.key, core.eval_id), f"{name}: CQL",
-                                   sc, lambda: CQLController(load_cql(run.cql / "cql", system), system))
-            robustness.setdefault(sc.name, {})[CQL.name] = MethodResult(**stage.get(ctx)[0])
-        timings["robustness"] = timings.get("robustness", 0.0) + time.perf_counter() - t
     from ..figures import system_figures
 
     robust = (Robustness({s.name: s.describe(system) for s in scenarios}, robustness, tubes) if scenarios
@@ -479,10 +425,13 @@ def system_jobs(ref, config: StudyConfig, folder: Path, force: bool, *, spec=Non
         after = tuple(j.name for j in jobs if j.name != data) + (f"{tag}{name} family models",)
         jobs += [Job(f"{tag}{name} family models", family_models_job, args, after=(data,), cost=family_models + family),
                  Job(f"{tag}{name} family", family_job, args, cost=family, after=after)]
-    if config.cql_method is not None:
-        # 0.16 s a step beside another worker (the full study here, session 15: 5000 steps in 790 s), so
-        # it starts before the policy jobs rather than three of them making the study's tail
-        jobs.append(Job(f"{tag}{name} CQL", cql_job, args, after=(data,), cost=config.cql_steps * 0.15))
+    for m in config.offline_methods:
+        # 0.16 s a CQL step beside another worker (5000 steps in 790 s in the full study), so that it
+        # starts before the policy jobs rather than three of them making the study's tail; BC's step is
+        # a regression, some ten times cheaper
+        per_step = 0.15 if m.algorithm == "cql" else 0.015
+        jobs.append(Job(f"{tag}{job_name(name, m)}", offline_job, args + (m.name,), after=(data,),
+                        cost=config.offline_config(m).steps * per_step))
     jobs.append(Job(f"{tag}{name} summary", summary_job, (ref, cfg, where, force, results, tag),
                     after=tuple(j.name for j in jobs), local=True))
     return jobs

@@ -265,22 +265,23 @@ class EvaluationStage(Stage):
             return info["summary"], {"position_error": None, **{k: f[k] for k in f.files}}
 
 
-class CQLStage(Stage):
-    """CQL trained on the data (the ``cql`` extra)."""
+class OfflineStage(Stage):
+    """A d3rlpy baseline (BC, CQL: the ``cql`` extra) trained on the data."""
 
-    def __init__(self, system, ds: Dataset, data_key: str, config, folder):
-        self.system, self.ds, self.data_key, self.config = system, ds, data_key, config
-        self.folder, self.label = folder.cql, f"{system.name}: CQL ({config.steps} steps)"
+    def __init__(self, system, ds: Dataset, data_key: str, method, config, folder):
+        self.system, self.ds, self.data_key, self.method, self.config = system, ds, data_key, method, config
+        self.folder = folder.offline(method.name)
+        self.label = f"{system.name}: {method.label} ({config.steps} steps)"
 
     @property
     def key(self) -> str:
         return key_of(self.data_key, self.config.to_json())
 
     def run(self):
-        from ..cql import save_cql, train_cql
+        from ..offline_rl import save_offline, train_offline
 
-        res = train_cql(self.ds, self.system, self.config, checkpoint_dir=self.folder)
-        save_cql(self.folder / "cql", res.algo, self.system, self.config)
+        res = train_offline(self.ds, self.system, self.config, checkpoint_dir=self.folder)
+        save_offline(self.folder / self.method.name, res.algo, self.system, self.config)
         return res.train_time_s, {"train_time_s": res.train_time_s}
 
     def load(self, info):

@@ -1,6 +1,8 @@
-"""The CQL baseline (Kumar et al. 2020) through d3rlpy, trained on exactly the same offline episodes.
+"""The offline-RL baselines through d3rlpy, trained on exactly the same offline episodes: CQL (Kumar
+et al. 2020) and behaviour cloning (BC), the first baseline of any offline method: the data are
+iLQR's, an expert's, so imitating them is the obvious alternative to learning a model.
 
-* Reward ``r_t = -||x_{t+1} - x_r||`` (SI units).
+* Reward (CQL) ``r_t = -||x_{t+1} - x_r||`` (SI units).
 * Episode ends: our episodes stop at the horizon T, so the last step is a *timeout*, never a
   *terminal*; a terminal would tell CQL that the value after it is zero.
 * Observations are min-max scaled with the state box X and actions with the control box U, so the
@@ -10,14 +12,15 @@
 Needs the ``cql`` extra (d3rlpy and torch). Nothing else in contractlearn imports torch.
 
 No file here runs code when loaded. A model is its networks' weights (d3rlpy's ``save_model``, torch's
-zip of tensors) beside a JSON header with the settings, the dimensions and the weights' SHA-256; the
-algorithm is rebuilt from the header and the system's boxes, and the weights are read by torch's
-weights-only loader, which refuses any other object (a pickle that would run code, say). The hash
-guards against corruption, not against an edited folder: the loader is what keeps code out.
+zip of tensors) beside a JSON header with the algorithm, the settings, the dimensions and the weights'
+SHA-256; the algorithm is rebuilt from the header and the system's boxes, and the weights are read by
+torch's weights-only loader, which refuses any other object (a pickle that would run code, say). The
+hash guards against corruption, not against an edited folder: the loader is what keeps code out.
 """
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import dataclasses
 import io
@@ -25,18 +28,18 @@ import os
 import time
 import warnings
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, ClassVar
 
 import numpy as np
 
 from .angles import difference
 from ._io import file_sha256, read_json_object
 from .checkpoint import read_hashed, write_hashed
-from .config import FrozenConfig
+from .config import Strategy
 from .data import Dataset
 from .errors import CheckpointError, MissingExtra
 
-FORMAT_VERSION = 2  # 2: weights (.pt) instead of d3rlpy's pickled .d3
+FORMAT_VERSION = 2  # 2: weights (.pt) instead of d3rlpy's pickled .d3; its "kind" names the algorithm
 
 
 def require_extra() -> None:
@@ -67,10 +70,20 @@ def _quiet_d3rlpy() -> None:
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.ERROR))
 
 
-@dataclasses.dataclass(frozen=True)
-class CQLConfig(FrozenConfig):
-    """Settings of :func:`train_cql` (d3rlpy's defaults unless stated)."""
+class OfflineRLConfig(Strategy):
+    """Settings of :func:`train_offline`, one member per d3rlpy algorithm (``kind``: ``"cql"``, ``"bc"``).
+    Each has ``steps``, ``batch_size``, ``hidden``, ``log_every``, ``checkpoint_every`` and ``seed``."""
 
+    @abc.abstractmethod
+    def algo_config(self, d3rlpy, scalers: dict[str, Any], encoder):
+        """d3rlpy's config of the algorithm, with the box scalers and the networks' encoder."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CQLConfig(OfflineRLConfig):
+    """CQL's settings (d3rlpy's defaults unless stated)."""
+
+    kind: ClassVar[str] = "cql"
     #: Gradient steps; the default finishes in well under 10 minutes here (docs/baselines.md).
     steps: int = 5000
     batch_size: int = 256
@@ -84,9 +97,34 @@ class CQLConfig(FrozenConfig):
     checkpoint_every: int = 1000
     seed: int = 0
 
+    def algo_config(self, d3rlpy, scalers, encoder):
+        return d3rlpy.algos.CQLConfig(
+            **scalers, batch_size=self.batch_size, gamma=self.gamma, actor_learning_rate=self.actor_learning_rate,
+            critic_learning_rate=self.critic_learning_rate, conservative_weight=self.conservative_weight,
+            actor_encoder_factory=encoder, critic_encoder_factory=encoder)
+
 
 @dataclasses.dataclass(frozen=True)
-class CQLTrainingResult:
+class BCConfig(OfflineRLConfig):
+    """Behaviour cloning's settings: a deterministic policy regressed on the data's (x, u) pairs (mean
+    squared error), the same networks as CQL's actor, and the same number of steps by default."""
+
+    kind: ClassVar[str] = "bc"
+    steps: int = 5000
+    batch_size: int = 256
+    learning_rate: float = 1e-3
+    hidden: tuple[int, ...] = (256, 256)
+    log_every: int = 500
+    checkpoint_every: int = 1000
+    seed: int = 0
+
+    def algo_config(self, d3rlpy, scalers, encoder):
+        return d3rlpy.algos.BCConfig(**scalers, batch_size=self.batch_size, learning_rate=self.learning_rate,
+                                     policy_type="deterministic", encoder_factory=encoder)
+
+
+@dataclasses.dataclass(frozen=True)
+class OfflineTrainingResult:
     algo: Any
     train_time_s: float
     steps: int
@@ -107,27 +145,26 @@ def to_mdp_dataset(data: Dataset, system):
         timeouts=ends.astype(np.float32), action_space=d3rlpy.ActionSpace.CONTINUOUS)
 
 
-def _algo_config(system, config: CQLConfig):
+def _algo_config(system, config: OfflineRLConfig):
     d3rlpy, _ = _import()
-    obs_scaler = d3rlpy.preprocessing.MinMaxObservationScaler(
-        minimum=np.asarray(system.state_box.low, np.float32), maximum=np.asarray(system.state_box.high, np.float32))
-    act_scaler = d3rlpy.preprocessing.MinMaxActionScaler(
-        minimum=np.asarray(system.control_box.low, np.float32), maximum=np.asarray(system.control_box.high, np.float32))
-    enc = d3rlpy.models.VectorEncoderFactory(hidden_units=list(config.hidden))
-    return d3rlpy.algos.CQLConfig(
-        observation_scaler=obs_scaler, action_scaler=act_scaler, batch_size=config.batch_size, gamma=config.gamma,
-        actor_learning_rate=config.actor_learning_rate, critic_learning_rate=config.critic_learning_rate,
-        conservative_weight=config.conservative_weight, actor_encoder_factory=enc, critic_encoder_factory=enc)
+    scalers = {
+        "observation_scaler": d3rlpy.preprocessing.MinMaxObservationScaler(
+            minimum=np.asarray(system.state_box.low, np.float32), maximum=np.asarray(system.state_box.high, np.float32)),
+        "action_scaler": d3rlpy.preprocessing.MinMaxActionScaler(
+            minimum=np.asarray(system.control_box.low, np.float32),
+            maximum=np.asarray(system.control_box.high, np.float32))}
+    return config.algo_config(d3rlpy, scalers, d3rlpy.models.VectorEncoderFactory(hidden_units=list(config.hidden)))
 
 
-def train_cql(data: Dataset, system, config: CQLConfig = CQLConfig(), *,
-              progress: Callable[[int, int, dict[str, float]], None] | None = None,
-              checkpoint_dir: str | os.PathLike | None = None) -> CQLTrainingResult:
-    """Train CQL on ``data``; ``progress(step, total, info)`` every ``config.log_every`` steps.
+def train_offline(data: Dataset, system, config: OfflineRLConfig = CQLConfig(), *,
+                  progress: Callable[[int, int, dict[str, float]], None] | None = None,
+                  checkpoint_dir: str | os.PathLike | None = None) -> OfflineTrainingResult:
+    """Train ``config``'s algorithm (CQL or BC) on ``data``; ``progress(step, total, info)`` every
+    ``config.log_every`` steps.
 
     Training runs in segments of ``config.checkpoint_every`` steps. With ``checkpoint_dir`` each
-    segment ends in a checkpoint (``cql_train.pt``, d3rlpy's networks and optimisers, and
-    ``cql_train.json``: step, the numpy and torch generator states, and the SHA-256 of the ``.pt``),
+    segment ends in a checkpoint (``KIND_train.pt``, d3rlpy's networks and optimisers, and
+    ``KIND_train.json``: step, the numpy and torch generator states, and the SHA-256 of the ``.pt``),
     and a rerun with the same config resumes from it, bit-identical to an uninterrupted run.
     """
     d3rlpy, torch = _import()
@@ -135,11 +172,11 @@ def train_cql(data: Dataset, system, config: CQLConfig = CQLConfig(), *,
     torch.manual_seed(config.seed)
     dataset = to_mdp_dataset(data, system)
     algo = _algo_config(system, config).create(device="cpu:0")
-    ckpt = Path(checkpoint_dir) / "cql_train" if checkpoint_dir is not None else None
+    ckpt = Path(checkpoint_dir) / f"{config.kind}_train" if checkpoint_dir is not None else None
     done, elapsed_before = 0, 0.0
     if ckpt is not None and ckpt.with_suffix(".json").exists():
         header = _read_train_header(ckpt)
-        if header.get("config") == config.to_json():
+        if header.get("config") == config.to_json() and header.get("kind") == f"{config.kind}_train":
             algo.build_with_dataset(dataset)
             if file_sha256(ckpt.with_suffix(".pt")) != header.get("sha256"):
                 raise CheckpointError(ckpt.with_suffix(".pt"), "sha256", "does not match its header "
@@ -166,13 +203,13 @@ def train_cql(data: Dataset, system, config: CQLConfig = CQLConfig(), *,
         if ckpt is not None:
             _save_train_checkpoint(ckpt, algo, config, done, elapsed_before + time.perf_counter() - t0, torch)
     elapsed = elapsed_before + time.perf_counter() - t0
-    return CQLTrainingResult(algo, elapsed, config.steps, config.steps / max(elapsed, 1e-9))
+    return OfflineTrainingResult(algo, elapsed, config.steps, config.steps / max(elapsed, 1e-9))
 
 
-def _save_train_checkpoint(ckpt: Path, algo, config: CQLConfig, step: int, elapsed: float, torch) -> None:
+def _save_train_checkpoint(ckpt: Path, algo, config: OfflineRLConfig, step: int, elapsed: float, torch) -> None:
     ckpt.parent.mkdir(parents=True, exist_ok=True)
     np_state = np.random.get_state()
-    header = {"kind": "cql_train", "format_version": FORMAT_VERSION, "config": config.to_json(), "step": step,
+    header = {"kind": f"{config.kind}_train", "format_version": FORMAT_VERSION, "config": config.to_json(), "step": step,
               "grad_step": int(algo.grad_step), "elapsed_s": elapsed,
               "numpy_state": [np_state[1].tolist(), int(np_state[2]), int(np_state[3]), float(np_state[4])],
               "torch_state": torch.get_rng_state().tolist()}
@@ -181,10 +218,10 @@ def _save_train_checkpoint(ckpt: Path, algo, config: CQLConfig, step: int, elaps
 
 
 def _read_train_header(ckpt: Path) -> dict:
-    """The header that matches ``cql_train.pt`` (``.next.json`` after a kill between the two renames)."""
+    """The header that matches ``KIND_train.pt`` (``.next.json`` after a kill between the two renames)."""
     header = read_hashed(ckpt.with_suffix(".pt"), ckpt.with_suffix(".json"), "sha256")
     if header is None:
-        raise CheckpointError(ckpt.with_suffix(".pt"), "sha256", "no header matches this CQL checkpoint "
+        raise CheckpointError(ckpt.with_suffix(".pt"), "sha256", "no header matches this training checkpoint "
                                                                "(delete it to start over)")
     return header
 
@@ -207,32 +244,36 @@ def _load_weights(algo, path: Path, torch) -> None:
             module.load_state_dict(states[name])
 
 
-def save_cql(path: str | os.PathLike, algo, system, config: CQLConfig, extra: dict | None = None) -> Path:
-    """Write ``path.pt`` (the weights) and ``path.json`` (settings, dimensions and the weights' SHA-256)."""
+def save_offline(path: str | os.PathLike, algo, system, config: OfflineRLConfig, extra: dict | None = None) -> Path:
+    """Write ``path.pt`` (the weights) and ``path.json`` (algorithm, settings, dimensions and the weights'
+    SHA-256)."""
     path = Path(path)
-    header = {"format_version": FORMAT_VERSION, "kind": "cql", "system": system.name, "n": system.n, "m": system.m,
-              "config": config.to_json(), **(extra or {})}
+    header = {"format_version": FORMAT_VERSION, "kind": config.kind, "system": system.name, "n": system.n,
+              "m": system.m, "config": config.to_json(), **(extra or {})}
     write_hashed(path.with_suffix(".pt"), path.with_suffix(".json"), lambda tmp: algo.save_model(str(tmp)), header,
                  "sha256")
     return path.with_suffix(".pt")
 
 
-def load_cql(path: str | os.PathLike, system):
-    """Rebuild a CQL model saved by :func:`save_cql` for ``system``; nothing in its files is executed."""
+def load_offline(path: str | os.PathLike, system):
+    """Rebuild a model saved by :func:`save_offline` for ``system``; nothing in its files is executed."""
     d3rlpy, torch = _import()
     path = Path(path)
     head_path, file_path = path.with_suffix(".json"), path.with_suffix(".pt")
     if not head_path.exists() or not file_path.exists():
         raise CheckpointError(file_path, None, "missing the .pt weights or their .json header")
-    header = read_json_object(head_path, CheckpointError, "a JSON object (a CQL header)")
-    if header.get("kind") != "cql" or header.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(head_path, "kind", f"expected a CQL header of format version {FORMAT_VERSION}")
+    header = read_json_object(head_path, CheckpointError, "a JSON object (an offline-RL model's header)")
+    kinds = sorted(OfflineRLConfig._members)
+    if header.get("kind") not in kinds or header.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(head_path, "kind", f"expected the header of one of {kinds}, format version "
+                                                 f"{FORMAT_VERSION}")
     for name, want in (("n", system.n), ("m", system.m)):
         if header.get(name) != want:
             raise CheckpointError(head_path, name, f"the model has {name} = {header.get(name)}, the system {want}")
     if read_hashed(file_path, head_path, "sha256") is None:
         raise CheckpointError(file_path, "sha256", "does not match its header: the file is corrupt (changed or cut short)")
-    config = CQLConfig.from_json(header.get("config"), source=f"{head_path}: config")
+    config = OfflineRLConfig.from_json({**header.get("config", {}), "kind": header["kind"]},
+                                       source=f"{head_path}: config")
     algo = _algo_config(system, config).create(device="cpu:0")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -241,8 +282,8 @@ def load_cql(path: str | os.PathLike, system):
     return algo
 
 
-class CQLController:
-    """CQL's deterministic policy as a batched controller (stepped from Python, not jitted)."""
+class OfflineController:
+    """A d3rlpy model's deterministic policy as a batched controller (stepped from Python, not jitted)."""
 
     def __init__(self, algo, system):
         self.algo = algo
