@@ -55,10 +55,16 @@ def test_proposition2_arithmetic_by_hand():
     # 0.1 * 0.02 * 3 * 1.5 = 0.009;  0.1 * (0.06 + sqrt(17)) * 0.8 * 3 = 1.00392...
     assert out["lambda_eps_tau_Lg"] == pytest.approx(0.009)
     assert out["lambda_(eps_tau+Theta_F)_Lffp_(1+Lu)"] == pytest.approx(0.1 * (0.06 + np.sqrt(17.0)) * 0.8 * 3)
-    assert out["lhs"] == pytest.approx(-0.5 + 0.009 + out["lambda_(eps_tau+Theta_F)_Lffp_(1+Lu)"]) and not out["holds"]
-    # the largest passing L_{f-f'} (with eps = e_max + L D) makes the left-hand side exactly zero
+    assert out["lhs"] == pytest.approx(-0.5 + 0.009 + 0.1 * (0.06 + np.sqrt(17.0)) * 0.8 * 3) and not out["holds"]
+    # the largest passing L_{f-f'} (with eps = e_max + L D): the positive root, by hand, of the quadratic
+    # zeta + lam (e_max + L d) tau l_g + lam ((e_max + L d) tau + Theta_F) L (1 + l_u) = 0 in L
     e_max, d = 0.01, 0.2
+    quad = lam * d * tau * (1 + l_u)
+    lin = lam * tau * l_g * d + lam * (e_max * tau + theta_f) * (1 + l_u)
+    const = zeta + lam * e_max * tau * l_g
+    want = (-lin + np.sqrt(lin**2 - 4 * quad * const)) / (2 * quad)
     l_star = largest_passing_l_ffp(zeta, lam, e_max, d, tau, l_g, l_u, theta_f)
+    assert l_star == pytest.approx(want, rel=1e-9)
     at = proposition2(zeta, lam, e_max + l_star * d, tau, l_g, l_star, l_u, theta_f)
     assert at["lhs"] == pytest.approx(0.0, abs=1e-12)
     assert largest_passing_l_ffp(0.3, lam, e_max, d, tau, l_g, l_u, theta_f) is None  # zeta > 0: nothing passes

@@ -43,11 +43,17 @@ def test_metric_bounds_hold_at_adversarial_inputs():
     assert float(jnp.min(sig_min)) >= 0.1 - 1e-6
 
 
-def test_policy_stays_in_box_and_hits_equilibrium():
-    s = Drone()
+@pytest.mark.parametrize("name", ["drone", "pendulum"])
+def test_policy_stays_in_box_and_hits_equilibrium(name):
+    """u(x_r) = u_r exactly, and u in U everywhere. The pendulum's u_r (0.81, 0.28) is off the centre of
+    U, so a policy that merely returned U's centre at x_r (the drone's u_r) would fail there."""
+    from contractlearn.systems import make_system
+
+    s = make_system(name)
+    assert name == "drone" or np.abs(np.asarray(s.u_ref) - np.asarray(s.control_box.center)).max() > 0.2
     pol = Policy(s, key=jax.random.PRNGKey(0))
     pol = eqx.tree_at(lambda p: p.mlp, pol, _map_weights(pol.mlp, lambda a: a * 100.0))
-    us = jax.vmap(pol)(jnp.asarray(np.random.default_rng(1).normal(size=(64, 10)) * 100, DTYPE))
+    us = jax.vmap(pol)(jnp.asarray(np.random.default_rng(1).normal(size=(64, s.n)) * 100, DTYPE))
     assert bool(jnp.all(us <= s.control_box.high)) and bool(jnp.all(us >= s.control_box.low))
     np.testing.assert_allclose(np.asarray(pol(jnp.asarray(s.x_ref, DTYPE))), np.asarray(s.u_ref), atol=1e-5)
 

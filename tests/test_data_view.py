@@ -3,6 +3,7 @@ changes nothing they train or plan with."""
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -46,9 +47,9 @@ def test_poisoned_true_system_changes_no_policy_and_no_mpc_plan(tmp_path):
     poisoned = dataclasses.replace(clean, fn=nan_field, u_ref=jnp.full_like(clean.u_ref, jnp.nan))
     assert not np.isfinite(np.asarray(poisoned.step(clean.x_ref, clean.u_ref))).any()
 
-    # the policies of the study; MPC, which needs no training, is checked below on the study's data view
-    # one policy: the data view both policy methods train on is the same (jobs.policy_inputs)
-    config = StudyConfig.smoke().replace(baselines=(), family_systems=(), methods=("contraction",))
+    # the policies of the study, the paper loss and the rate variant (whose hinge evaluates the closed
+    # loop's Jacobian); MPC, which needs no training, is checked below on the study's data view
+    config = StudyConfig.smoke().replace(baselines=(), family_systems=(), methods=("contraction", "contraction_rate"))
     runs = {}
     for label, system in (("clean", clean), ("poisoned", poisoned)):
         run_study([system], config, tmp_path / label, dataset=data)
@@ -69,3 +70,13 @@ def test_poisoned_true_system_changes_no_policy_and_no_mpc_plan(tmp_path):
     assert views[0].describe() == views[1].describe()
     with pytest.raises(NoTrueDynamics):
         views[1].step(clean.x_ref, views[1].u_ref)
+    # and the plans themselves: MPC on each view and learned model gives the same first inputs
+    from contractlearn.mpc import MPCConfig, MPCController
+
+    x0s = np.asarray(clean.initial_box.sample(jax.random.PRNGKey(5), 4))
+    plans = []
+    for label, view in zip(("clean", "poisoned"), views):
+        ctrl = MPCController.for_system(view, runs[label].load_dynamics(view), MPCConfig(horizon=5, max_iter=2))
+        plans.append(np.asarray(ctrl.act(ctrl.reset(x0s), x0s)[0]))
+    assert np.all(np.isfinite(plans[0]))
+    np.testing.assert_array_equal(plans[0], plans[1])

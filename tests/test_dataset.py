@@ -96,3 +96,29 @@ def test_split_is_by_episode():
     ids = [set(np.unique(d.episode_ids)) for d in (tr, va, te)]
     assert not (ids[0] & ids[1]) and not (ids[0] & ids[2]) and not (ids[1] & ids[2])
     assert sum(len(i) for i in ids) == 10
+
+
+def test_a_bootstrap_of_episodes_draws_other_episodes_per_seed_and_keeps_copies_in_one_split(tmp_path):
+    """--seeds K --data: each seed's replicate trains on its own bootstrap of the given episodes. Two seeds
+    draw different episodes; every drawn episode is a whole original one; copies of one episode never
+    straddle the train/held-out split; and without a bootstrap the split is as it always was."""
+    ds = _toy(episodes=40, t=4)
+    originals = [x for x, _ in ds.episodes()]
+    draws = {s: ds.bootstrap_episodes(s) for s in (0, 1)}
+    assert draws[0].info["episode_origin"] != draws[1].info["episode_origin"]
+    for s, b in draws.items():
+        origin = b.info["episode_origin"]
+        assert b.num_episodes == 40 and len(set(origin)) < 40  # with replacement: some drawn twice
+        for x, o in zip((x for x, _ in b.episodes()), origin):
+            np.testing.assert_array_equal(x, originals[o])
+        parts = [set(p.info["episode_origin"]) for p in b.split(seed=3)]
+        assert not (parts[0] & parts[1]) and not (parts[0] & parts[2]) and not (parts[1] & parts[2])
+        assert sum(p.num_episodes for p in b.split(seed=3)) == 40
+    # the same seed draws the same bootstrap, and its card survives a save
+    assert ds.bootstrap_episodes(0).info == draws[0].info
+    draws[0].save(tmp_path)
+    assert Dataset.load(tmp_path / "dataset.npz").info["episode_origin"] == draws[0].info["episode_origin"]
+    # no bootstrap: the split permutes the 40 episodes as before
+    order = np.random.default_rng(3).permutation(40)
+    train = ds.split(seed=3)[0]
+    np.testing.assert_array_equal(train.states, ds.select_episodes(np.sort(order[:28])).states)

@@ -61,7 +61,28 @@ def test_seed_claims_use_every_seed_and_say_both_fail_where_both_are_na():
     assert conv.verdict == "holds"
     assert claims["model 1 of the family: lower RMSE"].verdict == "holds"
     assert claims["model 2 of the family: lower RMSE"].verdict.startswith("both fail")
-    assert claims["model 2 of the family: stabilises more starts"].verdict.startswith("both fail")
+    # both N/A: the RMSE is no comparison, but the stabilised fractions are compared all the same
+    assert claims["model 2 of the family: stabilises more starts"].verdict.startswith("untestable")
+    # the primary claim alone at 5%; the other six adjusted together by Holm
+    assert rmse.primary and rmse.holm_p is None and not conv.primary
+    secondary = [t for t in claims.values() if not t.primary and t.t_p is not None]
+    from contractlearn.paired import holm
+
+    assert [t.holm_p for t in secondary] == pytest.approx(holm([t.t_p for t in secondary]))
+    assert all(t.holm_p >= t.t_p for t in secondary)
+    # five seeds: each method's interquartile mean over seeds, and a bootstrap interval about the mean difference
+    assert rmse.iqm_a == pytest.approx(np.mean([1.01, 1.02, 1.03]))
+    assert rmse.bootstrap[0] <= rmse.difference <= rmse.bootstrap[1]
+
+
+def test_holm_adjusts_a_fixed_family_of_p_values():
+    """Holm (1979) by hand: sorted 0.005, 0.01, 0.03, 0.04 times 4, 3, 2, 1 is 0.02, 0.03, 0.06, 0.04;
+    made monotone, 0.02, 0.03, 0.06, 0.06; at most 1."""
+    from contractlearn.paired import holm
+
+    assert holm([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02])
+    assert holm([0.5, 0.9]) == pytest.approx([1.0, 1.0])
+    assert holm([0.04]) == pytest.approx([0.04])  # a single test is not adjusted
 
 
 def test_replicates_are_full_studies_and_their_claims_are_written(tmp_path, monkeypatch):

@@ -1,5 +1,7 @@
+import dataclasses
 import json
 
+import numpy as np
 import pytest
 
 import contractlearn  # noqa: F401
@@ -101,7 +103,7 @@ def test_a_reduced_study_says_so_in_its_report():
     assert _budget_note(StudyConfig(seed=3)) == []  # another seed is not a smaller budget
     note = " ".join(_budget_note(StudyConfig.quick()))
     assert "policy_steps 200 (full study: 2000)" in note and "cql_steps 20 (full study: 5000)" in note
-    assert "baselines ['mpc'] (full study: ['mpc', 'bc', 'cql'])" in note and "bc_steps 500 (full study: 5000)" in note
+    assert "baselines ['mpc', 'bc'] (full study: ['mpc', 'bc', 'cql'])" in note and "bc_steps 500 (full study: 5000)" in note
     assert "policy_batch 256 (full study: 1024)" in note  # a default left to the training config, shown
     assert "methods ['contraction', 'no_contraction']" in note
 
@@ -118,30 +120,40 @@ def _system_result(methods, family=()):
                         model_family=list(family), figures=[], notes=[], timings_s={})
 
 
-def test_claims_are_verdicts_of_tests_not_of_orderings():
+def test_one_seed_gives_paired_statistics_over_its_starts_and_no_verdict():
+    """A one-seed report states what these two trained policies did from the same starts, with the
+    paired test of each claim, and never "holds": one training run is no evidence about the method."""
+    from contractlearn.paired import start_claims
     from contractlearn.report import claims
 
-    def verdicts(c, nc, fam=()):
-        return {k: v.split(" (")[0] for k, v in claims(_system_result({"contraction": c, "no_contraction": nc}, fam))}
+    rng = np.random.default_rng(0)
+    error_a = np.abs(rng.standard_t(3, (256, 101))) * np.linspace(1.0, 0.01, 101)
+    curves_a = {"error": error_a, "initial": error_a[:, 0], "converged": error_a[:, -10:].mean(axis=1)}
+    # the ablation: the same starts, every error 20% larger, so every start is worse and equally spread x1.2
+    curves_b = {k: 1.2 * v for k, v in curves_a.items()}
+    tests = start_claims(curves_a, curves_b, ratio=0.1, seed=0)
+    by = {t.claim: t for t in tests}
+    rmse = by["lower tracking RMSE than no contraction"]
+    assert rmse.test == "Wilcoxon signed-rank" and rmse.statistic == 0.0 and rmse.p < 1e-30  # b - a > 0 at every start
+    assert by["lower converged error"].effect.startswith(f"median(b - a) = {np.log10(1.2):.3g}")
+    var = by["lower variance over starts (RMSE std)"]
+    assert var.effect == "std b / std a = 1.2" and var.statistic == pytest.approx(np.log(1.2)) and var.p < 0.01
+    stab = by["stabilises more starts"]
+    assert stab.p is None and "only a: 0, only b: 0" in stab.effect  # scaling both keeps each start's verdict
+    result = dataclasses.replace(_system_result({"contraction": _method(1.0, 0.4, True),
+                                                 "no_contraction": _method(1.2, 0.48, True)}), start_tests=tuple(tests))
+    text = dict(claims(result))
+    assert "Wilcoxon signed-rank 0, p = " in text["lower tracking RMSE than no contraction"]
+    assert not any("holds" in v for v in text.values())
+    assert StudyResult.from_json(StudyResult({"car": result}, {}).to_json()).systems["car"].start_tests == tuple(tests)
 
-    # equal spreads within sampling error: F(255, 255) for 0.414^2 / 0.413^2 has p of about 0.97
-    assert verdicts(_method(1.0, 0.413, True), _method(1.0, 0.414, True))["lower variance"] == "not distinguishable"
-    assert verdicts(_method(1.0, 0.2, True), _method(1.0, 0.4, True))["lower variance"] == "holds"
-    assert verdicts(_method(1.0, 0.4, True), _method(1.0, 0.2, True))["lower variance"] == "does not hold"
-
-    # a family where contraction fails on model 4 and the ablation still stabilises there
-    def family(oks):
-        return [FamilyRow(10.0 ** -k, {"contraction": _method(1.3, 0.4, a), "no_contraction": _method(1.3, 0.4, b)})
-                for k, (a, b) in enumerate(oks)]
-
-    fam = family([(True, True), (True, True), (True, True), (False, True), (False, False)])
-    v = verdicts(_method(1.0, 0.4, True), _method(1.0, 0.4, True), fam)
-    assert v["N/A pattern: contraction stabilises where the ablation does not"] == "does not hold"
-    assert v["degrades gracefully with model error"] == "does not hold"
-    fam = family([(True, True), (True, True), (True, True), (True, False), (False, False)])
-    v = verdicts(_method(1.0, 0.4, True), _method(1.0, 0.4, True), fam)
-    assert v["N/A pattern: contraction stabilises where the ablation does not"] == "holds"
-    assert v["degrades gracefully with model error"] == "holds"
+    # a family where contraction fails on model 4 and the ablation still stabilises there: the facts, no verdict
+    fam = [FamilyRow(10.0 ** -k, {"contraction": _method(1.3, 0.4, a), "no_contraction": _method(1.3, 0.4, b)})
+           for k, (a, b) in enumerate([(True, True), (True, True), (True, True), (False, True), (False, False)])]
+    text = dict(claims(_system_result({"contraction": _method(1.0, 0.4, True),
+                                       "no_contraction": _method(1.0, 0.4, True)}, fam)))
+    assert text["degrades gracefully with model error"].startswith("still stabilising up to model 3 of 5 against 4")
+    assert "only the ablation on [4]" in text["N/A pattern: contraction stabilises where the ablation does not"]
 
 
 def test_a_stage_being_redone_has_no_marker_until_it_is_done(tmp_path):

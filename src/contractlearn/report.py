@@ -169,7 +169,11 @@ def _system_section(name: str, r: SystemResult, note: str) -> list[str]:
         lines += [f"Note: {text}", ""]
     if r.robustness is not None:
         lines += _robustness_section(r)
-    lines += ["### The paper's claims, as measured here", "", "| claim | verdict |", "|---|---|"]
+    lines += ["### The paper's claims, as measured here (one training seed: this run only)", "",
+              "a is the contraction policy (paper loss), b the paper's ablation (the same loss without the "
+              "penalty); each row gives a vs b and a paired test over the same starts, its effect positive where "
+              "it favours a. One seed tests these two trained policies, not the method: `contractlearn reproduce "
+              "--seeds K` pairs K seeds and gives verdicts.", "", "| claim | measured |", "|---|---|"]
     lines += [f"| {c} | {v} |" for c, v in claims(r)]
     lines.append("")
     for fig in r.figures:
@@ -226,28 +230,22 @@ def _budget_note(config) -> list[str]:
 
 
 def claims(r: SystemResult) -> list[tuple[str, str]]:
-    """The paper's claims, each a verdict of a test on the measured results."""
+    """The paper's claims as this run measured them: for each, the two policies' values and the paired
+    test over the same starts (:mod:`contractlearn.paired`). One training seed tests these two trained
+    policies, not the method, so no claim gets a verdict here; ``reproduce --seeds K`` gives those."""
     m = r.methods
     if NO_CONTRACTION.name not in m:
-        return [("every claim", "not measured: the no-contraction ablation was not run")]
+        return [("every claim", "not measured: the paper's ablation (no_contraction) was not run")]
     c, nc = m[CONTRACTION.name], m[NO_CONTRACTION.name]
-    out = []
-    n = int(c.n_starts)
-    se = float(np.hypot(c.rmse_std, nc.rmse_std) / np.sqrt(n))
-    diff = nc.rmse_mean - c.rmse_mean
-    verdict = ("holds" if diff > 2 * se else "does not hold" if diff < -2 * se else
-               "not distinguishable (difference within 2 standard errors)")
-    out.append(("lower tracking RMSE than no contraction",
-                f"{verdict} ({c.rmse_mean:.3f} vs {nc.rmse_mean:.3f}; 2 s.e. = {2 * se:.3f})"))
-    out.append(("lower converged error", f"{'holds' if c.converged_error_median < nc.converged_error_median else 'does not hold'} "
-                f"({c.converged_error_median:.3g} vs {nc.converged_error_median:.3g} median)"))
-    # an F-test of the two variances over the starts (two-sided, 5%): 0.413 against 0.414 is no finding
-    from scipy.stats import f as f_dist
-
-    ratio = (nc.rmse_std / max(c.rmse_std, 1e-300)) ** 2
-    p = float(2 * min(f_dist.sf(ratio, n - 1, n - 1), f_dist.cdf(ratio, n - 1, n - 1)))
-    verdict = ("not distinguishable" if p >= 0.05 else "holds" if ratio > 1 else "does not hold")
-    out.append(("lower variance", f"{verdict} (RMSE std {c.rmse_std:.3f} vs {nc.rmse_std:.3f}; F-test p = {p:.2g})"))
+    tests = {t.claim: t for t in r.start_tests}
+    values = {
+        "lower tracking RMSE than no contraction": f"RMSE {c.rmse_mean:.3f} vs {nc.rmse_mean:.3f}",
+        "lower converged error": f"median {c.converged_error_median:.3g} vs {nc.converged_error_median:.3g}",
+        "lower variance over starts (RMSE std)": f"RMSE std {c.rmse_std:.3f} vs {nc.rmse_std:.3f}",
+        "stabilises more starts": f"{c.stabilized_fraction:.0%} vs {nc.stabilized_fraction:.0%}",
+    }
+    out = [(claim, f"{value}; " + (tests[claim].text() if claim in tests else "no per-start test recorded"))
+           for claim, value in values.items()]
     fam = r.model_family
     if fam:
         cr = [row.methods[CONTRACTION.name].rmse_mean for row in fam]
@@ -257,18 +255,15 @@ def claims(r: SystemResult) -> list[tuple[str, str]]:
         # how far down the family each still stabilises; the RMSE growth alone says nothing once both fail
         last_c = max((i + 1 for i, good in enumerate(ok_c) if good), default=0)
         last_nc = max((i + 1 for i, good in enumerate(ok_nc) if good), default=0)
-        verdict = "holds" if last_c > last_nc else "does not hold" if last_c < last_nc else "not distinguishable"
         out.append(("degrades gracefully with model error",
-                    f"{verdict} (still stabilising up to model {last_c} of {len(fam)} against {last_nc}; RMSE "
-                    f"grows x{cr[-1] / cr[0]:.2f} vs x{ncr[-1] / ncr[0]:.2f} from best to worst model)"))
+                    f"still stabilising up to model {last_c} of {len(fam)} against {last_nc}; RMSE grows "
+                    f"x{cr[-1] / cr[0]:.2f} vs x{ncr[-1] / ncr[0]:.2f} from best to worst model"))
         only_c = [i + 1 for i, (a, b) in enumerate(zip(ok_c, ok_nc)) if a and not b]
         only_nc = [i + 1 for i, (a, b) in enumerate(zip(ok_c, ok_nc)) if b and not a]
-        verdict = ("holds" if only_c and not only_nc else "does not hold" if only_nc and not only_c else
-                   "mixed" if only_c else "not shown (the two are N/A on the same models)")
         out.append(("N/A pattern: contraction stabilises where the ablation does not",
-                    f"{verdict} (contraction N/A on {len(fam) - sum(ok_c)} of {len(fam)} models, no contraction "
-                    f"on {len(fam) - sum(ok_nc)}; only contraction stabilises on models {only_c or 'none'}, "
-                    f"only the ablation on {only_nc or 'none'})"))
+                    f"contraction N/A on {len(fam) - sum(ok_c)} of {len(fam)} models, the ablation on "
+                    f"{len(fam) - sum(ok_nc)}; only contraction stabilises on models {only_c or 'none'}, only the "
+                    f"ablation on {only_nc or 'none'}"))
     rate_result = m.get(CONTRACTION_RATE.name)
     rate = (f"rate variant: {rate_result.rho_lt_1_fraction:.0%}" if rate_result is not None
             and rate_result.rho_lt_1_fraction is not None else "the rate variant was not run")

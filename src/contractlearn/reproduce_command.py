@@ -27,8 +27,8 @@ def reproduce(
     family: bool = typer.Option(True, help="train the graded model family (the drone's model-mismatch study)"),
     methods: Optional[str] = typer.Option(None, help="comma-separated policies, contraction among them (default: "
                                                      "all three; with --quick, no contraction_rate)"),
-    baselines: Optional[str] = typer.Option(None, help="comma-separated baselines: mpc, cql, or none "
-                                                       "(default: both; with --quick, mpc)"),
+    baselines: Optional[str] = typer.Option(None, help="comma-separated baselines: mpc, bc, cql, or none "
+                                                       "(default: all three; with --quick, mpc and bc)"),
     scenarios: Optional[str] = typer.Option(None, help="comma-separated perturbation scenarios: noise, shift, gain, "
                                                        "delay, wide, or none (default: all; with --quick, "
                                                        "delay); see docs/robustness.md"),
@@ -37,6 +37,9 @@ def reproduce(
     min_kept: float = MIN_KEPT,
     seeds: int = typer.Option(1, min=1, help="full replicates, seeds SEED onwards, each in OUT/seed_S; the claims "
                                              "become paired tests across them (OUT/report.md)"),
+    resample_data: bool = typer.Option(True, "--resample-data/--same-data",
+                                       help="with --seeds and --data: each seed trains on its own bootstrap of the "
+                                            "given episodes (default), or all on the same episodes"),
     workers: Optional[int] = typer.Option(None, min=1, help="processes running independent stages side by side "
                                                             "(default: 2 on a CPU with 2 or more cores, 1 on a GPU; "
                                                             "with --executor ray: at most this many tasks at once)"),
@@ -99,7 +102,7 @@ def reproduce(
             from .study import run_replicates
 
             replicated = run_replicates(names, cfg, out, seeds, force=force, progress_fn=show, dataset=given,
-                                        spec=spec, executor=runner)
+                                        spec=spec, executor=runner, resample_data=resample_data)
             result = replicated.replicates[replicated.seeds[0]]
         else:
             result = run_study(names, cfg, out, force=force, progress_fn=show, dataset=given, spec=spec,

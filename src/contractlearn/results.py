@@ -163,6 +163,8 @@ class SystemResult:
     timings_s: dict[str, float]
     skipped: tuple[Skipped, ...] = ()
     robustness: Robustness | None = None
+    #: the claims over this run's starts, contraction against the paper's ablation (:mod:`contractlearn.paired`)
+    start_tests: tuple[Any, ...] = ()
 
     def to_json(self) -> dict[str, Any]:
         doc = {
@@ -177,6 +179,8 @@ class SystemResult:
             doc["skipped"] = [dataclasses.asdict(s) for s in self.skipped]
         if self.robustness is not None:
             doc["robustness"] = self.robustness.to_json()
+        if self.start_tests:
+            doc["start_tests"] = [t.to_json() for t in self.start_tests]
         return doc
 
     @classmethod
@@ -196,12 +200,18 @@ class SystemResult:
         timings = _timings(doc, where or "metrics")
         robustness = (Robustness.from_json(doc["robustness"], at("robustness")) if doc.get("robustness") is not None
                       else None)
+        from .paired import StartTest
+
+        try:
+            start_tests = tuple(StartTest.from_json(t) for t in doc.get("start_tests", []))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(where or "metrics", "start_tests", f"expected the paired tests' records ({exc})") from None
         return cls(doc["system"], dict(doc.get("settings", {})), dict(doc.get("data", {})),
                    dict(doc.get("dynamics", {})), dict(doc.get("equilibrium", {})),
                    _object(doc, "criterion", where or "metrics"),
                    str(doc.get("evaluated_on", "true dynamics, starts drawn from X0")),
                    bool(doc.get("has_true_dynamics", True)), methods, family, list(doc.get("figures", [])), notes,
-                   timings, skipped, robustness)
+                   timings, skipped, robustness, start_tests)
 
     def method(self, name: str) -> MethodResult | None:
         return self.methods.get(name)

@@ -92,25 +92,40 @@ class Dataset:
         """The sub-data-set of the given episode positions (0-based, in file order)."""
         slices = self.episode_slices
         idx = np.concatenate([np.arange(slices[i].start, slices[i].stop) for i in indices]) if len(indices) else np.zeros(0, int)
+        info = self.info
+        if "episode_origin" in info:  # a bootstrap's: its episodes' original positions follow them
+            info = {**info, "episode_origin": [info["episode_origin"][i] for i in indices]}
         return dataclasses.replace(
             self, states=self.states[idx], controls=self.controls[idx],
-            next_states=self.next_states[idx], episode_ids=self.episode_ids[idx],
+            next_states=self.next_states[idx], episode_ids=self.episode_ids[idx], info=info,
         )
 
+    def bootstrap_episodes(self, seed: int) -> "Dataset":
+        """A bootstrap of the episodes: as many as there are, drawn with replacement (seed ``seed``). Its
+        ``info["episode_origin"]`` names each episode's original position, so that :meth:`split` keeps
+        the copies of one episode in one part (none is trained on and held out at once)."""
+        origin = np.asarray(self.info.get("episode_origin", np.arange(self.num_episodes)))
+        picked = np.sort(np.random.default_rng([seed, 0xB007]).integers(0, self.num_episodes, self.num_episodes))
+        out = self.select_episodes(picked)
+        # select_episodes keeps the ids, so that copies share one; number them apart again
+        ids = np.repeat(np.arange(len(picked)), [s.stop - s.start for s in (self.episode_slices[i] for i in picked)])
+        return dataclasses.replace(out, episode_ids=ids, info={**self.info, "episode_origin": origin[picked].tolist(),
+                                                              "bootstrap_seed": int(seed)})
+
     def split(self, fractions=(0.7, 0.15, 0.15), seed: int = 0) -> tuple["Dataset", "Dataset", "Dataset"]:
-        """Split by episode (never by transition) into train, validation and test sets."""
-        e = self.num_episodes
+        """Split by episode (never by transition) into train, validation and test sets; the copies of one
+        episode in a bootstrap (:meth:`bootstrap_episodes`) fall in one part."""
+        origin = np.asarray(self.info.get("episode_origin", np.arange(self.num_episodes)))
+        groups, group_of = np.unique(origin, return_inverse=True)
+        e = len(groups)
         if e < 3:
             raise InputError("dataset", "episode_ids", f"need at least 3 episodes to split, got {e}")
         order = np.random.default_rng(seed).permutation(e)
         n_val = max(1, int(round(fractions[1] * e)))
         n_test = max(1, int(round(fractions[2] * e)))
         n_train = e - n_val - n_test
-        return (
-            self.select_episodes(np.sort(order[:n_train])),
-            self.select_episodes(np.sort(order[n_train : n_train + n_val])),
-            self.select_episodes(np.sort(order[n_train + n_val :])),
-        )
+        parts = (order[:n_train], order[n_train : n_train + n_val], order[n_train + n_val :])
+        return tuple(self.select_episodes(np.flatnonzero(np.isin(group_of, part))) for part in parts)  # type: ignore[return-value]
 
     # --- checks -------------------------------------------------------------------------------
     def box_report(self, system) -> dict[str, Any]:

@@ -23,7 +23,7 @@ from ..data import Dataset
 from ..dynamics import DTYPE, DynamicsConfig, family_configs
 from ..equilibrium import data_view
 from ..evaluation import Criterion, evaluate, rollout
-from ..methods import CONTRACTION, PolicyMethod
+from ..methods import CONTRACTION, NO_CONTRACTION, PolicyMethod
 from ..mpc import MPCController
 from ..results import FamilyRow, MethodResult, Robustness, Skipped, SystemResult
 from ..contraction import PolicyConfig
@@ -381,13 +381,20 @@ def summary_job(ref, config_json, folder, force, results: dict[str, Any], tag: s
               else None)
     figures = system_figures(run.figures, system, curves, model_family, traces,
                              Criterion.from_json(core.criterion), robustness=robust, nominal=methods)
+    start_tests: tuple = ()
+    if CONTRACTION.name in curves and NO_CONTRACTION.name in curves:
+        from ..paired import start_claims
+
+        start_tests = tuple(start_claims(curves[CONTRACTION.name], curves[NO_CONTRACTION.name],
+                                         Criterion.from_json(core.criterion).ratio, seed=config.seed))
     return SystemResult(
         system=name, settings={**system.describe(), "tracking": config.tracking_of(name)},
         data={"episodes": ds.num_episodes, "transitions": len(ds),
               **{k: v for k, v in ds.info.items() if k not in ("generator_settings", "system_card")}},
         dynamics=core.dynamics, equilibrium=core.equilibrium, criterion=core.criterion, evaluated_on=core.evaluated_on,
         has_true_dynamics=bool(system.has_true_dynamics), methods=methods, model_family=model_family,
-        figures=figures, notes=[], timings_s=timings, skipped=tuple(skipped), robustness=robust)
+        figures=figures, notes=[], timings_s=timings, skipped=tuple(skipped), robustness=robust,
+        start_tests=start_tests)
 
 
 def system_jobs(ref, config: StudyConfig, folder: Path, force: bool, *, spec=None, given=None,

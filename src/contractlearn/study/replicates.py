@@ -48,24 +48,28 @@ def run_replicates(systems: list, config: StudyConfig, out: Path, seeds: int, *,
 
     out = Path(out)
     chosen = tuple(range(config.seed, config.seed + seeds))
-    force, dataset, spec = kwargs.get("force", False), kwargs.get("dataset"), kwargs.get("spec")
+    force, given, spec = kwargs.get("force", False), kwargs.get("dataset"), kwargs.get("spec")
+    resample = kwargs.get("resample_data", True) and given is not None and seeds > 1
+    # a given data set is one draw of the robot's episodes: each seed gets its own bootstrap of them, so
+    # that the tests across seeds see the data's variation too, not only training's
+    data_of = {s: given.bootstrap_episodes(s) if resample else given for s in chosen}
     if seeds > 1 and not force:
-        _train_seeds_together(systems, config, out, chosen, dataset, spec)
+        _train_seeds_together(systems, config, out, chosen, data_of, spec)
     # one job graph for every replicate, so that one replicate's CQL runs beside another's evaluations
     # instead of each replicate waiting on its own
     results: dict[str, Any] = {}
-    plans = [plan_study(systems, config.replace(seed=s), out / f"seed_{s}", force=force, dataset=dataset, spec=spec,
+    plans = [plan_study(systems, config.replace(seed=s), out / f"seed_{s}", force=force, dataset=data_of[s], spec=spec,
                         tag=f"seed {s}: " if seeds > 1 else "", results=results) for s in chosen]
-    runner = study_executor(systems, dataset=dataset, executor=kwargs.get("executor"), workers=kwargs.get("workers", 1))
+    runner = study_executor(systems, dataset=given, executor=kwargs.get("executor"), workers=kwargs.get("workers", 1))
     replicates = dict(zip(chosen, run_plans(plans, runner, results, progress_fn)))
     names = list(replicates[chosen[0]].systems)
     claims = {n: seed_claims([replicates[s].systems[n] for s in chosen]) for n in names}
     result = ReplicatedStudy(chosen, replicates, claims)
     write_json(out / "seeds.json", result.to_json())
     lines = [f"# contractlearn study: {seeds} seeds", "",
-             f"Seeds {', '.join(map(str, chosen))}, each a full replicate (its own data, dynamics, policies and "
-             "baselines) in `seed_S/`, with its own report. The claims below pair the two policies seed by "
-             "seed (docs/results.md, contractlearn.seed_tests).", ""]
+             f"Seeds {', '.join(map(str, chosen))}, each a full replicate in `seed_S/` (its own {data_text(given, resample)}, "
+             "dynamics, policies and baselines), with its own report. The claims below pair the two policies seed "
+             "by seed (docs/results.md, contractlearn.seed_tests).", ""]
     for n, tests in claims.items():
         lines += claims_table(n, tests)
     lines += ["Replicates: " + ", ".join(f"[seed {s}](seed_{s}/report.md)" for s in chosen), ""]
@@ -73,7 +77,16 @@ def run_replicates(systems: list, config: StudyConfig, out: Path, seeds: int, *,
     return result
 
 
-def _train_seeds_together(systems: list, config: StudyConfig, out: Path, seeds: tuple[int, ...], dataset,
+def data_text(given, resample: bool) -> str:
+    """What each replicate's data are, for the report."""
+    if given is None:
+        return "data, generated from its seed"
+    if resample:
+        return f"bootstrap of the {given.num_episodes} given episodes, drawn with its seed"
+    return "copy of the same given data (resampling turned off: the seeds differ in training only)"
+
+
+def _train_seeds_together(systems: list, config: StudyConfig, out: Path, seeds: tuple[int, ...], data_of: dict,
                              spec) -> None:
     from ..systems import make_system
     from .folder import RunFolder
@@ -82,14 +95,14 @@ def _train_seeds_together(systems: list, config: StudyConfig, out: Path, seeds: 
 
     for item in systems:
         system = make_system(item) if isinstance(item, str) else item
-        ref = item if isinstance(item, str) and dataset is None else system
+        ref = item if isinstance(item, str) and data_of[seeds[0]] is None else system
         folders = []
         for s in seeds:
             cfg = config.replace(seed=s)
             folder = RunFolder(out / f"seed_{s}" / system.name)
             written = folder.write_system(spec if spec is not None else (item if isinstance(item, str) else None),
                                           system)
-            data_job(ref, cfg.to_json(), str(folder.path), False, written, dataset)
+            data_job(ref, cfg.to_json(), str(folder.path), False, written, data_of[s])
             folders.append((cfg, folder))
         stages = [dynamics_stages(system, cfg, folder) for cfg, folder in folders]
         for i in range(len(stages[0])):
