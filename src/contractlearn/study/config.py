@@ -100,9 +100,12 @@ class StudyConfig(FrozenConfig):
 
     @classmethod
     def smoke(cls, seed: int = 0) -> "StudyConfig":
-        """A tiny study for tests: exercises every stage in about a minute, results meaningless."""
+        """A tiny study for tests: exercises every stage in about a minute, results meaningless. Of the
+        policies it trains the paper loss, the rate variant and the paper's ablation (the tracking-only
+        policy is one more policy stage, and a test's minute)."""
         return cls(episodes=6, dynamics_steps=100, policy_steps=20, family_size=2, n_starts=16, cql_steps=20,
-                   bc_steps=20, mpc=MPCConfig(horizon=5, max_iter=1), scenarios=(), seed=seed)
+                   bc_steps=20, mpc=MPCConfig(horizon=5, max_iter=1), scenarios=(), seed=seed,
+                   methods=(registry.CONTRACTION.name, registry.CONTRACTION_RATE.name, registry.NO_CONTRACTION.name))
 
     @classmethod
     def quick(cls, seed: int = 0) -> "StudyConfig":
