@@ -31,7 +31,7 @@ def reproduce(
                                                        "(default: all three; with --quick, mpc and bc)"),
     scenarios: Optional[str] = typer.Option(None, help="comma-separated perturbation scenarios: noise, shift, gain, "
                                                        "delay, wide, or none (default: all; with --quick, "
-                                                       "delay); see docs/robustness.md"),
+                                                       "none); see docs/robustness.md"),
     tracking: Optional[Tracking] = TRACKING,
     seed: int = typer.Option(0, help="seed of the data, the networks and the evaluation starts"),
     min_kept: float = MIN_KEPT,

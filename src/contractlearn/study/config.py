@@ -110,11 +110,12 @@ class StudyConfig(FrozenConfig):
     @classmethod
     def quick(cls, seed: int = 0) -> "StudyConfig":
         """A first look in about three minutes: less data and training, 64 starts, no rate variant and no
-        tracking-only policy, and MPC and BC the baselines. CQL learns nothing in the few steps such a
-        budget allows (0% stabilised after 20 or 60 steps), so a quick CQL row would read as a verdict on
-        CQL that no run supports; ``cql_steps`` is kept for ``--baselines mpc,bc,cql``. BC, a regression,
-        learns in 500 steps (docs/baselines.md)."""
+        tracking-only policy, no perturbation scenario, and MPC and BC the baselines. CQL learns nothing
+        in the few steps such a budget allows (0% stabilised after 20 or 60 steps), so a quick CQL row
+        would read as a verdict on CQL that no run supports; ``cql_steps`` is kept for ``--baselines
+        mpc,bc,cql``. BC, a regression, learns in 500 steps (docs/baselines.md). The scenarios (``--scenarios
+        delay`` puts one back) cost 20 s of its work, BC 8 s of its wall time."""
         return cls(episodes=24, data_max_iter=40, dynamics_steps=400, dynamics_batch=256, policy_steps=200,
                    policy_batch=256, policy_starts=16, family_size=2, family_shared_network=True, n_starts=64,
                    baselines=(registry.MPC.name, registry.BC.name), cql_steps=20, bc_steps=500,
-                   methods=(registry.CONTRACTION.name, registry.NO_CONTRACTION.name), scenarios=("delay",), seed=seed)
+                   methods=(registry.CONTRACTION.name, registry.NO_CONTRACTION.name), scenarios=(), seed=seed)
