@@ -139,7 +139,7 @@ def test_one_seed_gives_paired_statistics_over_its_starts_and_no_verdict():
     var = by["lower variance over starts (RMSE std)"]
     assert var.effect == "std b / std a = 1.2" and var.statistic == pytest.approx(np.log(1.2)) and var.p < 0.01
     stab = by["stabilises more starts"]
-    assert stab.p is None and "only a: 0, only b: 0" in stab.effect  # scaling both keeps each start's verdict
+    assert stab.p is None and "only a 0, only b 0" in stab.effect  # scaling both keeps each start's verdict
     result = dataclasses.replace(_system_result({"contraction": _method(1.0, 0.4, True),
                                                  "no_contraction": _method(1.2, 0.48, True)}), start_tests=tuple(tests))
     text = dict(claims(result))

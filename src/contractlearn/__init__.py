@@ -32,9 +32,9 @@ __version__ = "0.1.0"
 
 #: Each public name and the module that defines it; a name loads its module on first use.
 _API = {
-    "NoContraction": "contraction", "PaperLoss": "contraction", "PolicyConfig": "contraction", "PolicyObjective": "contraction",
-    "PolicyTrainingResult": "contraction", "RateLoss": "contraction", "RatioLoss": "contraction",
-    "TrackingOnly": "contraction", "contraction_rate": "contraction", "train_policy": "contraction",
+    "NoContraction": "contraction", "PaperLoss": "contraction", "PolicyConfig": "policy_training", "PolicyObjective": "contraction",
+    "PolicyTrainingResult": "policy_training", "RateLoss": "contraction", "RatioLoss": "contraction",
+    "TrackingOnly": "contraction", "contraction_rate": "contraction", "train_policy": "policy_training",
     "AbstractController": "controllers", "PolicyController": "controllers",
     "Dataset": "data",
     "DynamicsConfig": "dynamics", "DynamicsReport": "dynamics", "LearnedDynamics": "dynamics", "fit_dynamics": "dynamics",

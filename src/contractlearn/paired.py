@@ -121,7 +121,7 @@ def mcnemar_test(claim: str, stabilised_a: np.ndarray, stabilised_b: np.ndarray)
 
     a, b = np.asarray(stabilised_a, bool), np.asarray(stabilised_b, bool)
     only_a, only_b = int(np.sum(a & ~b)), int(np.sum(b & ~a))
-    effect = f"stabilised {a.mean():.0%} vs {b.mean():.0%} (only a: {only_a}, only b: {only_b})"
+    effect = f"starts only one stabilises: only a {only_a}, only b {only_b}"
     if only_a + only_b == 0:
         return StartTest(claim, "McNemar exact", None, None, effect, len(a))
     res = stats.binomtest(only_a, only_a + only_b, 0.5)

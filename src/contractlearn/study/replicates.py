@@ -90,7 +90,8 @@ def _train_seeds_together(systems: list, config: StudyConfig, out: Path, seeds: 
                              spec) -> None:
     from ..systems import make_system
     from .folder import RunFolder
-    from .jobs import data_job, dynamics_stages, planned_policies, policy_inputs
+    from .inputs import dynamics_stages, planned_policies, policy_inputs
+    from .jobs import data_job
     from .stages import Context, fit_together, train_together
 
     for item in systems:

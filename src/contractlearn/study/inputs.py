@@ -1,0 +1,75 @@
+"""What one system's policies train on: the learned models of the family (fitted or found), their
+data views (u_r estimated from each model) and the states of D; shared by the study's jobs and the
+batched training of seeds (:mod:`.replicates`)."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Sequence
+
+import numpy as np
+
+from ..contraction import PolicyConfig
+from ..data import Dataset
+from ..dynamics import DynamicsConfig, family_configs
+from ..equilibrium import data_view
+from ..methods import PolicyMethod
+from .config import StudyConfig
+from .folder import RunFolder
+from .stages import Context, DynamicsStage, PolicyStage
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyInputs:
+    """What the policies of one system train on: learned models of the family by member index, their
+    stage keys and data views (u_r estimated from each), and the states of D."""
+
+    ds: Dataset
+    data_key: str
+    models: dict[int, Any]
+    dyn_reports: dict[int, dict[str, Any]]
+    dyn_keys: dict[int, str]
+    views: dict[int, Any]
+    estimates: dict[int, Any]
+    states: np.ndarray
+
+    def stage(self, method: PolicyMethod, i: int, config: StudyConfig, run: RunFolder) -> PolicyStage:
+        sizes = {k: v for k, v in (("batch_size", config.policy_batch), ("n_starts", config.policy_starts)) if v}
+        cfg = PolicyConfig(objective=method.objective, steps=config.policy_steps, seed=config.seed,
+                           tracking=config.tracking_of(self.views[i].name), **sizes)
+        return PolicyStage(self.views[i], method, cfg, self.models[i], self.dyn_keys[i], self.states, run, i)
+
+
+def dynamics_stages(system, config: StudyConfig, run: RunFolder) -> list[DynamicsStage]:
+    """The stages of one system's learned models: model 0, and the rest of the graded family."""
+    ds, data_key = run.load_dataset(system), run.stage_key(run.data)
+    sizes = {"batch_size": config.dynamics_batch} if config.dynamics_batch else {}
+    base = DynamicsConfig(steps=config.dynamics_steps, seed=config.seed, **sizes)
+    n_models = config.family_size_of(system.name)
+    dyn_cfgs = family_configs(base, n_models, shared_network=config.family_shared_network) if n_models > 1 else [base]
+    return [DynamicsStage(system, ds, data_key, cfg, run, i, len(dyn_cfgs)) for i, cfg in enumerate(dyn_cfgs)]
+
+
+def policy_inputs(system, config: StudyConfig, ctx: Context, members: Sequence[int] | None = None, *,
+                  fitted: bool = False) -> PolicyInputs:
+    """Fit (or load) the family ``members`` of one system (all by default), and build the data views
+    the policies see. With ``fitted`` the members are ones another job has fitted: only loaded."""
+    dyn_stages = dynamics_stages(system, config, ctx.folder)
+    members = range(len(dyn_stages)) if members is None else members
+    ds, data_key, base = dyn_stages[0].ds, dyn_stages[0].data_key, dyn_stages[0].config
+    got = {i: dyn_stages[i].finished() if fitted else dyn_stages[i].get(ctx) for i in members}
+    models = {i: model for i, (model, _) in got.items()}
+    # what training and MPC see of the system: its card, and u_r estimated from each learned model
+    viewed = {i: data_view(system, model, seed=config.seed) for i, model in models.items()}
+    # the states of D: in dataset-only mode only the training episodes, since the evaluation starts are
+    # the first states of the held-out ones
+    states = ds.states if system.has_true_dynamics else ds.split(seed=base.split_seed)[0].states
+    return PolicyInputs(ds, data_key, models, {i: r for i, (_, r) in got.items()},
+                        {i: dyn_stages[i].key for i in members}, {i: v for i, (v, _) in viewed.items()},
+                        {i: e for i, (_, e) in viewed.items()}, states)
+
+
+def planned_policies(config: StudyConfig, n_models: int) -> list[tuple[PolicyMethod, int]]:
+    """Every (method, model index) whose policy the study trains."""
+    return [(m, 0) for m in config.policies] + [(m, i) for i in range(1, n_models) for m in config.policies
+                                                if m.in_family]
