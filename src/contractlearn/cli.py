@@ -173,7 +173,8 @@ def train(
     if not isinstance(chosen, PolicyMethod):
         raise typer.BadParameter(f"{chosen.name} needs no training; expected a policy method, bc or cql",
                                  param_hint="--method")
-    from .contraction import PolicyConfig, default_tracking, train_policy
+    from .contraction import default_tracking
+    from .policy_training import PolicyConfig, train_policy
     from .dynamics import LearnedDynamics
     from .policy import save_policy
 

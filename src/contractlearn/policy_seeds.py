@@ -11,8 +11,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .contraction import (PolicyConfig, PolicyTrainingResult, _chunk_runner, _initial_state, _optimiser,
-                          _step_function)
+from .policy_training import (PolicyConfig, PolicyTrainingResult, _chunk_runner, _initial_state, _optimiser,
+                              _step_function)
 from .dynamics import DTYPE, LearnedDynamics
 from .training import pad_runs, run_training, stack_runs
 

@@ -211,7 +211,7 @@ def _robustness_section(r: SystemResult) -> list[str]:
 
 def _budget_note(config) -> list[str]:
     """Say so, first, when a study ran on smaller budgets than the full study's (``--quick``, ``--smoke``)."""
-    from .contraction import PolicyConfig
+    from .policy_training import PolicyConfig
     from .dynamics import DynamicsConfig
 
     # None stands for the training config's own default: show the number

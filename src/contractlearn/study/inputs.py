@@ -9,7 +9,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..contraction import PolicyConfig
+from ..policy_training import PolicyConfig
 from ..data import Dataset
 from ..dynamics import DynamicsConfig, family_configs
 from ..equilibrium import data_view

@@ -25,7 +25,7 @@ from ..evaluation import Criterion, evaluate, rollout
 from ..methods import CONTRACTION, NO_CONTRACTION, PolicyMethod
 from ..mpc import MPCController
 from ..results import FamilyRow, MethodResult, Robustness, SystemResult
-from ..contraction import PolicyConfig
+from ..policy_training import PolicyConfig
 from ..scenarios import ProcessNoise, Scenario, disturbance_of, evaluate_scenario, scenarios_for
 from .config import StudyConfig
 from .executors import Job, emit

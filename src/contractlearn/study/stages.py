@@ -18,8 +18,8 @@ import jax
 import numpy as np
 
 from .._io import write_json, write_npz
-from ..contraction import (PolicyConfig, closed_loop, contraction_rates, contraction_terms, sample_ball,
-                           OPTIMISER, train_policy)
+from ..contraction import closed_loop, contraction_rates, contraction_terms, sample_ball
+from ..policy_training import OPTIMISER, PolicyConfig, train_policy
 from ..data import Dataset
 from ..data.generate import ILQRDataConfig, generate_dataset
 from ..dynamics import DTYPE, DynamicsConfig, LearnedDynamics, fit_dynamics
