@@ -40,7 +40,7 @@ SECTIONS = {
     "contractlearn.offline_rl": ["BCConfig", "CQLConfig", "train_offline", "save_offline", "load_offline",
                                  "OfflineController"],
     "contractlearn.policy_seeds": ["train_policies"],
-    "contractlearn.dynamics": ["fit_dynamics_seeds"],
+    "contractlearn.dynamics_seeds": ["fit_dynamics_seeds"],
     "contractlearn.results": ["StudyResult", "SystemResult", "MethodResult", "FamilyRow", "Skipped", "Robustness"],
 }
 OUT = Path(__file__).resolve().parents[1] / "docs" / "api.md"

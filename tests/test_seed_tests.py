@@ -164,7 +164,8 @@ def test_a_batch_of_dynamics_seeds_fits_each_as_alone_early_stopping_included():
     import jax
 
     from contractlearn.data import Dataset
-    from contractlearn.dynamics import DynamicsConfig, fit_dynamics, fit_dynamics_seeds
+    from contractlearn.dynamics import DynamicsConfig, fit_dynamics
+    from contractlearn.dynamics_seeds import fit_dynamics_seeds
 
     rng = np.random.default_rng(0)
     a, b = np.array([[1.0, 0.1], [-0.1, 0.95]]), np.array([[0.0], [0.1]])

@@ -211,9 +211,9 @@ def _batch_to_run(stages: list, ctx: Context, what: str) -> list:
 
 def fit_together(stages: list[DynamicsStage], ctx: Context, checkpoint_dir: Path | None = None) -> int:
     """The dynamics stages not yet done (one per seed: the same settings, each its own seed and data)
-    fitted as one batch of seeds (:func:`~contractlearn.dynamics.fit_dynamics_seeds`), each written as
+    fitted as one batch of seeds (:func:`~contractlearn.dynamics_seeds.fit_dynamics_seeds`), each written as
     its own stage would write it. Returns how many were fitted."""
-    from ..dynamics import fit_dynamics_seeds
+    from ..dynamics_seeds import fit_dynamics_seeds
 
     todo = _batch_to_run(stages, ctx, "dynamics")
     if not todo:
