@@ -63,8 +63,10 @@ def test_mdp_rewards_and_episode_ends():
 def test_short_fit_acts_inside_u_and_reloads_identically(tmp_path):
     import torch
 
-    from contractlearn.offline_rl import CQLConfig, OfflineController, load_offline, save_offline, train_offline
+    from contractlearn.offline_rl import (CQLConfig, OfflineController, load_offline, require_extra, save_offline,
+                                          train_offline)
 
+    require_extra()  # what every entry point calls first: it loads torch on one thread
     assert torch.get_num_threads() == 1
     ds, car = _tiny()
     cfg = CQLConfig(steps=200, batch_size=32, hidden=(32, 32), log_every=100)

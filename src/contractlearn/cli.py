@@ -154,11 +154,11 @@ def train(
     except InputError as exc:
         raise typer.BadParameter(exc.problem, param_hint=exc.source) from None
     if isinstance(chosen, OfflineRLMethod):
-        from .offline_rl import BCConfig, CQLConfig, require_extra, save_offline, train_offline
+        from .offline_rl import OfflineRLConfig, require_extra, save_offline, train_offline
 
         require_extra()  # a missing extra is reported before any work
         ds, sys_ = _load_dataset(data, system, accept_reference=accept_reference)
-        cfg = {"cql": CQLConfig, "bc": BCConfig}[chosen.algorithm](seed=seed, checkpoint_every=checkpoint_every)
+        cfg = OfflineRLConfig.member(chosen.algorithm)(seed=seed, checkpoint_every=checkpoint_every)
         if steps is not None:
             cfg = cfg.replace(steps=steps)
         out.mkdir(parents=True, exist_ok=True)

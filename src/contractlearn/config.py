@@ -122,6 +122,11 @@ class Strategy(FrozenConfig, metaclass=abc.ABCMeta):
             if "_members" in base.__dict__ and base is not Strategy:
                 base._members[cls.kind] = cls
 
+    @classmethod
+    def member(cls, kind: str) -> type:
+        """The member of this family that ``kind`` names (a ``KeyError`` for an unknown one)."""
+        return cls._members[kind]
+
     def to_json(self) -> dict[str, Any]:
         return {"kind": self.kind, **super().to_json()}
 

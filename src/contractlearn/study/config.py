@@ -81,10 +81,10 @@ class StudyConfig(FrozenConfig):
 
     def offline_config(self, method: OfflineRLMethod):
         """The d3rlpy settings of ``method`` in this study: its steps, and the study's seed."""
-        from ..offline_rl import BCConfig, CQLConfig
+        from ..offline_rl import OfflineRLConfig
 
-        cls, steps = {"cql": (CQLConfig, self.cql_steps), "bc": (BCConfig, self.bc_steps)}[method.algorithm]
-        return cls(steps=steps, seed=self.seed)
+        steps = {"cql": self.cql_steps, "bc": self.bc_steps}[method.algorithm]
+        return OfflineRLConfig.member(method.algorithm)(steps=steps, seed=self.seed)
 
     @property
     def baseline_methods(self) -> list:

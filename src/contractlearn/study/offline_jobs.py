@@ -4,6 +4,7 @@ evaluation in the summary, nominally and under every scenario, from the same sta
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from typing import Any
 
@@ -65,7 +66,9 @@ def evaluate_offline(system, config, ctx, ds, core, results: dict[str, Any], met
             skipped.append(out)
             continue
         folder = run.offline(method.name)
-        controller = lambda: OfflineController(load_offline(folder / method.name, system), system)  # noqa: E731
+        # loaded once, when first needed (a cached evaluation needs none); it holds no state between rollouts
+        controller = functools.cache(lambda folder=folder, name=method.name:
+                                     OfflineController(load_offline(folder / name, system), system))
         t = time.perf_counter()
 
         def go(controller=controller):
