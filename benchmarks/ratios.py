@@ -78,7 +78,7 @@ def jax_train_step(batch=1024, n=10, k=40, n_starts=64, repeats=20, drone=True):
     import jax.numpy as jnp
     import optax
 
-    from contractlearn.contraction import PolicyConfig, _trainable, _with_trainable, policy_losses
+    from contractlearn.policy_training import PolicyConfig, _trainable, _with_trainable, policy_losses
     from contractlearn.dynamics import DTYPE
     from contractlearn.scaling import StateScaling
 
@@ -130,7 +130,8 @@ def jax_train_parts(batch=1024, k=40, n_starts=64, repeats=10):
     import jax
     import jax.numpy as jnp
 
-    from contractlearn.contraction import _norm, _trainable, _with_trainable, closed_loop, contraction_terms, tracking_rollout
+    from contractlearn.contraction import _norm, closed_loop, contraction_terms, tracking_rollout
+    from contractlearn.policy_training import _trainable, _with_trainable
     from contractlearn.dynamics import DTYPE
     from contractlearn.scaling import StateScaling
 

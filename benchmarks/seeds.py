@@ -26,7 +26,7 @@ def _step_flops(system, model, states, config, k: int) -> float:
     import jax
     import jax.numpy as jnp
 
-    from contractlearn.contraction import _initial_state, _optimiser, _step_function
+    from contractlearn.policy_training import _initial_state, _optimiser, _step_function
     from contractlearn.dynamics import DTYPE
     from contractlearn.training import stack_runs
 

@@ -239,7 +239,7 @@ def test_each_network_is_clipped_by_its_own_gradient_norm():
     its first step, and through Adam's moments, the next)."""
     import optax
 
-    from contractlearn.contraction import PolicyConfig, _optimiser
+    from contractlearn.policy_training import PolicyConfig, _optimiser
 
     cfg = PolicyConfig(steps=10)
     opt = _optimiser(cfg)
@@ -277,7 +277,8 @@ def _double_integrator_batch(seed: int):
 def test_tracking_loss_is_the_final_or_the_mean_error_of_each_rollout():
     """L_tr, recomputed by hand from the k-step rollouts: the mean over Y of the scaled error after k
     steps (the paper's), or with ``tracking="mean"`` the mean over Y and the k steps."""
-    from contractlearn.contraction import PolicyConfig, RateLoss, policy_losses
+    from contractlearn.contraction import RateLoss
+    from contractlearn.policy_training import PolicyConfig, policy_losses
 
     b = _double_integrator_batch(4)
     model, scaling, policy, metric, xs, dz, z_ref = b.model, b.scaling, b.policy, b.metric, b.xs, b.dz, b.z_ref

@@ -332,8 +332,7 @@ class TrackingOnly(PolicyObjective):
 
 
 #: The training names, defined in :mod:`contractlearn.policy_training` and still importable from here.
-_TRAINING = ("PolicyConfig", "PolicyTrainingResult", "train_policy", "policy_losses", "OPTIMISER", "_chunk_runner",
-             "_initial_state", "_optimiser", "_step_function")
+_TRAINING = ("PolicyConfig", "PolicyTrainingResult", "train_policy", "policy_losses", "OPTIMISER")
 
 
 def __getattr__(name: str):

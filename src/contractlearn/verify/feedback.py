@@ -1,7 +1,7 @@
 """The verifier's feedback into training: where the bound on rho fails, train harder.
 
 :func:`verifier_focus` builds the ``refocus`` callback of
-:func:`contractlearn.contraction.train_policy`. Between training rounds it runs the branch and bound of
+:func:`contractlearn.policy_training.train_policy`. Between training rounds it runs the branch and bound of
 :mod:`.branch` on the learned closed loop over X0 for a short budget, and returns the centres of the
 boxes it could not verify: the falsified ones first (rho >= 1 at the centre, a counterexample), then the
 undecided ones, worst rho at the centre first. The next round adds the rate hinge at those points, beside
@@ -56,7 +56,7 @@ def focus_points(part, lo, hi, points: int, rng: np.random.Generator) -> np.ndar
 def verifier_focus(system, model, *, budget_s: float = 20.0, points: int = 256, taylor: bool = True,
                    beta: float = 0.999, seed: int = 0,
                    reports: list[FocusReport] | None = None) -> Callable[..., np.ndarray]:
-    """``refocus(policy, metric)`` for :func:`~contractlearn.contraction.train_policy`: ``points``
+    """``refocus(policy, metric)`` for :func:`~contractlearn.policy_training.train_policy`: ``points``
     centres (system units) of the boxes of X0 that ``budget_s`` of branch and bound on the learned
     closed loop leaves unverified. Each call's :class:`FocusReport` is appended to ``reports``."""
     rng = np.random.default_rng(seed)
