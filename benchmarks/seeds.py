@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 from . import ratios
+from .flops import flops
 from .stages import _Clock, _drone_data, _drone_model, _peak_mib
 
 ROOT = Path(__file__).resolve().parent
@@ -23,7 +24,6 @@ ROOT = Path(__file__).resolve().parent
 def _step_flops(system, model, states, config, k: int) -> float:
     """XLA's count of the floating-point operations of one (vmapped) optimiser step."""
     import equinox as eqx
-    import jax
     import jax.numpy as jnp
 
     from contractlearn.policy_training import _initial_state, _optimiser, _step_function
@@ -42,14 +42,12 @@ def _step_flops(system, model, states, config, k: int) -> float:
         step = eqx.filter_vmap(_step_function(system, config, opt, batch))
         args = (stack_runs([s for s, _ in starts]), stack_runs([model] * k), jnp.stack([data] * k),
                 jnp.full((k,), len(states)), jnp.stack([kl for _, kl in starts]))
-    dyn, static = eqx.partition(args, eqx.is_array)
-    pure = jax.jit(lambda d: eqx.filter(step(*eqx.combine(d, static)), eqx.is_array))
-    cost = pure.lower(dyn).compile().cost_analysis()
-    cost = cost[0] if isinstance(cost, list) else cost
-    return float(cost.get("flops", float("nan")))
+    # every iteration of the step's own loops (the k-step rollout, the chunked rates): XLA's cost
+    # analysis alone counts a loop's body once, which put the step at a seventh of the matmul limit
+    return flops(step, *args)
 
 
-def run(seeds: int, steps: int, loss: str, work: Path, folder: Path | None = None) -> dict:
+def run(seeds: int, steps: int, loss: str, work: Path, folder: Path | None = None, quick: bool = False) -> dict:
     from contractlearn.contraction import PolicyConfig, train_policy
     from contractlearn.policy_seeds import train_policies
     from contractlearn.methods import LOSSES
@@ -62,8 +60,9 @@ def run(seeds: int, steps: int, loss: str, work: Path, folder: Path | None = Non
         run_folder = RunFolder(folder)
         ds, model = run_folder.load_dataset(system), run_folder.load_dynamics(system)
     else:
-        ds, model = _drone_data(work, False), _drone_model(work, False)
-    cfg = PolicyConfig(objective=LOSSES[loss].objective, steps=steps, log_every=50, checkpoint_every=10**9)
+        ds, model = _drone_data(work, quick), _drone_model(work, quick)
+    cfg = PolicyConfig(objective=LOSSES[loss].objective, steps=steps, log_every=min(50, max(1, steps // 4)),
+                       checkpoint_every=10**9)
     peak = ratios.matmul_peak()["jax_flops_per_s"]
     out = {"command": f"python -m benchmarks.seeds --seeds {seeds} --steps {steps} --loss {loss}", "loss": loss,
            "steps": steps, "seeds": seeds, "matmul_peak_flops_per_s": peak, "runs": {}}
@@ -98,10 +97,13 @@ def main(argv=None) -> int:
     p.add_argument("--run", type=Path, default=None, help="a drone study's system folder (STUDY/drone): its data "
                                                          "and model 0 instead of the benchmark's own")
     p.add_argument("--out", type=Path, default=ROOT / "seeds.json")
+    p.add_argument("--quick", action="store_true", help="a check that it runs: 2 seeds, 20 steps, the quick drone")
     a = p.parse_args(argv)
+    if a.quick:
+        a.seeds, a.steps = 2, 20
     a.work.mkdir(parents=True, exist_ok=True)
     result = {"machine": __import__("benchmarks.__main__", fromlist=["machine"]).machine(),
-              "date": time.strftime("%Y-%m-%d %H:%M:%S"), **run(a.seeds, a.steps, a.loss, a.work, a.run)}
+              "date": time.strftime("%Y-%m-%d %H:%M:%S"), **run(a.seeds, a.steps, a.loss, a.work, a.run, a.quick)}
     from contractlearn._io import write_json
 
     write_json(a.out, result)

@@ -1,0 +1,46 @@
+"""The benchmarks' own arithmetic, and their ``--quick`` forms, so that none rots unnoticed."""
+
+import json
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from benchmarks.flops import flops  # noqa: E402
+
+
+def test_flops_count_every_iteration_of_a_scan_and_a_map():
+    # XLA's cost analysis alone counts a loop's body once; a chain of 40 (64 x 256) @ (256 x 256)
+    # matmuls is 40 * 2 * 64 * 256 * 256 FLOPs, plus the tanh's and the sum's few
+    w = jnp.full((256, 256), 0.01, jnp.float32)
+    x = jnp.ones((64, 256), jnp.float32)
+    chain = lambda x: jax.lax.scan(lambda c, _: (jnp.tanh(c @ w), None), x, None, length=40)[0].sum()  # noqa: E731
+    mapped = lambda x: jax.lax.map(lambda r: r @ w, x, batch_size=16).sum()  # noqa: E731
+    matmul = 2 * 64 * 256 * 256
+    original = jax.lax.scan
+    assert 40 * matmul <= flops(chain, x) <= 40 * matmul * 1.01
+    assert matmul <= flops(mapped, x) <= matmul * 1.01
+    # outside the counting, scans are left as they were: programs that run keep their loops
+    assert jax.lax.scan is original
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("module", ["step_profile", "seeds"])
+def test_benchmark_quick_form_runs_and_writes_its_numbers(module, tmp_path):
+    import importlib
+
+    bench = importlib.import_module(f"benchmarks.{module}")
+    out = tmp_path / "out.json"
+    assert bench.main(["--quick", "--work", str(tmp_path / "work"), "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    if module == "step_profile":
+        (loss,) = doc["losses"].values()
+        # the rollout's FLOPs are k steps of the closed loop, not one
+        rollout = loss["parts"]["tracking rollouts"]
+        assert rollout["ms"] > 0 and rollout["flops"] > 0.5 * loss["k"] * 2 * loss["n_starts"] * 256 * 256
+    else:
+        assert doc["ratio_batch_over_one_seed"] > 0
