@@ -145,15 +145,22 @@ def test_a_batch_of_seeds_trains_each_seed_as_it_would_train_alone():
 
 
 @pytest.mark.slow
-def test_replicated_smoke_study_trains_the_seeds_together(tmp_path):
+@pytest.mark.parametrize("batch_policies", [False, True])
+def test_replicated_smoke_study_fits_the_seeds_models_together(tmp_path, batch_policies):
     from contractlearn.study import StudyConfig, run_replicates
 
     cfg = StudyConfig.smoke().replace(baselines=(), family_systems=(), methods=("contraction", "no_contraction"))
-    result = run_replicates(["car"], cfg, tmp_path, 2)
+    result = run_replicates(["car"], cfg, tmp_path, 2, batch_policies=batch_policies)
     for s in (0, 1):
-        marker = json.loads((tmp_path / f"seed_{s}" / "car" / "policy_contraction_0" / "stage.json").read_text())
-        assert marker["trained_with_seeds"] == 2  # the replicate's study found it done and kept it
-        assert (tmp_path / f"seed_{s}" / "metrics.json").exists()
+        folder = tmp_path / f"seed_{s}" / "car"
+        # the replicate's study found the batch's model done and kept it
+        assert json.loads((folder / "dynamics_0" / "stage.json").read_text())["trained_with_seeds"] == 2
+        marker = json.loads((folder / "policy_contraction_0" / "stage.json").read_text())
+        # policies train in each replicate's own job unless asked to batch
+        assert marker.get("trained_with_seeds") == (2 if batch_policies else None)
+        timings = json.loads((tmp_path / f"seed_{s}" / "metrics.json").read_text())["timings_s"]
+        # each replicate's own span of the shared graph, not the graph's wall twice
+        assert 0 < timings["total"] <= timings["graph"]
         # one job graph: each replicate's timeline holds its own jobs, by their tagged names
         jobs = json.loads((tmp_path / f"seed_{s}" / "timeline.json").read_text())["jobs"]
         assert f"seed {s}: car summary" in jobs and all(k.startswith(f"seed {s}: ") for k in jobs)

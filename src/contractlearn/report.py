@@ -53,7 +53,10 @@ def write_report(out: Path, results: StudyResult, config, system_notes: dict[str
     for name, r in results.systems.items():
         lines += _system_section(name, r, system_notes.get(name, ""))
         lines += verified_section(Path(out) / name)
-    lines.append(f"Total wall time: {results.timings_s['total']:.0f} s.")
+    wall = results.timings_s
+    lines.append(f"Total wall time: {wall['total']:.0f} s" + (
+        f" (this replicate's jobs, from its first to its last; the replicates' graph took {wall['graph']:.0f} s)."
+        if "graph" in wall else "."))
     write_text(Path(out) / "report.md", "\n".join(lines) + "\n")
 
 

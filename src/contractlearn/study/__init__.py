@@ -111,7 +111,11 @@ def run_plans(plans: list[StudyPlan], executor: Executor, results: dict[str, Any
         own = {j.name for j in p.jobs}
         write_json(p.out / "timeline.json", {"workers": getattr(executor, "workers", 1),
                                               "jobs": {k: v for k, v in timeline.items() if k in own}})
-        result = StudyResult({n: results[f"{p.tag}{n} summary"] for n in p.notes}, {"total": elapsed})
+        timings = {"total": elapsed}
+        spans = [v for k, v in timeline.items() if k in own and "start_s" in v and "end_s" in v]
+        if len(plans) > 1 and spans:  # replicates share the graph: each its own span, and the graph's wall
+            timings = {"total": max(v["end_s"] for v in spans) - min(v["start_s"] for v in spans), "graph": elapsed}
+        result = StudyResult({n: results[f"{p.tag}{n} summary"] for n in p.notes}, timings)
         write_json(p.out / "metrics.json", result.to_json())
         write_report(p.out, result, p.config, p.notes)
         studies.append(result)

@@ -4,15 +4,19 @@ from its own seed), and the claims as paired tests across them (:mod:`contractle
 Replicate ``s`` is an ordinary study in ``OUT/seed_S`` with ``StudyConfig.seed = s``, cached and
 resumable as any other; ``OUT/seeds.json`` and ``OUT/report.md`` hold the tests across seeds.
 
-The seeds are a batch dimension of training. First each replicate's data are made (or found). Then,
-for each system and model of the family, the K seeds' dynamics models fit together
-(:func:`~contractlearn.study.stages.fit_together`); and for each policy method and model, the K seeds'
-policies train together (:func:`~contractlearn.study.stages.train_together`): each batch is vmapped in
-one jitted step, and each result is written into its replicate as that replicate's own stage would
-write it. The replicates' studies then run as one job graph (each job's name tagged with its seed):
-each finds its policies done and runs the rest, MPC, CQL, the evaluations and its report, beside the
-others' jobs. With ``force`` every replicate redoes every
-stage on its own, unbatched.
+First each replicate's data are made (or found). Then, for each system and model of the family, the K
+seeds' dynamics models fit together (:func:`~contractlearn.study.stages.fit_together`), vmapped in one
+jitted step, and each is written into its replicate as that replicate's own stage would write it.
+The replicates' studies then run as one job graph (each job's name tagged with its seed): each finds
+its models done and trains its policies, runs MPC, CQL, the evaluations and its report, beside the
+others' jobs.
+
+Policies are not batched by default (``batch_policies``). On this 2-core CPU a vmapped policy step
+cost more than the seeds' steps one after another (5 drone seeds: 273 ms a step against 38.8 ms for
+one), while two seeds in two workers side by side took 53 to 55 ms each: half the vmapped batch's
+time per seed (BENCHMARKS.md, "Seeds"). The dynamics batch costs what two workers would (20.0 against
+19.2 ms a seed-step), and saves the graph a stage per seed. With ``force`` every replicate redoes
+every stage on its own, unbatched.
 """
 
 from __future__ import annotations
@@ -42,8 +46,10 @@ class ReplicatedStudy:
 
 
 def run_replicates(systems: list, config: StudyConfig, out: Path, seeds: int, *,
-                   progress_fn: Callable | None = None, **kwargs) -> ReplicatedStudy:
-    """Run ``seeds`` replicates, seeds ``config.seed`` onwards, then test the claims across them."""
+                   progress_fn: Callable | None = None, batch_policies: bool = False, **kwargs) -> ReplicatedStudy:
+    """Run ``seeds`` replicates, seeds ``config.seed`` onwards, then test the claims across them;
+    ``batch_policies`` trains each policy method's seeds as one vmapped batch before the job graph
+    (see the module's docstring for why it is off)."""
     from . import plan_study, run_plans, study_executor
 
     out = Path(out)
@@ -54,7 +60,7 @@ def run_replicates(systems: list, config: StudyConfig, out: Path, seeds: int, *,
     # that the tests across seeds see the data's variation too, not only training's
     data_of = {s: given.bootstrap_episodes(s) if resample else given for s in chosen}
     if seeds > 1 and not force:
-        _train_seeds_together(systems, config, out, chosen, data_of, spec)
+        _train_seeds_together(systems, config, out, chosen, data_of, spec, batch_policies)
     # one job graph for every replicate, so that one replicate's CQL runs beside another's evaluations
     # instead of each replicate waiting on its own
     results: dict[str, Any] = {}
@@ -87,7 +93,7 @@ def data_text(given, resample: bool) -> str:
 
 
 def _train_seeds_together(systems: list, config: StudyConfig, out: Path, seeds: tuple[int, ...], data_of: dict,
-                             spec) -> None:
+                          spec, batch_policies: bool = False) -> None:
     from ..systems import make_system
     from .folder import RunFolder
     from .inputs import dynamics_stages, planned_policies, policy_inputs
@@ -109,6 +115,8 @@ def _train_seeds_together(systems: list, config: StudyConfig, out: Path, seeds: 
         for i in range(len(stages[0])):
             fit_together([per[i] for per in stages], Context(folders[0][1]),
                          checkpoint_dir=out / "batched" / system.name / f"dynamics_{i}")
+        if not batch_policies:
+            continue
         per_seed = [(cfg, folder, policy_inputs(system, cfg, Context(folder))) for cfg, folder in folders]
         for method, i in planned_policies(config, len(per_seed[0][2].models)):
             stages = [inputs.stage(method, i, cfg, folder) for cfg, folder, inputs in per_seed]
