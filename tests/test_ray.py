@@ -60,3 +60,58 @@ def test_a_study_on_ray_gives_the_local_executors_metrics(tmp_path):
     assert strip_times(on_ray) == strip_times(local)
     # the stage counts came back from the tasks: every stage, once
     assert seen[-1] == (4, 4)
+
+
+@pytest.mark.slow  # a two-node cluster and two replicated smoke studies (about two minutes)
+def test_replicates_on_a_two_node_ray_cluster_give_the_local_executors_metrics(tmp_path, monkeypatch):
+    """``reproduce --seeds 2 --executor ray --address ...`` on a cluster of two one-CPU nodes started
+    on this machine (``ray start --head``, then a second node joining it): the replicates' jobs spread
+    over both nodes, and every metric equals the local executor's."""
+    import secrets
+    import socket
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from contractlearn.study import run_replicates
+
+    ray_cli = str(Path(sys.executable).parent / "ray")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    address = f"127.0.0.1:{port}"
+    # Ray's token authentication: the cluster's own token, for its nodes and this driver
+    token = tmp_path / "ray_token"
+    token.write_text(secrets.token_hex(32))
+    monkeypatch.setenv("RAY_AUTH_TOKEN_PATH", str(token))
+    common = ["--num-cpus=1", "--disable-usage-stats", "--node-ip-address=127.0.0.1"]
+    config = StudyConfig.smoke().replace(family_systems=(), methods=("contraction", "no_contraction"),
+                                         baselines=(), scenarios=())
+    run_replicates(["car"], config, tmp_path / "local", 2, executor=ProcessExecutor(2))
+    try:
+        subprocess.run([ray_cli, "start", "--head", f"--port={port}", "--include-dashboard=false", *common],
+                       check=True, capture_output=True)
+        subprocess.run([ray_cli, "start", f"--address={address}", *common], check=True, capture_output=True)
+        ray.init(address=address, log_to_driver=False)
+        try:
+            alive = [n for n in ray.nodes() if n["Alive"]]
+            assert len(alive) == 2 and all(n["Resources"].get("CPU") == 1 for n in alive)
+            executor = RayExecutor(address=address)
+            run_replicates(["car"], config, tmp_path / "ray", 2, executor=executor)
+            assert executor.workers == 2
+        finally:
+            ray.shutdown()
+    finally:
+        subprocess.run([ray_cli, "stop", "--force"], capture_output=True)
+    spans = []  # the replicates' jobs, in seconds from the shared graph's start
+    for s in (0, 1):
+        local = json.loads((tmp_path / "local" / f"seed_{s}" / "metrics.json").read_text())
+        on_ray = json.loads((tmp_path / "ray" / f"seed_{s}" / "metrics.json").read_text())
+        assert strip_times(on_ray) == strip_times(local)
+        jobs = json.loads((tmp_path / "ray" / f"seed_{s}" / "timeline.json").read_text())["jobs"]
+        spans += [(v["start_s"], v["end_s"]) for k, v in jobs.items() if not k.endswith("summary")]
+    spans.sort()
+    # one CPU per node and one per task: two jobs at once ran on the two nodes
+    assert any(later[0] < earlier[1] for earlier, later in zip(spans, spans[1:]))
+    seeds = json.loads((tmp_path / "ray" / "seeds.json").read_text())
+    assert seeds["claims"] == json.loads((tmp_path / "local" / "seeds.json").read_text())["claims"]
