@@ -209,3 +209,22 @@ def test_the_same_difference_in_every_seed_is_untestable_not_a_finding():
     assert t.difference == pytest.approx(1 / 256) and t.interval == pytest.approx((1 / 256, 1 / 256))
     assert paired_test("x", a, a).verdict.startswith("untestable")
     assert json.dumps(t.to_json())
+
+
+def test_the_report_says_when_a_policy_fails_and_mpc_does_better():
+    from contractlearn.report import FALLBACK_BELOW, fallback_text
+
+    def result(c, nc, mpc):
+        r = _system(_m(0.5, stab=c), _m(0.5, stab=nc))
+        r.methods["mpc"] = _m(0.3, stab=mpc)
+        return r
+
+    text = " ".join(fallback_text(result(0.47, 0.0, 0.90)))
+    # both policies under 90%, MPC above both: each named with its fraction, and MPC's offered
+    assert "contraction (paper loss) 47%" in text and "no contraction (paper's ablation) 0%" in text
+    assert "stabilised 90%" in text and "MPCController.for_system" in text
+    # a policy at the threshold, or MPC no better, is not reported as failing
+    assert fallback_text(result(FALLBACK_BELOW, FALLBACK_BELOW, 1.0)) == []
+    assert fallback_text(result(0.5, 0.5, 0.5)) == []
+    only = " ".join(fallback_text(result(0.95, 0.2, 0.6)))
+    assert "ablation) 20%" in only and "paper loss" not in only

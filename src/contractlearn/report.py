@@ -144,6 +144,7 @@ def _system_section(name: str, r: SystemResult, note: str) -> list[str]:
                      f"{_num(s.converged_position_error_median)} | "
                      f"{_pct(s.rho_lt_1_fraction)} | {_pct(s.EC_neg_fraction)} |")
     lines.append("")
+    lines += fallback_text(r)
     if note:
         lines += [note, ""]
     if r.model_family:
@@ -210,6 +211,30 @@ def _robustness_section(r: SystemResult) -> list[str]:
                          f"{t['converged_median']:.3g} / {t['converged_max']:.3g} | {_pct(t['within_bound_fraction'])} |")
         lines.append("")
     return lines
+
+
+#: Below this stabilised fraction a policy is reported as failing where MPC does better.
+FALLBACK_BELOW = 0.9
+
+
+def fallback_text(r: SystemResult) -> list[str]:
+    """Say so when a trained policy stabilises under :data:`FALLBACK_BELOW` of the starts while MPC on the
+    same learned model stabilises more, and say what works."""
+    from .methods import REGISTRY, PolicyMethod
+
+    mpc = r.methods.get("mpc")
+    failing = [m for m, s in r.methods.items() if isinstance(REGISTRY.get(m), PolicyMethod)
+               and s.stabilized_fraction < FALLBACK_BELOW and mpc is not None
+               and mpc.stabilized_fraction > s.stabilized_fraction]
+    if not failing:
+        return []
+    which = ", ".join(f"{label(m)} {r.methods[m].stabilized_fraction:.0%}" for m in failing)
+    return [f"**Policies that fail here.** Stabilised on {r.evaluated_on}, under {FALLBACK_BELOW:.0%}: {which}; "
+            f"MPC on the same learned model stabilised {mpc.stabilized_fraction:.0%} of the same starts. The model "
+            "knows a way to x_r that these policies did not learn. What works today is MPC: "
+            "`contractlearn.MPCController.for_system(system, model)` runs it on the learned model from Python "
+            "(docs/baselines.md). `export` writes policies only; MPC needs an iLQR solve each step beside the "
+            "model.", ""]
 
 
 def _budget_note(config) -> list[str]:
