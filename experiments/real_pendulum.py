@@ -11,8 +11,14 @@ starts within 60 degrees of upright, at rest. The (cos, sin) policies read the s
 observations through :class:`contractlearn.circles.ObservationPolicy`.
 
     python experiments/real_pendulum.py --out runs/real_pendulum [--quick] [--tracking final] [--logging cos_sin]
+    python experiments/real_pendulum.py --robot swing_up --out runs/swing_up --logging cos_sin [--seed S]
 
 writes OUT/results.json and prints the table of docs/results.md.
+
+``--robot swing_up`` is the weaker actuator (1.7, tests/independent_sims.py): it holds the arm only
+within 19.9 degrees of upright, a third of X0's 60, so a policy must swing away and back. Its data are
+100 episodes of the PD-plus-noise law from X0 (about half end upright), and the evaluation runs 256
+starts from X0 with nonzero velocities (omega within +-1), by their initial angle.
 """
 
 from __future__ import annotations
@@ -33,8 +39,8 @@ import independent_sims as sim  # noqa: E402
 STARTS, STEPS, WITHIN = 256, 200, math.pi / 3
 
 
-def cards():
-    common = {"control_box": {"low": [-sim.MAX_TORQUE], "high": [sim.MAX_TORQUE]}, "u_ref": [0.0], "dt": sim.DT,
+def cards(max_torque=sim.MAX_TORQUE):
+    common = {"control_box": {"low": [-max_torque], "high": [max_torque]}, "u_ref": [0.0], "dt": sim.DT,
               "horizon": STEPS}
     speed = sim.MAX_SPEED + 0.5
     return {
@@ -66,6 +72,19 @@ def run_on_simulator(act, observe, seed=1):
     return float(np.mean(converged < 0.05))
 
 
+#: The swing-up robot's results by initial angle (degrees from upright)
+ANGLE_BINS = ((0, 20), (20, 34), (34, 46), (46, 61))
+
+
+def run_swing_up(act, observe):
+    """Fraction of :func:`sim.swing_up_starts` brought upright by ``act`` on the weak simulator, overall and
+    by initial angle (:data:`ANGLE_BINS`), with the simulator's own success criterion (:func:`sim.stabilised`)."""
+    th, om = sim.swing_up_starts(STARTS)
+    ok = sim.stabilised(lambda t, o: np.asarray(act(observe(t, o)), np.float64)[:, 0], th, om, STEPS)
+    deg = np.degrees(np.abs(th))
+    return {"all": float(ok.mean()), **{f"{a}-{b} deg": float(ok[(deg >= a) & (deg < b)].mean()) for a, b in ANGLE_BINS}}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("runs/real_pendulum"))
@@ -74,7 +93,11 @@ def main(argv=None):
     ap.add_argument("--tracking", choices=("final", "mean"), default=None,
                     help="passed to reproduce (default: reproduce's, the mean error on these cards' systems)")
     ap.add_argument("--logging", choices=("both", "cos_sin", "angle"), default="both", help="which logging to run")
+    ap.add_argument("--robot", choices=("strong", "swing_up"), default="strong",
+                    help="strong: the 4.5 actuator, which holds every start; swing_up: 1.7, which holds within 19.9 deg")
+    ap.add_argument("--seed", type=int, default=0, help="passed to reproduce: the training seed")
     args = ap.parse_args(argv)
+    swing = args.robot == "swing_up"
     args.out.mkdir(parents=True, exist_ok=True)
 
     import jax
@@ -83,12 +106,16 @@ def main(argv=None):
     from contractlearn.circles import ObservationPolicy
     from contractlearn.study import RunFolder
 
-    episodes = sim.torque_limited_pendulum(episodes=args.episodes, steps=STEPS, seed=0)
-    results = {"episodes": args.episodes, "ended_upright": float(np.mean(
+    episodes = (sim.swing_up_pendulum(episodes=100, steps=STEPS) if swing else
+                sim.torque_limited_pendulum(episodes=args.episodes, steps=STEPS, seed=0))
+    results = {"robot": args.robot, "episodes": len(episodes), "ended_upright": float(np.mean(
         [abs(sim._wrap(th[-1])) < 0.1 and abs(om[-1]) < 0.5 for th, om, _ in episodes]))}
     observe = {"cos_sin": lambda th, om: np.stack([np.cos(th), np.sin(th), om], 1),
                "angle": lambda th, om: np.stack([sim._wrap(th), om], 1)}
-    for logging, card in cards().items():
+    for logging, card in cards(sim.WEAK_TORQUE if swing else sim.MAX_TORQUE).items():
+        if swing:  # X0 of the swing-up robot: within 60 degrees, omega within +-1
+            card["initial_box"] = ({"low": [math.cos(sim.WITHIN), -math.sin(sim.WITHIN), -1.0], "high": [1.0, math.sin(sim.WITHIN), 1.0]}
+                                   if logging == "cos_sin" else {"low": [-sim.WITHIN, -1.0], "high": [sim.WITHIN, 1.0]})
         if args.logging not in ("both", logging):
             continue
         csv = sim.write_pendulum_csv(args.out / f"{logging}.csv", episodes, observation=logging)
@@ -96,7 +123,7 @@ def main(argv=None):
         study = args.out / f"study_{logging}"
         cmd = [sys.executable, "-m", "contractlearn.cli", "reproduce", "--data", str(csv), "--system",
                str(args.out / f"{logging}_card.json"), "--out", str(study), "--no-family", "--baselines", "mpc",
-               "--scenarios", "none"]
+               "--scenarios", "none", "--seed", str(args.seed)]
         cmd += (["--tracking", args.tracking] if args.tracking else []) + (["--quick"] if args.quick else [])
         print("$", " ".join(cmd), flush=True)
         subprocess.run(cmd, check=True)
@@ -114,14 +141,15 @@ def main(argv=None):
             policy, _, _ = folder.load_policy(method, system)
             deployed = ObservationPolicy(policy, system.observation) if system.observation else policy
             act = jax.jit(jax.vmap(deployed))
-            row["on_simulator"][method] = run_on_simulator(lambda o: act(jnp.asarray(o, jnp.float32)), observe[logging])
+            run = run_swing_up if swing else run_on_simulator
+            row["on_simulator"][method] = run(lambda o: act(jnp.asarray(o, jnp.float32)), observe[logging])
         results[logging] = row
         print(logging, json.dumps(row), flush=True)
     # the model on the raw (cos, sin, omega) observations, unconverted, for the test-MSE comparison
     from contractlearn.data import Dataset
     from contractlearn.dynamics import DynamicsConfig, fit_dynamics
 
-    if args.logging == "both":
+    if args.logging == "both" and not swing:
         steps = {"steps": 400} if args.quick else {}
         _, rep = fit_dynamics(Dataset.load(args.out / "cos_sin.csv"), config=DynamicsConfig(**steps))
         results["raw_cos_sin_test_mse"] = rep.test_mse
