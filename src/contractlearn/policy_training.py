@@ -61,6 +61,11 @@ class PolicyConfig(FrozenConfig):
     log_every: int = 100
     checkpoint_every: int = 500
     seed: int = 0
+    #: Weight of the teacher term (:mod:`contractlearn.teacher`): the mean squared difference, in units of
+    #: U's half-widths, between u(x) and a teacher's input at ``teacher_batch`` of its states per step.
+    #: 0 (the default) leaves the term out of the program; every objective gets it alike.
+    teacher_weight: float = 0.0
+    teacher_batch: int = 256
 
     def resolved(self, dt: float) -> "PolicyConfig":
         """These settings with every horizon in steps of ``dt``: what a training run records."""
@@ -149,7 +154,9 @@ def _step_function(system, config: PolicyConfig, opt, batch: int):
     x0_low = jnp.asarray(system.initial_box.low, DTYPE)
     x0_high = jnp.asarray(system.initial_box.high, DTYPE)
 
-    def step(st: _State, dynamics, data, n_data, kloop, focus=None):
+    u_half = jnp.asarray(system.control_box.half_width, DTYPE)
+
+    def step(st: _State, dynamics, data, n_data, kloop, focus=None, teacher=None):
         k = jax.random.fold_in(kloop, st.step)
         k1, k2, k3 = jax.random.split(k, 3)
         idx = jax.random.randint(k1, (batch,), 0, n_data)
@@ -164,9 +171,18 @@ def _step_function(system, config: PolicyConfig, opt, batch: int):
             unit = sample_ball(jax.random.fold_in(k, 2), (config.objective.region_points,), system.n, 1.0)
             x_region = metric_ball_points(st.metric, scaling, x_ref, x0_low, x0_high, unit)
 
+        x_teacher = u_teacher = None
+        if teacher is not None and config.teacher_weight:  # its own key, as for the focus set
+            pick = jax.random.randint(jax.random.fold_in(k, 3), (config.teacher_batch,), 0, teacher[0].shape[0])
+            x_teacher, u_teacher = teacher[0][pick], teacher[1][pick]
+
         def loss_of(trainable):
-            return policy_losses(_with_trainable(st.policy, st.metric, trainable), dynamics, scaling, z_ref,
-                                 data[idx], x0s, dz, config, x_focus, x_region)
+            params = _with_trainable(st.policy, st.metric, trainable)
+            loss, info = policy_losses(params, dynamics, scaling, z_ref, data[idx], x0s, dz, config, x_focus, x_region)
+            if x_teacher is None:
+                return loss, info
+            l_teacher = jnp.mean(jnp.sum(((jax.vmap(params[0])(x_teacher) - u_teacher) / u_half) ** 2, axis=-1))
+            return loss + config.teacher_weight * l_teacher, {**info, "L_teacher": l_teacher}
 
         trainable = _trainable(st.policy, st.metric)
         (loss, info), grads = eqx.filter_value_and_grad(loss_of, has_aux=True)(trainable)
@@ -211,6 +227,7 @@ def train_policy(
     progress: Callable[[int, int, dict[str, float]], None] | None = None,
     refocus: Callable[[Policy, ContractionMetric], np.ndarray] | None = None,
     refocus_every: int = 500,
+    teacher=None,
 ) -> PolicyTrainingResult:
     """Learn u (and Theta, when the objective uses a metric) on the frozen model ``dynamics``.
 
@@ -227,6 +244,9 @@ def train_policy(
     is rounded up to a whole number of ``log_every`` chunks. A checkpoint is written at the end of each round, and
     a resumed run recomputes the set from the checkpointed networks. The time spent in ``refocus``
     counts in ``train_time_s``, so that runs compare at equal time.
+
+    ``teacher``: a :class:`contractlearn.teacher.Teacher` (states and a teacher's inputs there, on the
+    learned model), pulled toward with ``config.teacher_weight``.
     """
     config = config.resolved(system.dt)
     if refocus is not None and not isinstance(config.objective, RateLoss):
@@ -249,11 +269,14 @@ def train_policy(
     checkpoint = Path(checkpoint_dir) / "policy_train" if checkpoint_dir is not None else None
     run_chunk = _chunk_function(step)
 
+    pulled = None if teacher is None else (jnp.asarray(teacher.states, DTYPE), jnp.asarray(teacher.controls, DTYPE))
+
     def train(state, focus, config_json, stop=None, checkpoint_every=config.checkpoint_every):
-        args = (dynamics, data, n_data, kloop) + (() if focus is None else (jnp.asarray(focus, DTYPE),))
+        args = (dynamics, data, n_data, kloop) + (() if focus is None and pulled is None else (
+            None if focus is None else jnp.asarray(focus, DTYPE),)) + (() if pulled is None else (pulled,))
         return run_training(state, lambda st, n: run_chunk(st, n, args), name="policy", config_json=config_json,
                             total=config.steps, inputs=(dynamics, data, system.initial_box.low,
-                                                        system.initial_box.high),
+                                                        system.initial_box.high) + (() if pulled is None else pulled),
                             chunk=config.log_every, checkpoint_every=checkpoint_every, checkpoint=checkpoint,
                             progress=progress, stop=stop, origin=origin,
                             diagnostics=None if metric is None else lambda st: {

@@ -1,0 +1,61 @@
+"""The teacher term of policy training and MPC's closed loops as its teacher (contractlearn.teacher)."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from contractlearn.contraction import NoContraction, PolicyConfig, train_policy
+from contractlearn.systems import define_system
+from contractlearn.teacher import Teacher, mpc_teacher
+
+A, B, K = np.array([[1.0, 0.1], [0.0, 1.0]]), np.array([[0.005], [0.1]]), np.array([[0.8, 1.2]])
+
+
+def _linear(x, u):  # in x's dtype: float32 in training, float64 under MPC
+    return jnp.asarray(A, x.dtype) @ x + jnp.asarray(B, x.dtype) @ u.astype(x.dtype)
+
+
+SYSTEM = define_system("di", _linear, discrete=True, state_box=([-2.0, -2.0], [2.0, 2.0]),
+                       control_box=([-4.0], [4.0]), x_ref=[0.0, 0.0], u_ref=[0.0], horizon=60)
+
+
+def _teacher(count=2000):
+    xs = np.random.default_rng(0).uniform(-1.0, 1.0, (count, 2))
+    return Teacher(xs, -xs @ K.T, 1.0)
+
+
+def _config(**kw):
+    # alpha 0: the ablation's L_tr weighs nothing, so the teacher term is the whole loss
+    settings = dict(objective=NoContraction(), alpha=0.0, k=2, n_starts=4, batch_size=64, policy_width=32,
+                    learning_rate=3e-3, steps=600, log_every=200)
+    return PolicyConfig(**{**settings, **kw})
+
+
+def test_the_teacher_term_alone_recovers_the_teachers_law():
+    states = np.random.default_rng(1).uniform(-1.0, 1.0, (200, 2))
+    res = train_policy(SYSTEM, _linear, states, _config(teacher_weight=1.0), teacher=_teacher())
+    xs = np.random.default_rng(2).uniform(-1.0, 1.0, (256, 2))
+    got = np.asarray(jax.vmap(res.policy)(jnp.asarray(xs, jnp.float32)))
+    rms = float(np.sqrt(np.mean((got - (-xs @ K.T)) ** 2)))
+    assert rms < 0.02 * 4.0, rms  # within 2% of U's half-width; the law's inputs span about +-2
+    assert "L_teacher" in res.log[-1] and res.log[-1]["L_teacher"] < 1e-3
+
+
+def test_a_teacher_weighted_zero_changes_nothing_to_the_bit():
+    states = np.random.default_rng(1).uniform(-1.0, 1.0, (200, 2))
+    cfg = _config(steps=40, log_every=20).replace(alpha=1.0)
+    alone = train_policy(SYSTEM, _linear, states, cfg)
+    taught = train_policy(SYSTEM, _linear, states, cfg, teacher=_teacher())
+    for a, b in zip(jax.tree.leaves(eqx.filter(alone.policy, eqx.is_array)),
+                    jax.tree.leaves(eqx.filter(taught.policy, eqx.is_array))):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_mpc_teaches_only_the_closed_loops_that_reach_x_ref():
+    teacher = mpc_teacher(SYSTEM, _linear, starts=8, horizon=60)
+    # MPC stabilises a controllable linear system from every start: every loop teaches, 60 states each
+    assert teacher.converged == 1.0 and teacher.states.shape == (8 * 60, 2) and teacher.controls.shape == (480, 1)
+    assert np.all(np.abs(teacher.controls) <= 4.0)
+    none = mpc_teacher(SYSTEM, _linear, starts=8, horizon=5, keep=1e-9)  # none arrives in 5 steps
+    assert none.converged == 0.0 and none.states.shape == (0, 2)
