@@ -63,10 +63,7 @@ def run_on_simulator(act, observe, seed=1):
     om = np.zeros(STARTS)
     err = []
     for _ in range(STEPS):
-        u = np.clip(np.asarray(act(observe(th, om)), np.float64)[:, 0], -sim.MAX_TORQUE, sim.MAX_TORQUE)
-        om = np.clip(om + (3 * sim.G / (2 * sim.LENGTH) * np.sin(th) + 3.0 / (sim.MASS * sim.LENGTH**2) * u) * sim.DT,
-                     -sim.MAX_SPEED, sim.MAX_SPEED)
-        th = th + om * sim.DT
+        th, om = sim.pendulum_step(th, om, np.asarray(act(observe(th, om)), np.float64)[:, 0])
         err.append(np.hypot(sim._wrap(th), om))
     converged = np.mean(np.stack(err)[-20:], axis=0)
     return float(np.mean(converged < 0.05))

@@ -272,8 +272,7 @@ def train_policy(
     pulled = None if teacher is None else (jnp.asarray(teacher.states, DTYPE), jnp.asarray(teacher.controls, DTYPE))
 
     def train(state, focus, config_json, stop=None, checkpoint_every=config.checkpoint_every):
-        args = (dynamics, data, n_data, kloop) + (() if focus is None and pulled is None else (
-            None if focus is None else jnp.asarray(focus, DTYPE),)) + (() if pulled is None else (pulled,))
+        args = (dynamics, data, n_data, kloop, None if focus is None else jnp.asarray(focus, DTYPE), pulled)
         return run_training(state, lambda st, n: run_chunk(st, n, args), name="policy", config_json=config_json,
                             total=config.steps, inputs=(dynamics, data, system.initial_box.low,
                                                         system.initial_box.high) + (() if pulled is None else pulled),
