@@ -1,13 +1,13 @@
 """Counterexample-guided training against the plain rate variant, on one system's run folder.
 
     python experiments/cegis.py --run STUDY/pendulum --policies contraction_rate:DIR contraction_cegis:DIR \
-        [--budget-s 60] [--out results.json]
+        [--boxes 20000] [--out results.json]
 
 Each DIR is a ``contractlearn train`` output folder (policy.eqx, policy.json, train.jsonl) trained on the
 run's data and model (time each `train` to compare at equal training time). For each: the share of 4096 uniform states of X0 where rho < 1
 on the learned and on the true closed loop (sampled); tracking on the true dynamics from the study's
 256 starts (stabilised share, mean RMSE, median converged error); and ``verify`` on the learned loop (the default
-bound, ``--budget-s`` of branch and bound and as much for the centred box): the verified share of X0, the largest
+bound, ``--boxes`` boxes of branch and bound): the verified share of X0, the largest
 verified box centred at x_r, the verified volume (the larger of the two, as a share of X0's) and the guaranteed
 starts. Writes one JSON file.
 """
@@ -23,7 +23,7 @@ if __name__ == "__main__":
     p = argparse.ArgumentParser()
     p.add_argument("--run", type=Path, required=True)
     p.add_argument("--policies", nargs="+", required=True, help="NAME:DIR pairs")
-    p.add_argument("--budget-s", type=float, default=60.0)
+    p.add_argument("--boxes", type=int, default=20_000)
     p.add_argument("--out", type=Path, default=Path("cegis.json"))
     p.add_argument("--no-verify", action="store_true", help="only the sampled rates and the tracking")
     a = p.parse_args()
@@ -64,8 +64,7 @@ if __name__ == "__main__":
             continue
         t0 = time.perf_counter()
         result, _ = verify_policy(system, model, pol, met, dynamics="learned",
-                                  config=VerifyConfig(budget_s=a.budget_s, centred_budget_s=a.budget_s,
-                                                      x0_ball_budget_s=0.0))
+                                  config=VerifyConfig(boxes=a.boxes, x0_ball=False))
         basin = result.guaranteed_starts
         # the verified volume, as a share of X0's: the verified leaves of the search, or the centred box
         # z_r +- s h verified whole (s^n of X0's volume), whichever is larger; both are verified sets
@@ -78,4 +77,4 @@ if __name__ == "__main__":
                    boxes=result.boxes, verify_s=time.perf_counter() - t0)
         rows[name] = row
         print(name, json.dumps(row), flush=True)
-    write_json(a.out, {"run": str(a.run), "budget_s": a.budget_s, "policies": rows})
+    write_json(a.out, {"run": str(a.run), "boxes": a.boxes, "policies": rows})

@@ -234,7 +234,7 @@ COMMANDS = {
     "convert": ["--data", "--out", "--to", "--system", "--dataset-id"],
     "fit-dynamics": ["--data", "--out", "--system", "--family", "--steps", "--checkpoint-every", "--seed"],
     "train": ["--method", "--loss", "--dynamics", "--data", "--out", "--system", "--steps", "--checkpoint-every", "--seed",
-              "--verifier-every", "--verifier-budget-s"],
+              "--verifier-every", "--verifier-boxes"],
     "certify": ["--run", "--policy", "--seed"],
     "export": ["--run", "--policy", "--format", "--out", "--system"],
     "reproduce": ["--system", "--data", "--out", "--baselines", "--seed"],

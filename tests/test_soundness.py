@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import contractlearn  # noqa: F401  (float64 on)
+from contractlearn import networks
 from contractlearn.verify import ClosedLoop, enclose, mean_value_rate_bound, rate_bound
 from contractlearn.verify.enclosure import F64
 from contractlearn.verify.taylor_model import taylor_models
@@ -77,6 +78,11 @@ FUNCTIONS = {
     "cos": jnp.cos,
     "sin(3x) cos(x)": lambda x: jnp.sin(3 * x) * jnp.cos(x),
     "silu": jax.nn.silu,
+    # the library's activations and their slopes, each call enclosed as one function (networks.py)
+    "networks.silu": lambda x: networks.silu(x),
+    "networks.tanh": lambda x: networks.tanh(x),
+    "d/dx networks.silu(2x - 1)": lambda x: jax.grad(lambda y: networks.silu(2.0 * y - 1.0))(x),
+    "d/dx networks.tanh(x^2)": lambda x: jax.grad(lambda y: networks.tanh(y * y))(x),
 }
 
 
@@ -130,6 +136,32 @@ def test_a_users_function_named_silu_is_enclosed_as_what_it_computes():
     _check_taylor_models(silu, boxes)
 
 
+def test_a_slope_is_enclosed_as_one_function_only_where_its_body_is_the_slope():
+    """The slope rules take a call as silu' or tanh' only where its jaxpr is, equation by equation, the
+    library's slope; a function named like it that computes something else is enclosed as what it
+    computes, and both hold at sampled points."""
+    from contractlearn.verify.ranges import same_computation
+
+    def silu_slope_body(x):  # the library's name, another body: s (1 + x s)
+        s = jax.nn.sigmoid(x)
+        return s * (1.0 + x * s)
+
+    def body(fn):
+        return jax.make_jaxpr(jax.jit(fn))(jnp.ones(3)).jaxpr.eqns[0].params["jaxpr"].jaxpr
+    assert same_computation(body(networks.silu_slope_body), networks.silu_slope_body)
+    assert same_computation(body(networks.tanh_slope_body), networks.tanh_slope_body)
+    assert not same_computation(body(silu_slope_body), networks.silu_slope_body)
+    assert not same_computation(body(networks.tanh_slope_body), networks.silu_slope_body)
+    # the rule is used: over [-0.5, 2] the library's silu' is enclosed as its exact range, silu' at the ends
+    e = enclose(lambda z: networks.silu_slope(z), jnp.asarray([0.75], F64), jnp.asarray([1.25], F64))
+    ends = np.asarray(networks.silu_slope_body(jnp.asarray([-0.5, 2.0], F64)))
+    assert float(e.lo[0]) == pytest.approx(ends[0], abs=1e-12) and float(e.hi[0]) == pytest.approx(ends[1], abs=1e-12)
+    boxes = [(-3.0, -1.0), (-0.5, 2.0), (1.0, 4.0)]
+    for fn in (jax.jit(silu_slope_body), networks.silu_slope, networks.tanh_slope):
+        _check_enclosures(fn, boxes)
+        _check_taylor_models(fn, boxes)
+
+
 def test_a_vector_over_a_scalar_and_the_derivative_of_log_are_enclosed():
     """A constant numerator of another shape than its denominator (jacfwd of log, a vector / scalar)."""
     c, r = jnp.asarray([1.5, 0.5], F64), jnp.asarray([0.2, 0.1], F64)
@@ -146,14 +178,16 @@ def test_a_vector_over_a_scalar_and_the_derivative_of_log_are_enclosed():
 
 @pytest.mark.parametrize("seed", range(6))
 def test_random_compositions_of_the_rules_hold_at_sampled_points(seed):
-    """Random networks of 2 inputs (6 of them): layers drawn from tanh, silu, sin, integer powers, reciprocals of a
-    shifted square and sums; their values and Jacobians are held by both interpreters at 400 points, and
+    """Random networks of 2 inputs (6 of them): layers drawn from tanh, silu (JAX's and the library's, whose
+    Jacobians call their slopes), sin, integer powers, reciprocals of a shifted square and sums; their values and Jacobians are held by both interpreters at 400 points, and
     each Taylor model holds the values within its remainder of its polynomial."""
     rng = np.random.default_rng(seed)
     widths = [2, *rng.integers(2, 5, size=2), 2]
     weights = [jnp.asarray(rng.normal(size=(b, a)) / np.sqrt(a), F64) for a, b in zip(widths, widths[1:])]
-    acts = [rng.choice(["tanh", "silu", "sin", "square", "cube", "recip", "inv2"]) for _ in weights]
-    table = {"tanh": jnp.tanh, "silu": jax.nn.silu, "sin": jnp.sin, "square": lambda x: x**2,
+    acts = [rng.choice(["tanh", "silu", "net_tanh", "net_silu", "sin", "square", "cube", "recip", "inv2"])
+            for _ in weights]
+    table = {"tanh": jnp.tanh, "silu": jax.nn.silu, "net_tanh": networks.tanh, "net_silu": networks.silu,
+             "sin": jnp.sin, "square": lambda x: x**2,
              "cube": lambda x: x**3, "recip": lambda x: 1.0 / (x**2 + 0.5), "inv2": lambda x: (x**2 + 1.0) ** -2}
 
     def fn(z):

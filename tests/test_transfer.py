@@ -143,8 +143,8 @@ def test_verify_reports_the_transfer_of_a_learned_loop_whose_model_is_off_by_a_c
     nxt = np.asarray(jax.vmap(step)(jnp.asarray(xs), jnp.asarray(us)))
     data = ModelErrorData.of(system, model, xs, us, nxt)
     result, _ = verify_policy(system, model, policy, metric, dynamics="learned", data=data,
-                              config=VerifyConfig(budget_s=3.0, centred_budget_s=3.0, x0_ball_budget_s=0.0,
-                                                  lyapunov_budget_s=0.0, starts=16))
+                              config=VerifyConfig(boxes=4000, centred_boxes=256, x0_ball=False, lyapunov=False,
+                                                  starts=16))
     tr, basin = result.transfer, result.guaranteed_starts
     assert tr is not None and tr["data_points"] > 10
     assert tr["lipschitz_model_error"]["sampled"] < 1e-9           # float64 rounding only
@@ -159,6 +159,6 @@ def test_verify_reports_the_transfer_of_a_learned_loop_whose_model_is_off_by_a_c
     assert result.to_json()["transfer"] == tr
     # the true loop: no transfer (nothing to carry over)
     true_result, _ = verify_policy(system, None, policy, metric, dynamics="true", data=data,
-                                   config=VerifyConfig(budget_s=1.0, centred_budget_s=1.0, x0_ball_budget_s=0.0,
-                                                       lyapunov_budget_s=0.0, starts=16))
+                                   config=VerifyConfig(boxes=1000, centred_boxes=128, x0_ball=False, lyapunov=False,
+                                                       starts=16))
     assert true_result.transfer is None

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 
 import jax
 import jax.numpy as jnp
@@ -212,6 +213,26 @@ def test_branch_and_bound_verifies_inside_and_falsifies_outside_the_contracting_
     assert 0.8 * edge < part.largest_centred(np.zeros(2)) <= edge + 1e-12
 
 
+def test_a_work_budget_gives_the_same_partition_whatever_the_clock_and_a_cap_that_binds_says_so():
+    """On the partly contracting map, a search of 301 bounded boxes splits 150 times (two children each)
+    whether its cap is a minute or an hour: the same leaves and verdicts, not cut short. A cap that ends
+    the search first reports it."""
+    loop, exact = _partly_contracting()
+    step = bounder(loop, exact)
+    lo, hi = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
+    runs = [search(step, lo, hi, SearchSettings(beta=0.95, boxes=301, budget_s=cap, batch=64)) for cap in (60.0, 3600.0)]
+    (a, ta), (b, tb) = runs
+    assert ta["bounded"] == tb["bounded"] == 301 and not ta["cut_short"] and not tb["cut_short"]
+    np.testing.assert_array_equal(a.lo[a.leaves], b.lo[b.leaves])
+    np.testing.assert_array_equal(a.verdict[a.leaves], b.verdict[b.leaves])
+    assert a.leaves.size == 151  # a binary tree of 301 nodes
+    _, tc = search(step, lo, hi, SearchSettings(beta=0.95, boxes=10**6, budget_s=1e-9, batch=64))
+    assert tc["cut_short"] and tc["bounded"] < 10**6
+    late = time.perf_counter() - 1.0  # a shared deadline already past caps the search as its own cap would
+    _, td = search(step, lo, hi, SearchSettings(beta=0.95, boxes=10**6, budget_s=60.0, deadline=late, batch=64))
+    assert td["cut_short"] and td["bounded"] == 1
+
+
 def test_partition_locates_states_and_measures_the_centred_box():
     part = Partition.root([0.0, 0.0], [4.0, 2.0])
     kids = part.split(np.array([0]), np.array([0]))           # x < 2 | x > 2
@@ -265,7 +286,7 @@ def test_verify_region_file_errors_name_the_file_and_field(tmp_path):
     assert _region("x0", system) is system.initial_box
 
 
-@pytest.mark.parametrize("name", ["tanh", "logistic", "silu", "sin", "cos", "exp", "log", "sqrt"])
+@pytest.mark.parametrize("name", ["tanh", "logistic", "silu", "silu_d", "tanh_d", "sin", "cos", "exp", "log", "sqrt"])
 def test_elementwise_ranges_contain_the_function_and_its_slope(name):
     """Each rule's range of phi and of phi' over [l, u] holds at 2001 points of every interval, and is
     tight: it is reached within the sampling resolution (silu's minimum at -1.278 included)."""
@@ -359,7 +380,7 @@ def test_verifier_focus_compiles_its_bound_once_for_every_round(caplog):
     system = make_system("car")
     model = LearnedDynamics(system.n, system.m, width=8, depth=1, key=jax.random.PRNGKey(0))
     reports = []
-    refocus = verifier_focus(system, model, budget_s=0.5, points=16, taylor=False, reports=reports)
+    refocus = verifier_focus(system, model, boxes=64, points=16, taylor=False, reports=reports)
     rounds = [(Policy(system, width=8, depth=1, key=jax.random.PRNGKey(k)),
                ContractionMetric(system, width=8, depth=1, key=jax.random.PRNGKey(10 + k))) for k in range(2)]
     caplog.set_level(logging.WARNING)
@@ -506,7 +527,7 @@ def test_the_largest_verified_ball_reaches_where_rho_stays_below_beta():
     beta = 0.9
     lo, hi = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
     settings = SearchSettings(beta=beta, budget_s=60.0, max_boxes=4000, batch=16)
-    radius, part = largest_verified_ball(bounder(loop, exact), loop, np.zeros(2), lo, hi, settings, 60.0)
+    radius, part = largest_verified_ball(bounder(loop, exact), loop, np.zeros(2), lo, hi, settings)
     best = np.sqrt(1.01) * np.sqrt((beta - 0.5) / 1.2)
     assert 0.85 * best < radius <= best + 1e-12
     assert np.all(np.isin(part.verdict[part.leaves], (VERIFIED, OUTSIDE)))
@@ -548,7 +569,7 @@ def test_verify_policy_on_a_linear_true_loop_verifies_the_region_and_guarantees_
     metric = ContractionMetric(system, constant=True, key=jax.random.PRNGKey(0))
     policy = Policy(system, key=jax.random.PRNGKey(1))
     result, part = verify_policy(system, None, policy, metric, dynamics="true",
-                                 config=VerifyConfig(budget_s=5.0, centred_budget_s=4.0, starts=16, taylor=False))
+                                 config=VerifyConfig(boxes=4000, centred_boxes=256, starts=16, taylor=False))
     theta = np.asarray(metric(jnp.zeros(2, jnp.float32)), np.float64)
     exact = np.linalg.svd(theta @ a @ np.linalg.pinv(theta), compute_uv=False)[0]  # the same A: X is a square
     assert result.verified_fraction == 1.0 and result.boxes == {"verified": 1, "falsified": 0, "undecided": 0}
@@ -697,7 +718,7 @@ def test_the_metric_ball_holding_x0_carries_the_guarantee_where_x0_is_not_forwar
     exact = np.linalg.svd(theta @ a @ np.linalg.pinv(theta), compute_uv=False)[0]
     assert exact < 0.9  # the metric's own rate, the same at every state
     result, _ = verify_policy(system, None, policy, metric, dynamics="true",
-                              config=VerifyConfig(budget_s=4.0, centred_budget_s=4.0, x0_ball_budget_s=6.0, starts=16))
+                              config=VerifyConfig(boxes=4000, centred_boxes=256, x0_ball_boxes=4000, starts=16))
     assert result.forward_invariant is False and result.invariant_set is None
     z = lambda x: np.asarray(metric.scaling.to_scaled(jnp.asarray(x, jnp.float64)), np.float64)  # noqa: E731
     corners = np.array([[x, y] for x in (0.0, 1.0) for y in (-0.3, 0.5)])
@@ -731,54 +752,6 @@ def test_metric_ball_points_fill_the_smallest_metric_ball_about_x_ref_that_holds
     assert np.mean(norms < 0.5 * radius) == pytest.approx(0.25, abs=0.03)  # uniform: (1/2)^2 of the area
 
 
-def test_taylor_model_orbit_is_the_exact_hull_for_a_linear_map_and_holds_a_nonlinear_orbit():
-    """x+ = A x: g^k of the box c +- r is the parallelotope A^k (c +- r), whose hull is A^k c +- |A^k| r,
-    at every k. For x+ = A x + 0.1 sin(x), 4000 sampled starts stay in their bounds for 30 steps."""
-    from contractlearn.verify.taylor_model import taylor_model_orbit
-    a = np.array([[0.6, 0.3], [-0.2, 0.5]])
-    c, r = jnp.array([0.3, -0.2]), jnp.array([0.05, 0.08])
-    lo, hi = jax.jit(lambda c, r: taylor_model_orbit(lambda z: jnp.asarray(a) @ z, c, r, 12))(c, r)
-    for k in range(13):
-        ak = np.linalg.matrix_power(a, k)
-        np.testing.assert_allclose(lo[k], ak @ c - np.abs(ak) @ r, atol=1e-12)
-        np.testing.assert_allclose(hi[k], ak @ c + np.abs(ak) @ r, atol=1e-12)
-    f = lambda z: jnp.asarray(a) @ z + 0.1 * jnp.sin(z)  # noqa: E731
-    lo, hi = jax.jit(lambda c, r: taylor_model_orbit(f, c, r, 30))(c, r)
-    pts = c + r * (2 * jax.random.uniform(jax.random.PRNGKey(0), (4000, 2), F64) - 1)
-    for k in range(31):
-        assert np.all(pts >= lo[k]) and np.all(pts <= hi[k])
-        pts = jax.vmap(f)(pts)
-    assert float(np.max(hi[30] - lo[30])) < 1e-5  # the orbit contracts, and so does its enclosure
-
-
-def test_reach_tubes_carry_every_start_of_x0_into_the_guaranteed_ball():
-    """The rotating contraction of the test above, with x_r near X0's corner, and the metric ball that holds
-    X0 not searched: the guaranteed ball lies inside X0 and is small, so only the tubes can carry X0. They
-    close for every cell, every sampled start of X0 lies in the ball after the steps they report, and it
-    does not yet one step earlier for some start (the linear orbit's hull is exact)."""
-    from contractlearn.verify.verify import VerifyConfig, verify_policy
-    system, step, a, metric, policy = _rotation_system()
-    x_ref = np.asarray(system.x_ref, np.float64)
-    result, _ = verify_policy(system, None, policy, metric, dynamics="true",
-                              config=VerifyConfig(budget_s=4.0, centred_budget_s=4.0, x0_ball_budget_s=0.0,
-                                                  lyapunov_budget_s=0.0, tube_budget_s=30.0, starts=16))
-    basin, tubes = result.guaranteed_starts, result.reach_tubes
-    assert not basin["contains_x0"] and result.x0_ball is None
-    assert tubes["holds_x0"] and tubes["closed_fraction"] == pytest.approx(1.0) and tubes["cells_open"] == 0
-    assert tubes["steps"] >= 1 and result.guarantee.startswith("every start in X0 reaches")
-    theta = np.asarray(metric(jnp.zeros(2, jnp.float32)), np.float64)
-    lt = np.linalg.cholesky(theta.T @ theta).T
-    zs = np.asarray(system.initial_box.sample(jax.random.PRNGKey(2), 4000), np.float64)
-    zs = np.concatenate([zs, np.array([[x, y] for x in (0.0, 1.0) for y in (-0.3, 0.5)])])
-    scaled = lambda x: np.asarray(metric.scaling.to_scaled(jnp.asarray(x, F64)), np.float64)  # noqa: E731
-    dist = lambda x: np.linalg.norm((scaled(x) - np.asarray(basin["centre"])) @ lt.T, axis=1)  # noqa: E731
-    for _ in range(tubes["steps"] - 1):
-        zs = (x_ref + (zs - x_ref) @ a.T)
-    assert np.max(dist(zs)) > basin["radius"]  # one step short, some start is still outside
-    zs = (x_ref + (zs - x_ref) @ a.T)
-    assert np.all(dist(zs) <= basin["radius"])
-
-
 def _cubic_system(x0_high: float):
     """x1+ = 0.5 x1 + 0.6 x1^3, x2+ = 0.4 x2: rho = 0.5 + 1.8 x1^2 in the identity metric, above 1 beyond
     |x1| = 0.527, yet every start with |x1| < sqrt(0.5 / 0.6) = 0.913 converges to 0 and every start beyond
@@ -795,49 +768,6 @@ def _cubic_system(x0_high: float):
     metric = ContractionMetric(system, constant=True, key=jax.random.PRNGKey(0))
     metric = eqx.tree_at(lambda m: m.mlp.layers[-1].bias, metric, jnp.zeros_like(metric.mlp.layers[-1].bias))
     return system, step, metric, Policy(system, key=jax.random.PRNGKey(1))
-
-
-def test_the_region_of_attraction_holds_x0_where_rho_exceeds_one_and_every_start_converges():
-    """X0 = [-0.8, 0.8] x [-0.5, 0.5] of the cubic map: rho reaches 1.65 at its edges, so no verified set holds
-    it, but every start converges. The attraction set proves it, and every sampled start lies in the
-    guaranteed ball after the steps it reports."""
-    from contractlearn.verify.verify import VerifyConfig, verify_policy
-    system, step, metric, policy = _cubic_system(0.8)
-    events = []
-    result, _ = verify_policy(system, None, policy, metric, dynamics="true",
-                              config=VerifyConfig(budget_s=3.0, centred_budget_s=3.0, x0_ball_budget_s=0.0,
-                                                  lyapunov_budget_s=0.0, reach_budget_s=30.0, starts=16),
-                              progress=events.append)
-    basin, att = result.guaranteed_starts, result.attraction
-    assert result.falsified_fraction > 0 and not basin["contains_x0"]
-    assert att["holds_x0"] and att["x0_fraction"] == pytest.approx(1.0) and att["steps"] >= 1
-    # the progress bar hears of the attraction search's rounds, the last one with all of X0
-    rounds = [e for e in events if e.get("stage") == "attraction"]
-    assert rounds and rounds[-1]["x0_fraction"] == pytest.approx(1.0) and rounds[-1]["leaves"] == att["leaves"]
-    assert result.guarantee.startswith("every start in X0 reaches")
-    xs = np.concatenate([np.asarray(system.initial_box.sample(jax.random.PRNGKey(2), 4000), np.float64),
-                         np.array([[x, y] for x in (-0.8, 0.8) for y in (-0.5, 0.5)])])
-    for _ in range(att["steps"]):
-        xs = np.asarray(jax.vmap(lambda x: step(x, None))(jnp.asarray(xs)))
-    z = np.asarray(metric.scaling.to_scaled(jnp.asarray(xs, F64)), np.float64)
-    # Theta = [0; w_lb I]: the E-norm is w_lb times the Euclidean norm of scaled states
-    e_dist = metric.w_lb * np.linalg.norm(z - np.asarray(basin["centre"]), axis=1)
-    assert np.all(e_dist <= basin["radius"])
-
-
-def test_the_region_of_attraction_never_holds_a_start_that_diverges():
-    """X0 = [-0.95, 0.95] x [-0.5, 0.5] holds starts beyond the unstable fixed points +-0.913: no proof may
-    cover it, whatever the budget."""
-    from contractlearn.verify.verify import VerifyConfig, verify_policy
-    system, _, metric, policy = _cubic_system(0.95)
-    result, _ = verify_policy(system, None, policy, metric, dynamics="true",
-                              config=VerifyConfig(budget_s=3.0, centred_budget_s=3.0, x0_ball_budget_s=0.0,
-                                                  lyapunov_budget_s=0.0, reach_budget_s=3.0, starts=16))
-    att = result.attraction
-    assert not att["holds_x0"] and att["x0_fraction"] < 1.0
-    # what is proven lies inside |x1| < 0.913: at most that share of X0
-    assert att["x0_fraction"] <= math.sqrt(0.5 / 0.6) / 0.95 + 1e-9
-    assert not result.guarantee.startswith("every start in X0")
 
 
 def _rotation_system():
@@ -869,8 +799,8 @@ def test_a_lyapunov_function_carries_x0_of_a_linear_loop_and_its_rate_is_no_bett
     from contractlearn.verify.verify import VerifyConfig, verify_policy
     system, step, a, metric, policy = _rotation_system()
     result, _ = verify_policy(system, None, policy, metric, dynamics="true",
-                              config=VerifyConfig(budget_s=4.0, centred_budget_s=4.0, x0_ball_budget_s=0.0,
-                                                  lyapunov_budget_s=20.0, starts=16))
+                              config=VerifyConfig(boxes=4000, centred_boxes=256, x0_ball=False,
+                                                  lyapunov_cells=20_000, starts=16))
     basin, cert = result.guaranteed_starts, result.lyapunov
     assert not basin["contains_x0"] and cert["holds"] and cert["cells"]["undecided"] == 0
     assert result.guarantee.startswith("every start in X0 converges") and "V(z)" in result.guarantee
@@ -896,8 +826,8 @@ def test_a_lyapunov_function_holds_x0_of_the_cubic_map_inside_its_converging_str
     from contractlearn.verify.verify import VerifyConfig, verify_policy
     system, step, metric, policy = _cubic_system(0.8)
     result, _ = verify_policy(system, None, policy, metric, dynamics="true",
-                              config=VerifyConfig(budget_s=3.0, centred_budget_s=3.0, x0_ball_budget_s=0.0,
-                                                  lyapunov_budget_s=30.0, starts=16))
+                              config=VerifyConfig(boxes=4000, centred_boxes=256, x0_ball=False,
+                                                  lyapunov_cells=20_000, starts=16))
     cert = result.lyapunov
     assert result.falsified_fraction > 0 and not result.guaranteed_starts["contains_x0"]
     assert cert["holds"] and result.guarantee.startswith("every start in X0 converges")
@@ -919,7 +849,7 @@ def test_no_lyapunov_function_is_proven_where_x0_holds_a_start_that_diverges():
     from contractlearn.verify.verify import VerifyConfig, verify_policy
     system, _, metric, policy = _cubic_system(0.95)
     result, _ = verify_policy(system, None, policy, metric, dynamics="true",
-                              config=VerifyConfig(budget_s=3.0, centred_budget_s=3.0, x0_ball_budget_s=0.0,
-                                                  lyapunov_budget_s=3.0, starts=16))
+                              config=VerifyConfig(boxes=4000, centred_boxes=256, x0_ball=False,
+                                                  lyapunov_cells=4000, starts=16))
     assert not result.lyapunov["holds"] and result.lyapunov["rate"] is None
     assert not result.guarantee.startswith("every start in X0")

@@ -137,8 +137,8 @@ def train(
     verifier_every: Optional[int] = typer.Option(
         None, min=1, help="with a rate method: every this many steps, run the verifier on the learned closed loop "
                           "over X0 and add the rate hinge at the centres of the boxes it could not verify"),
-    verifier_budget_s: float = typer.Option(20.0, min=0.0, help="with --verifier-every: seconds of branch and "
-                                                                "bound per round (its compile comes on top)"),
+    verifier_boxes: int = typer.Option(2048, min=1, help="with --verifier-every: boxes bounded per round (a work "
+                                                         "budget: the same rounds on any machine)"),
     config: Optional[Path] = typer.Option(None, help="a JSON object of the policy's settings (PolicyConfig's fields: "
                                           "lambda_, alpha, k, policy_width, metric_constant, ...; \"objective\": "
                                           "{\"margin\": ...} for the loss's own), such as a run's config.json; --steps "
@@ -209,13 +209,13 @@ def train(
     if verifier_every is not None:
         from .verify.feedback import verifier_focus
 
-        refocus = verifier_focus(view, model, budget_s=verifier_budget_s, seed=seed, reports=rounds)
+        refocus = verifier_focus(view, model, boxes=verifier_boxes, seed=seed, reports=rounds)
     with _progress() as bar:
         task = bar.add_task(f"{chosen.name} policy", total=cfg.steps, info="")
         res = train_policy(view, model, ds.states, cfg, checkpoint_dir=out,
                            progress=lambda s, t, i: bar.update(task, completed=s, info=_fmt(i)),
                            refocus=refocus, refocus_every=verifier_every or 500)
-    extra = {"verifier_every": verifier_every, "verifier_budget_s": verifier_budget_s} if refocus else {}
+    extra = {"verifier_every": verifier_every, "verifier_boxes": verifier_boxes} if refocus else {}
     save_policy(out / "policy", res.policy, res.metric, sys_, {"config": res.config.to_json(), "dynamics": str(dynamics),
                                                                **extra})
     if rounds:

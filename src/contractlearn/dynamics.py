@@ -28,10 +28,10 @@ from .checkpoint import rebuild, save_checkpoint
 from .config import FrozenConfig
 from .data import Dataset
 from .errors import InputError
-from .networks import mlp
+from .networks import mlp, silu
 from .training import run_training
 
-ACTIVATIONS = {"silu": jax.nn.silu, "tanh": jnp.tanh, "relu": jax.nn.relu}
+ACTIVATIONS = {"silu": silu, "tanh": jnp.tanh, "relu": jax.nn.relu}
 DTYPE = jnp.float32  # networks run in float32: about twice as fast as float64 here
 
 

@@ -18,6 +18,39 @@ import jax.numpy as jnp
 import numpy as np
 
 
+
+def silu_slope_body(x):
+    """silu'(x) = s (1 + x (1 - s)), s = logistic(x)."""
+    s = jax.nn.sigmoid(x)
+    return s * (1.0 + x * (1.0 - s))
+
+
+def tanh_slope_body(x):
+    """tanh'(x) = 1 - tanh(x)^2."""
+    return 1.0 - jnp.tanh(x) ** 2
+
+
+#: the slopes as called functions: ``verify`` encloses each call as one elementwise function, once
+#: ``verify.ranges.same_computation`` has found its body to be the one above
+silu_slope = jax.jit(silu_slope_body)
+tanh_slope = jax.jit(tanh_slope_body)
+
+
+@jax.custom_jvp
+def silu(x):
+    """x logistic(x), as ``jax.nn.silu``, whose derivative is :func:`silu_slope` times the tangent: the
+    Jacobian of a network with silu layers then holds one call of the slope a layer, which ``verify``
+    encloses as one function (as the product of its parts, a third-order Taylor remainder grows through
+    every multiplication)."""
+    return jax.nn.silu(x)
+
+
+@silu.defjvp
+def _silu_jvp(primals, tangents):
+    (x,), (t,) = primals, tangents
+    return silu(x), silu_slope(x) * t
+
+
 def mlp(in_size: int, out_size: int, width: int, depth: int, *, activation: Callable, key, dtype) -> eqx.nn.MLP:
     """An ``eqx.nn.MLP`` with equinox's default initialisation, drawn from a NumPy generator seeded by
     ``key`` (a JAX PRNG key): the same key gives the same weights."""
@@ -33,3 +66,15 @@ def mlp(in_size: int, out_size: int, width: int, depth: int, *, activation: Call
         return eqx.tree_at(lambda lin: (lin.weight, lin.bias), layer, (weight, bias))
 
     return eqx.tree_at(lambda net: net.layers, layout, tuple(draw(layer) for layer in layout.layers))
+
+
+@jax.custom_jvp
+def tanh(x):
+    """``jnp.tanh``, whose derivative is :data:`tanh_slope` times the tangent (see :func:`silu`)."""
+    return jnp.tanh(x)
+
+
+@tanh.defjvp
+def _tanh_jvp(primals, tangents):
+    (x,), (t,) = primals, tangents
+    return tanh(x), tanh_slope(x) * t

@@ -9,7 +9,7 @@ from jaxtyping import Array, Float, PRNGKeyArray
 
 from .checkpoint import rebuild, save_checkpoint
 from .dynamics import DTYPE
-from .networks import mlp
+from .networks import mlp, tanh
 from .scaling import StateScaling
 
 
@@ -38,7 +38,7 @@ class Policy(eqx.Module):
         self.v_ref = jnp.arctanh(jnp.clip((jnp.asarray(system.u_ref, DTYPE) - self.u_center) / self.u_half, -0.999, 0.999))
         self.exact_equilibrium = bool(exact_equilibrium)
         self.width, self.depth = int(width), int(depth)
-        self.mlp = mlp(system.n, system.m, width, depth, activation=jnp.tanh, key=key, dtype=DTYPE)
+        self.mlp = mlp(system.n, system.m, width, depth, activation=tanh, key=key, dtype=DTYPE)
         # start near u_ref: a zero last layer makes the initial policy the equilibrium input
         self.mlp = eqx.tree_at(lambda p: (p.layers[-1].weight, p.layers[-1].bias), self.mlp,
                                (self.mlp.layers[-1].weight * 0.01, jnp.zeros(system.m, DTYPE)))
@@ -80,7 +80,7 @@ class ContractionMetric(eqx.Module):
         # a constant metric is the bias of one linear layer (its input is held at zero)
         self.width, self.depth = (0, 0) if self.constant else (int(width), int(depth))
         self.scaling = StateScaling.from_box(system.state_box)
-        self.mlp = mlp(system.n, system.n * system.n, max(self.width, 1), self.depth, activation=jnp.tanh,
+        self.mlp = mlp(system.n, system.n * system.n, max(self.width, 1), self.depth, activation=tanh,
                        key=key, dtype=DTYPE)
 
     def state_mlp(self) -> eqx.nn.MLP:

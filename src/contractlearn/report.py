@@ -79,8 +79,6 @@ def verified_section(folder: Path) -> list[str]:
         starts = "none" if basin is None else ("all of X0" if holds_x0 else "all of the region" if basin["contains_region"]
                                                 else f"{basin.get('volume_fraction', float('nan')):.3g} / "
                                                      f"{basin['box_fraction']:.3g}")
-        if not holds_x0 and any((v.get(k) or {}).get("holds_x0") for k in ("attraction", "reach_tubes")):
-            starts = "all of X0 (they reach the ball)"
         if not holds_x0 and (v.get("lyapunov") or {}).get("holds"):
             starts = "all of X0 (a Lyapunov function carries them to the ball)"
         inv = v.get("invariant_set")

@@ -6,9 +6,7 @@
 * :mod:`.branch`: branch and bound over a region;
 * :mod:`.basin`: the ball of starts a verified box guarantees to converge;
 * :mod:`.invariance`: the forward-invariant union of verified boxes, and the starts it guarantees;
-* :mod:`.reach`: tubes of Taylor models over many steps that carry X0 into the guaranteed ball;
 * :mod:`.lyapunov`: a quadratic Lyapunov function, fitted on samples and proven to fall on a set holding X0;
-* :mod:`.attraction`: the cells of a partition proven, by short orbit bounds, to reach the guaranteed ball;
 * :mod:`.transfer`: what carries a learned-loop guarantee to the true system, from the model's error on data;
 * :mod:`.verify`: the command's driver and its typed result;
 * :mod:`.feedback`: the verifier's unverified boxes as a focus set for training.
@@ -17,14 +15,12 @@
 #: Each public name and its module; a name loads its module on first use, so that the command's options
 #: (:mod:`.command`) load without JAX.
 _API = {
-    "AttractionSet": "attraction", "attraction_set": "attraction",
     "Basin": "basin", "guaranteed_starts": "basin",
     "Partition": "branch", "SearchSettings": "branch", "bounder": "branch", "search": "branch",
     "Enclosure": "enclosure", "UnsupportedOperation": "enclosure", "enclose": "enclosure",
     "FocusReport": "feedback", "verifier_focus": "feedback",
     "InvariantSet": "invariance", "invariant_component": "invariance",
     "LyapunovCertificate": "lyapunov", "lyapunov_certificate": "lyapunov",
-    "ReachTubes": "reach", "close_tubes": "reach",
     "BoxBound": "rate", "ClosedLoop": "rate", "mean_value_rate_bound": "rate", "rate_bound": "rate",
     "taylor_rate_bound": "rate",
     "ModelErrorData": "transfer", "Transfer": "transfer", "transfer_terms": "transfer",

@@ -135,7 +135,7 @@ def meets_ball(lt: np.ndarray, z_ref, radius: float) -> Callable[[np.ndarray, np
     return keep
 
 
-def largest_verified_ball(step, loop: ClosedLoop, z_ref, lo, hi, settings, budget_s: float, steps: int = 12,
+def largest_verified_ball(step, loop: ClosedLoop, z_ref, lo, hi, settings, steps: int = 12,
                           lt: np.ndarray | None = None) -> tuple[float, Partition | None]:
     """The largest E-ball about ``z_ref`` inside ``[lo, hi]`` that branch and bound verifies whole (bisection
     on its radius, like the centred box), and its partition (the boxes meeting the ball verified, the
@@ -143,7 +143,7 @@ def largest_verified_ball(step, loop: ClosedLoop, z_ref, lo, hi, settings, budge
     lt = e_norm_factor(loop, z_ref) if lt is None else lt
     reach = np.linalg.norm(np.linalg.inv(lt), axis=1)
     z_ref = np.asarray(z_ref, np.float64)
-    each = dataclasses.replace(settings, budget_s=budget_s / steps, max_boxes=4096)
+    each = dataclasses.replace(settings, max_boxes=4096)  # each attempt: settings.boxes bounded at most
 
     def attempt(radius):
         part, _ = search(step, z_ref - radius * reach, z_ref + radius * reach, each, keep=meets_ball(lt, z_ref, radius))

@@ -137,7 +137,11 @@ class Partition:
 @dataclasses.dataclass(frozen=True)
 class SearchSettings:
     beta: float = 0.999          # verified means rho <= beta at every state of the box
-    budget_s: float = 600.0      # wall-clock budget of the search (not counting compilation)
+    #: the work budget: boxes bounded at most, so that the same search gives the same verdicts on any
+    #: machine; None: the clock alone ends the search
+    boxes: int | None = None
+    budget_s: float = 600.0      # wall-clock cap of the search (not counting compilation)
+    deadline: float | None = None  # and a cap shared with other searches: a time.perf_counter() value
     max_boxes: int = 2_000_000   # leaves at most
     batch: int = 64              # boxes bounded per compiled call (see VerifyConfig.batch)
     min_width: float = 1e-7      # boxes narrower than this (scaled) are not split further
@@ -166,20 +170,29 @@ def search(bound_batch: Callable, lo, hi, settings: SearchSettings,
     """Branch and bound over the box ``[lo, hi]`` (scaled), with the batch step of :func:`bounder`.
     ``keep(lo, hi)``: False for boxes that lie wholly outside the set to verify (a sound test); those
     become :data:`OUTSIDE`. ``stop(partition)``: True ends the search after a round (a counterexample
-    that settles the question). Returns the partition and timing counts."""
+    that settles the question). Returns the partition and counts: rounds, boxes bounded, seconds, and
+    ``cut_short``, True where the wall-clock cap, not the work budget, ended or cut a round."""
     part = Partition.root(lo, hi)
     batch = int(settings.batch)
 
     t0 = time.perf_counter()
+    if settings.deadline is not None:
+        settings = dataclasses.replace(settings, budget_s=min(settings.budget_s, max(settings.deadline - t0, 0.0)))
     todo = np.array([0])
     rounds = compile_s = 0.0
+    cut = [False]
+
+    def next_round():
+        children, by_clock = _next_round(part, settings, time.perf_counter() - t0 - compile_s)
+        cut[0] |= by_clock
+        return children
     while todo.size:
         if keep is not None:
             inside = np.asarray(keep(part.lo[todo], part.hi[todo]), bool)
             part.verdict[todo[~inside]] = OUTSIDE
             todo = todo[inside]
             if not todo.size:
-                todo = _next_round(part, settings, time.perf_counter() - t0 - compile_s)
+                todo = next_round()
                 continue
         c_all = 0.5 * (part.lo[todo] + part.hi[todo])
         r_all = 0.5 * (part.hi[todo] - part.lo[todo])
@@ -205,12 +218,12 @@ def search(bound_batch: Callable, lo, hi, settings: SearchSettings,
         rounds += 1
         elapsed = time.perf_counter() - t0 - compile_s
         if progress:
-            progress({"round": rounds, "boxes": int(part.leaves.size), "verified": part.fraction(VERIFIED),
-                      "elapsed_s": elapsed})
+            progress({"round": rounds, "boxes": int(part.leaves.size), "bounded": int(part.split_dim.size),
+                      "verified": part.fraction(VERIFIED), "elapsed_s": elapsed})
         part.rho_center[todo] = rho_c
-        todo = np.array([], int) if stop is not None and stop(part) else _next_round(part, settings, elapsed)
-    return part, {"rounds": int(rounds), "compile_s": float(compile_s),
-                  "search_s": float(time.perf_counter() - t0 - compile_s)}
+        todo = np.array([], int) if stop is not None and stop(part) else next_round()
+    return part, {"rounds": int(rounds), "bounded": int(part.split_dim.size), "compile_s": float(compile_s),
+                  "search_s": float(time.perf_counter() - t0 - compile_s), "cut_short": bool(cut[0])}
 
 
 def padded(rows: np.ndarray, batch: int) -> np.ndarray:
@@ -258,20 +271,25 @@ def largest_whole(attempt: Callable[[float], Partition | None], edge: float,
     return float(good), kept
 
 
-def _next_round(part: Partition, settings: SearchSettings, elapsed: float) -> np.ndarray:
-    """Split the open boxes the budget allows; their children (empty when the search is done)."""
+def _next_round(part: Partition, settings: SearchSettings, elapsed: float) -> tuple[np.ndarray, bool]:
+    """Split the open boxes the budgets allow: their children (empty when the search is done), and whether
+    the wall-clock cap, rather than the work budget, ended the search or cut this round."""
     leaves = part.leaves
     open_ = leaves[(part.verdict[leaves] != VERIFIED) & (part.verdict[leaves] != OUTSIDE)]
     open_ = open_[np.max(part.hi[open_] - part.lo[open_], axis=1) > settings.min_width]
     room = (settings.max_boxes - part.leaves.size)
-    if elapsed >= settings.budget_s or room <= 0 or open_.size == 0:
-        return np.array([], int)
+    bounded = part.split_dim.size  # every node of the tree has been bounded by now
+    work = room if settings.boxes is None else min(room, (settings.boxes - bounded) // 2)  # two children a split
+    if work <= 0 or open_.size == 0:
+        return np.array([], int), False
+    if elapsed >= settings.budget_s:
+        return np.array([], int), True
     # undecided boxes before falsified ones (whose counterexample is already known: splitting them
     # only finds the verified parts inside), and the largest first where the budget cannot split all
     key = np.lexsort((-part.volumes(open_), part.verdict[open_] == FALSIFIED))
-    # each child costs about what a box has cost so far: a round that cannot finish before the budget
-    # ends is cut to what can, so the search overruns its budget by one batch, not by a doubled round
-    bounded = part.split_dim.size  # every node of the tree has been bounded by now
-    affordable = int((settings.budget_s - elapsed) / (elapsed / bounded) / 2) if elapsed > 0 else room
-    chosen = open_[key[:max(1, min(room, affordable, open_.size))]]
-    return part.split(chosen, np.argmax(part.sensitivity[chosen], axis=1))
+    # each child costs about what a box has cost so far: a round that cannot finish before the cap is
+    # cut to what can, so the search overruns its cap by one batch, not by a doubled round
+    affordable = int((settings.budget_s - elapsed) / (elapsed / bounded) / 2) if elapsed > 0 else work
+    want = min(work, open_.size)
+    chosen = open_[key[:max(1, min(want, affordable))]]
+    return part.split(chosen, np.argmax(part.sensitivity[chosen], axis=1)), affordable < want

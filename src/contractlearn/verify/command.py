@@ -48,7 +48,10 @@ def verify(
     dynamics: Dynamics = typer.Option("learned", help="learned (the model's closed loop f'(x, u(x))) or true "
                                                   "(the system's own step, where the run has one)"),
     region: str = typer.Option("x0", help="x0, or BOX.json: {\"low\": [...], \"high\": [...]} in the system's units"),
-    budget_s: float = typer.Option(600.0, min=1.0, help="seconds of branch and bound (compilation not counted)"),
+    boxes: int = typer.Option(100_000, min=1, help="boxes bounded by the search over the region: the work budget, "
+                              "which decides the verdicts (the same on any machine)"),
+    budget_s: float = typer.Option(900.0, min=1.0, help="wall-clock cap for all the searches (compilation not "
+                                   "counted); the output names any search it cut short"),
     beta: float = typer.Option(0.999, min=0.0, max=1.0, help="verified means rho <= beta on the whole box; "
                                "a rate in (0, 1)"),
     batch: Optional[int] = typer.Option(None, min=1, help="boxes bounded per compiled call (default 64; 4 for the "
@@ -57,16 +60,11 @@ def verify(
                              "through the closed loop) or mean-value (interval Jacobians; docs/certificate.md)"),
     taylor: Optional[bool] = typer.Option(None, "--taylor/--no-taylor", help="with --form mean-value: also bound rho "
                                           "by the second-order form; default: on the learned loop only"),
-    x0_ball_budget_s: float = typer.Option(60.0, min=0.0, help="seconds for the metric ball about x_r that, "
-                                           "verified whole, guarantees every start in X0 (0: skip)"),
-    tube_budget_s: float = typer.Option(0.0, min=0.0, help="seconds for the reach tubes that carry X0 into the "
-                                        "guaranteed ball through verified boxes (0: skip)"),
-    reach_budget_s: float = typer.Option(0.0, min=0.0, help="seconds for the region of attraction: cells about "
-                                         "X0's trajectories proven by short orbit bounds to reach the guaranteed "
-                                         "ball (0: skip)"),
-    lyapunov_budget_s: float = typer.Option(120.0, min=0.0, help="seconds for the quadratic Lyapunov function, "
-                                            "fitted on sampled transitions and proven to fall on a set that holds "
-                                            "X0, down to the guaranteed ball (0: skip)"),
+    x0_ball: bool = typer.Option(True, "--x0-ball/--no-x0-ball", help="search the metric ball about x_r that, "
+                                 "verified whole, guarantees every start in X0"),
+    lyapunov: bool = typer.Option(True, "--lyapunov/--no-lyapunov", help="fit a quadratic Lyapunov function on "
+                                  "sampled transitions and prove it falls on a set that holds X0, down to the "
+                                  "guaranteed ball"),
 ):
     """Verify contraction soundly: bound rho over boxes of a region, split until verified or falsified."""
     import jax.numpy as jnp
@@ -91,21 +89,17 @@ def verify(
     box = _region(region, system)
     model = folder.load_dynamics(system)
     pol, met, _ = folder.load_policy(policy, system)
-    cfg = VerifyConfig(beta=beta, budget_s=budget_s, batch=batch, taylor=taylor, taylor_model=form == "taylor-model",
-                       x0_ball_budget_s=x0_ball_budget_s, tube_budget_s=tube_budget_s,
-                       reach_budget_s=reach_budget_s, lyapunov_budget_s=lyapunov_budget_s)
+    cfg = VerifyConfig(beta=beta, boxes=boxes, budget_s=budget_s, batch=batch, taylor=taylor,
+                       taylor_model=form == "taylor-model", x0_ball=x0_ball, lyapunov=lyapunov)
     with progress_bar() as bar:
-        task = bar.add_task(f"verify {policy} ({dynamics})", total=budget_s, info="compiling")
+        task = bar.add_task(f"verify {policy} ({dynamics})", total=boxes, info="compiling")
 
         def show(d):
             if d.get("stage") == "lyapunov":  # the main search's bar is full by then: say what runs
                 bar.update(task, info=f"Lyapunov function: {d['boxes']} cells, {d['elapsed_s']:.0f} s")
-            elif d.get("stage") == "attraction":
-                bar.update(task, info=f"region of attraction: {d['leaves']} cells, {d['x0_fraction']:.1%} of X0, "
-                                      f"{d['elapsed_s']:.0f} s")
             else:
-                bar.update(task, completed=min(d["elapsed_s"], budget_s),
-                           info=f"{d['boxes']} boxes, {d['verified']:.1%} verified")
+                bar.update(task, completed=min(d["bounded"], boxes),
+                           info=f"{d['boxes']} boxes, {d['verified']:.1%} verified, {d['elapsed_s']:.0f} s")
         data = None
         if dynamics == "learned":  # the model's error on the data: what carries the guarantee to the robot
             ds = folder.load_dataset(system)
@@ -148,16 +142,6 @@ def verify(
             ("proven to fall" if lyap["holds"] else "not proven") + f" (fitted rate {lyap['fitted_rate']:.3f}; "
             f"{cells['verified']} cells verified, {cells['undecided']} undecided, {cells['falsified']} falsified)")
             + f", {lyap['time_s']['total_s']:.0f} s")
-    tubes = result.reach_tubes
-    if tubes is not None:
-        console.print(f"reach tubes from X0 into the guaranteed ball: {tubes['closed_fraction']:.2%} of X0 closed "
-                      f"({tubes['cells_closed']} cells closed, {tubes['cells_open']} open; within {tubes['steps']} "
-                      f"steps; {tubes['bounded_boxes']} tube boxes bounded anew), {tubes['time_s']:.0f} s")
-    att = result.attraction
-    if att is not None:
-        console.print(f"region of attraction (cells proven to reach the guaranteed ball): {att['x0_fraction']:.2%} "
-                      f"of X0 ({att['leaves_good']} of {att['leaves']} cells, {att['orbit_steps']}-step orbit "
-                      f"bounds), {att['time_s']:.0f} s")
     if result.visited_in_verified is not None:
         console.print(f"true closed-loop states (starts in X0, every step) in verified boxes: "
                       f"{result.visited_in_verified:.1%}")
@@ -165,6 +149,9 @@ def verify(
     if tr is not None:
         console.print(f"to the true system ({tr['data_points']} data transitions in the verified ball of E-radius "
                       f"{tr['set_radius']:.3g}): {tr['verdict']}")
+    if result.cut_short:
+        console.print(f"[bold]the wall-clock cap ({budget_s:g} s) cut short {', '.join(result.cut_short)}[/bold]: "
+                      "those verdicts depend on this machine's speed; raise --budget-s for the work budget's")
     console.print(f"guarantee: {result.guarantee}" if result.guarantee else
                   "no guarantee: no verified box about x_r holds a ball of starts that provably converge "
                   "(docs/certificate.md)")

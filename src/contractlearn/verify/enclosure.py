@@ -31,11 +31,15 @@ import numpy as np
 from jax import lax
 from jax.extend import core as jcore
 
-from .ranges import ELEMENTWISE, is_silu, pow_range
+from ..networks import silu_slope_body, tanh_slope_body
+from .ranges import ELEMENTWISE, is_silu, pow_range, same_computation
 from .structural import STRUCTURAL, structural_rule
 from .values import F64, INF, Enclosure, Term, Tri, UnsupportedOperation, tri_logic, tri_of
 
 __all__ = ["ELEMENTWISE", "F64", "Enclosure", "Term", "UnsupportedOperation", "enclose"]
+
+#: calls with a rule of their own for differentiation: run as their primal body
+CUSTOM_CALLS = ("custom_jvp_call", "custom_vjp_call", "custom_vjp_call_jaxpr")
 
 
 class _Interpreter:
@@ -151,7 +155,10 @@ class _Interpreter:
             env[v] = x
         for eqn in jaxpr.eqns:
             ins = [read(v) for v in eqn.invars]
-            if not any(isinstance(x, (self.V, Tri)) for x in ins):
+            if not any(isinstance(x, (self.V, Tri)) for x in ins) and eqn.primitive.name in CUSTOM_CALLS:
+                closed = eqn.params.get("call_jaxpr") or eqn.params.get("fun_jaxpr")  # no params to bind again with
+                out = self.run(closed.jaxpr, closed.consts, ins)
+            elif not any(isinstance(x, (self.V, Tri)) for x in ins):
                 out = eqn.primitive.bind(*[self.const(x) for x in ins], **self._params(eqn))
             else:
                 out = self.rule(eqn, ins)
@@ -178,8 +185,12 @@ class _Interpreter:
             closed = params["jaxpr"]
             if len(ins) == 1 and isinstance(ins[0], self.V) and is_silu(closed.jaxpr):
                 return [self.elementwise("silu", ins[0])]
+            if len(ins) == 1 and isinstance(ins[0], self.V):
+                for slope, body in (("silu_d", silu_slope_body), ("tanh_d", tanh_slope_body)):
+                    if same_computation(closed.jaxpr, body):
+                        return [self.elementwise(slope, ins[0])]
             return self.run(closed.jaxpr, closed.consts, ins)
-        if name in ("custom_jvp_call", "custom_vjp_call", "custom_vjp_call_jaxpr"):
+        if name in CUSTOM_CALLS:
             closed = params.get("call_jaxpr") or params.get("fun_jaxpr")
             return self.run(closed.jaxpr, closed.consts, ins)
         if name == "scan":

@@ -10,7 +10,8 @@ training never touches the true dynamics.
 
 The networks enter the compiled bound as arguments, not constants, so the bound compiles once, in
 the first round (about 25 s for the second-order form on the double pendulum here), and each later
-round costs ``budget_s`` and the search's own overhead.
+round costs its ``boxes`` bounds (a work budget: the same rounds on any machine) and the search's own
+overhead, within a wall-clock cap of ``budget_s``.
 """
 
 from __future__ import annotations
@@ -53,12 +54,12 @@ def focus_points(part, lo, hi, points: int, rng: np.random.Generator) -> np.ndar
     return centres[np.arange(points) % len(centres)]
 
 
-def verifier_focus(system, model, *, budget_s: float = 20.0, points: int = 256, taylor: bool = True,
+def verifier_focus(system, model, *, boxes: int = 2048, budget_s: float = 120.0, points: int = 256, taylor: bool = True,
                    beta: float = 0.999, seed: int = 0,
                    reports: list[FocusReport] | None = None) -> Callable[..., np.ndarray]:
     """``refocus(policy, metric)`` for :func:`~contractlearn.policy_training.train_policy`: ``points``
-    centres (system units) of the boxes of X0 that ``budget_s`` of branch and bound on the learned
-    closed loop leaves unverified. Each call's :class:`FocusReport` is appended to ``reports``."""
+    centres (system units) of the boxes of X0 that branch and bound on the learned closed loop, ``boxes``
+    boxes bounded (``budget_s`` seconds at most), leaves unverified. Each call's :class:`FocusReport` is appended to ``reports``."""
     rng = np.random.default_rng(seed)
     region = system.initial_box
 
@@ -73,7 +74,7 @@ def verifier_focus(system, model, *, budget_s: float = 20.0, points: int = 256, 
         t0 = time.perf_counter()
         scaling = metric.scaling
         lo, hi = scaled_region(scaling, region)
-        settings = SearchSettings(beta=beta, budget_s=budget_s, max_boxes=2_000_000,
+        settings = SearchSettings(beta=beta, boxes=boxes, budget_s=budget_s, max_boxes=2_000_000,
                                   batch=default_batch(system.n, taylor))
         part, _ = search(lambda c, r: bound_batch(policy, metric, c, r), lo, hi, settings)
         z = focus_points(part, lo, hi, points, rng)

@@ -72,6 +72,7 @@ class LyapunovCertificate:
     cells: dict[str, int]        # by verdict: verified, undecided, falsified (V(g(c)) >= V(c) at a centre)
     counterexample: list[float] | None  # a state of S where V does not fall (scaled), if one was found
     time_s: dict[str, float]
+    cut_short: bool = False      # the wall-clock cap, not the cell budget, ended the search
 
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -225,11 +226,12 @@ def inner_level(P, p, basin: Basin, lt: np.ndarray) -> float:
 
 
 def lyapunov_certificate(loop: ClosedLoop, g_exact: Callable, basin: Basin, lt: np.ndarray, x0_lo, x0_hi, *,
-                         batch: int, budget_s: float, seed: int = 0,
+                         batch: int, cells: int, budget_s: float = math.inf, seed: int = 0,
                          attempts: int = 6, progress: Callable[[dict], None] | None = None) -> LyapunovCertificate:
-    """Fit V and prove it falls on S outside S_0 (module docstring), within ``budget_s`` seconds of search
-    in all. A counterexample (a cell's centre in S where V does not fall) ends a search: its falsified
-    centres join the fit's states, and V is fitted and searched again, up to ``attempts`` times.
+    """Fit V and prove it falls on S outside S_0 (module docstring), bounding at most ``cells`` cells in all
+    (the work budget), within a cap of ``budget_s`` seconds of search. A counterexample (a cell's centre in
+    S where V does not fall) ends a search: its falsified centres join the fit's states, and V is fitted and
+    searched again, up to ``attempts`` times, each with the cells the ones before left.
     ``g_exact(z)`` is the closed loop on float64 networks (for the fit and the centres)."""
     t0 = time.perf_counter()
     x0_lo, x0_hi = np.asarray(x0_lo, np.float64), np.asarray(x0_hi, np.float64)
@@ -240,6 +242,7 @@ def lyapunov_certificate(loop: ClosedLoop, g_exact: Callable, basin: Basin, lt: 
     skip = 0.5 * basin.radius / np.linalg.norm(lt, 2)  # ||L^T v|| <= ||L^T||_2 |v|: inside the ball
     extra, rates = np.zeros((0, len(p))), RATES
     fit_s = search_s = compile_s = 0.0
+    used, cut = 0, False
     found = None  # the last fit and its proof: a refit that fails leaves the one before as the answer
     for attempt in range(attempts):
         t_fit = time.perf_counter()
@@ -252,20 +255,23 @@ def lyapunov_certificate(loop: ClosedLoop, g_exact: Callable, basin: Basin, lt: 
         # X0's corners may sit a rounding above 1 after the program: scale so that the largest is 1
         P = P / np.max(_quadratic(corners - p, P))
         # the proof must show a fall of half the fit's: a rate near 1 would promise little about how soon
-        part, timing, v0 = _prove(step, P, p, basin, lt, batch, budget_s - search_s, progress,
+        part, timing, v0 = _prove(step, P, p, basin, lt, batch, cells - used, budget_s - search_s, progress,
                                   beta=1.0 - 0.5 * (1.0 - gamma**2))
         search_s += timing["search_s"]
         compile_s += timing["compile_s"]
+        used += timing["bounded"]
+        cut |= timing["cut_short"]
         kept = part.leaves[part.verdict[part.leaves] != OUTSIDE]
         bad = kept[part.verdict[kept] == FALSIFIED]
         found = (P, gamma, part, v0, kept, bad)
-        if not bad.size or search_s >= budget_s:
+        if not bad.size or used >= cells or search_s >= budget_s:
+            cut |= bool(bad.size) and used < cells
             break
         extra = np.concatenate([extra, 0.5 * (part.lo[bad] + part.hi[bad])])
-    times = {"fit_s": fit_s, "compile_s": compile_s, "search_s": search_s, "attempts": attempt + 1}
+    times = {"fit_s": fit_s, "compile_s": compile_s, "search_s": search_s, "attempts": attempt + 1, "cells": used}
     if found is None:
         return LyapunovCertificate(False, p.tolist(), [], 0.0, None, None, None, {}, None,
-                                   {**times, "total_s": time.perf_counter() - t0})
+                                   {**times, "total_s": time.perf_counter() - t0}, cut)
     P, gamma, part, v0, kept, bad = found
     verdict = part.verdict[part.leaves]
     counts = {"verified": int(np.sum(verdict == VERIFIED)), "undecided": int(np.sum(verdict == UNDECIDED)),
@@ -280,10 +286,10 @@ def lyapunov_certificate(loop: ClosedLoop, g_exact: Callable, basin: Basin, lt: 
         worst = bad[np.argmax(part.rho_center[bad])]
         counter = (0.5 * (part.lo[worst] + part.hi[worst])).tolist()
     return LyapunovCertificate(holds, p.tolist(), P.tolist(), v0, gamma, rate, steps, counts, counter,
-                               {**times, "total_s": time.perf_counter() - t0})
+                               {**times, "total_s": time.perf_counter() - t0}, cut)
 
 
-def _prove(step, P, p, basin, lt, batch, budget_s, progress, beta):
+def _prove(step, P, p, basin, lt, batch, cells, budget_s, progress, beta):
     """The branch and bound of V's fall over the box that bounds S (module docstring)."""
     v0 = inner_level(P, p, basin, lt)
     c_t = np.linalg.cholesky(P).T
@@ -295,7 +301,7 @@ def _prove(step, P, p, basin, lt, batch, budget_s, progress, beta):
         return in_s(lo, hi) & ~inside_inner
 
     Pj, pj = jnp.asarray(P, F64), jnp.asarray(p, F64)
-    settings = SearchSettings(beta=beta, budget_s=max(budget_s, 0.0), batch=batch)
+    settings = SearchSettings(beta=beta, boxes=max(int(cells), 1), budget_s=max(budget_s, 0.0), batch=batch)
     part, timing = search(lambda c, r: step(c, r, Pj, pj), p - half, p + half, settings, progress=progress,
                           keep=keep, stop=lambda part: bool(np.any(part.verdict[part.leaves] == FALSIFIED)))
     return part, timing, v0

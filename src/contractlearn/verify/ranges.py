@@ -11,6 +11,7 @@ from typing import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .values import INF
 
@@ -41,8 +42,22 @@ def _silu_d(p):
     return s * (1.0 + p * (1.0 - s))
 
 
+def _tanh_dd(p):
+    t = jnp.tanh(p)
+    return -2.0 * t * (1.0 - t**2)
+
+
+TANH_DD_EXTREMA = 0.658478948462  # tanh''' = 0 at +-this: tanh'' has its min and max there
+
+
+def _silu_dd(p):
+    s = jax.nn.sigmoid(p)
+    return s * (1.0 - s) * (2.0 + p * (1.0 - 2.0 * s))
+
+
 SILU_MIN_AT = -1.2784645427610737  # silu' = 0: silu's minimum
 SILU_D_EXTREMA = 2.3993572805171300  # silu'' = 0 at +-this: silu' has its min and max there
+SILU_DD_EXTREMA = 3.435840993535  # silu''' = 0 at 0 and +-this: silu'' has its max (0.5) and its min there
 
 
 def _candidates_range(fn, lo, hi, points):
@@ -105,6 +120,12 @@ ELEMENTWISE: dict[str, tuple[Callable, Callable, Callable]] = {
     "logistic": (jax.nn.sigmoid, _monotone(jax.nn.sigmoid), _even_decreasing(_logistic_d)),
     "silu": (_silu, lambda lo, hi: _candidates_range(_silu, lo, hi, [SILU_MIN_AT]),
              lambda lo, hi: _candidates_range(_silu_d, lo, hi, [-SILU_D_EXTREMA, SILU_D_EXTREMA])),
+    # the slopes of silu and tanh as functions of their own: what the Jacobian of a network of
+    # contractlearn.networks' activations holds, enclosed far tighter than as products of their parts
+    "silu_d": (_silu_d, lambda lo, hi: _candidates_range(_silu_d, lo, hi, [-SILU_D_EXTREMA, SILU_D_EXTREMA]),
+               lambda lo, hi: _candidates_range(_silu_dd, lo, hi, [-SILU_DD_EXTREMA, 0.0, SILU_DD_EXTREMA])),
+    "tanh_d": (_tanh_d, _even_decreasing(_tanh_d),
+               lambda lo, hi: _candidates_range(_tanh_dd, lo, hi, [-TANH_DD_EXTREMA, TANH_DD_EXTREMA])),
     "sin": (jnp.sin, _sin_range, _cos_range),
     "cos": (jnp.cos, _cos_range, _neg_range(_sin_range)),
     "exp": (jnp.exp, _monotone(jnp.exp), _monotone(jnp.exp)),
@@ -126,3 +147,32 @@ def is_silu(jaxpr) -> bool:
     return (first.primitive.name == "logistic" and list(first.invars) == [x]
             and second.primitive.name == "mul" and set(map(id, second.invars)) == {id(x), id(first.outvars[0])}
             and list(second.outvars) == list(jaxpr.outvars))
+
+
+def same_computation(jaxpr, fn) -> bool:
+    """Whether a called function's jaxpr is, equation by equation, the one ``fn`` traces to at the same
+    input: the same primitives with the same parameters, wired the same way, the same constants. Then
+    the call may be enclosed as the elementwise function ``fn`` is (its name is never trusted)."""
+    if len(jaxpr.invars) != 1 or len(jaxpr.outvars) != 1:
+        return False
+    aval = jaxpr.invars[0].aval
+    try:
+        ref = jax.make_jaxpr(fn)(jax.ShapeDtypeStruct(aval.shape, aval.dtype)).jaxpr
+    except Exception:  # noqa: BLE001 -- an input fn cannot take is not a match
+        return False
+    if len(ref.eqns) != len(jaxpr.eqns) or ref.constvars or jaxpr.constvars:
+        return False
+    env = {id(ref.invars[0]): jaxpr.invars[0]}
+
+    def same(r, v):
+        if hasattr(r, "val") or hasattr(v, "val"):
+            return hasattr(r, "val") and hasattr(v, "val") and np.array_equal(np.asarray(r.val), np.asarray(v.val))
+        return env.get(id(r)) is v
+    for er, ev in zip(ref.eqns, jaxpr.eqns):
+        if (er.primitive is not ev.primitive or len(er.invars) != len(ev.invars)
+                or len(er.outvars) != len(ev.outvars) or str(er.params) != str(ev.params)):
+            return False
+        if not all(same(r, v) for r, v in zip(er.invars, ev.invars)):
+            return False
+        env.update({id(r): v for r, v in zip(er.outvars, ev.outvars)})
+    return same(ref.outvars[0], jaxpr.outvars[0])

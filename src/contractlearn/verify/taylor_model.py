@@ -39,7 +39,7 @@ from .enclosure import _Interpreter
 from .ranges import ELEMENTWISE, _candidates_range, _cos_range, _sin_range, pow_range
 from .values import F64, INF, Tri, UnsupportedOperation
 
-__all__ = ["TaylorModel", "taylor_models", "taylor_model_orbit", "THIRD"]
+__all__ = ["TaylorModel", "taylor_models", "THIRD"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,6 +95,12 @@ THIRD: dict[str, Callable] = {
     "logistic": _sup_abs(_third(jax.nn.sigmoid), [0.0, -2.292431669561, 2.292431669561]),
     "silu": _sup_abs(_third(lambda p: p * jax.nn.sigmoid(p)),
                      [-4.429235100557, -1.031958241781, 1.031958241781, 4.429235100557]),
+    # silu_d''' is silu'''': -1/2 at 0, 0.20369 at +-1.8198, -0.0052434 at +-5.4008
+    "silu_d": _sup_abs(_third(lambda p: jax.nn.sigmoid(p) * (1.0 + p * (1.0 - jax.nn.sigmoid(p)))),
+                       [-5.400818739495, -1.819775611725, 0.0, 1.819775611725, 5.400818739495]),
+    # tanh_d''' is tanh'''': +-4.0859 at +-0.42132, -+0.61009 at +-1.5722
+    "tanh_d": _sup_abs(_third(lambda p: 1.0 - jnp.tanh(p) ** 2),
+                       [-1.572159203077, -0.421316474065, 0.421316474065, 1.572159203077]),
     "sin": _abs_range(_cos_range),   # the third derivative of sin is -cos
     "cos": _abs_range(_sin_range),   # and of cos, sin
     "exp": lambda lo, hi: jnp.exp(hi),
@@ -315,37 +321,3 @@ def _unbounded_where_nan(t: TaylorModel) -> TaylorModel:
     return TaylorModel(t.c, jnp.where(jnp.isnan(t.lo), -INF, t.lo), jnp.where(jnp.isnan(t.hi), INF, t.hi),
                        jnp.where(bad[..., None], 0.0, t.g), jnp.where(bad[..., None, None], 0.0, t.H),
                        jnp.where(bad, INF, t.e))
-
-
-def taylor_model_orbit(fn: Callable, center, radius, steps: int) -> tuple[jax.Array, jax.Array]:
-    """Bounds ``(lo, hi)``, each ``[steps + 1, n]``, on ``fn^k(x)`` for every x in the box ``center +-
-    radius`` and k = 0 .. steps.
-
-    The set after k steps is held as a parallelotope ``{c + G d : |d| <= r}``: one step runs fn's jaxpr on
-    that linear Taylor model, giving ``c' + G' d`` plus a quadratic part and a remainder, both within
-    ``+- q``; that set lies in ``{c' + G' d' : |d'| <= r + |G'^-1| q}``. For a linear fn the bounds are
-    the exact hulls of the orbit. Why not simpler forms: a box put back in at each step grows by the
-    wrapping of every step (1.2 to 2.7 times a box's width per step on the double pendulum,
-    docs/certificate.md), and a Taylor model composed over many steps carries its remainder through every
-    layer's |W| at every step (on the pendulum's closed loop it diverged within 3 steps). This form fails
-    too where the remainder of one step outgrows the contraction of that step, as it does on the
-    pendulum (docs/certificate.md, "Reach tubes"). ``fn`` maps ``[n]`` to ``[n]``."""
-    center = jnp.asarray(center, F64)
-    radius = jnp.asarray(radius, F64)
-    closed = jax.make_jaxpr(fn)(jax.ShapeDtypeStruct(center.shape, F64))
-    n = center.shape[0]
-
-    def body(state, _):
-        c, G, r = state
-        dev = jnp.abs(G) @ r
-        x = TaylorModel(c, c - dev, c + dev, G, jnp.zeros((n, n, n), F64), jnp.zeros(n, F64))
-        interp = _TMInterpreter(r)
-        out = interp.run(closed.jaxpr, closed.consts, [x])[0]
-        out = _unbounded_where_nan(out) if isinstance(out, TaylorModel) else interp.lift(out, (n,))
-        q = interp.quadratic_size(out) + out.e
-        grow = jnp.abs(jnp.linalg.inv(out.g)) @ q
-        r_next = jnp.where(jnp.all(jnp.isfinite(grow)), r + grow, jnp.inf)
-        return (out.c, out.g, r_next), (out.lo, out.hi)
-    init = (center, jnp.eye(n, dtype=F64), radius)
-    _, (lo, hi) = jax.lax.scan(body, init, None, length=steps)
-    return jnp.concatenate([(center - radius)[None], lo]), jnp.concatenate([(center + radius)[None], hi])

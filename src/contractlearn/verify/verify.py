@@ -12,12 +12,9 @@ converges. When the verified boxes hold a forward-invariant union about x_r that
 starts inside a wholly verified set (the region, the largest verified box centred at x_r, the largest
 verified metric ball about x_r, or the metric ball about x_r that holds X0, searched on its own and
 reaching beyond the region where it must) whose trajectories provably stay in that set, and so converge
-to the closed loop's one fixed point there, exponentially (docs/certificate.md). Last, :mod:`.reach`
-bounds the orbits of cells of X0 over many steps: when each reaches that ball through verified boxes,
-every start in X0 converges. :mod:`.lyapunov` fits a quadratic V on sampled transitions and proves it falls
-on a set that holds X0, down to that ball. And :mod:`.attraction` proves, cell by cell of a box about X0's
-trajectories, that short orbits reach that ball or cells already proven to, with no bound on rho along the
-way. For the learned closed loop, :mod:`.transfer` estimates from the data what carries its guarantee over
+to the closed loop's one fixed point there, exponentially (docs/certificate.md). Last, :mod:`.lyapunov`
+fits a quadratic V on sampled transitions and proves it falls on a set that holds X0, down to that ball.
+For the learned closed loop, :mod:`.transfer` estimates from the data what carries its guarantee over
 to the true system.
 """
 
@@ -39,10 +36,8 @@ from .basin import (Basin, ball_in_partition, estimate_fixed_point, guaranteed_s
 from .branch import (FALSIFIED, OUTSIDE, UNDECIDED, VERIFIED, Partition, SearchSettings, bounder, largest_whole,
                      padded, search)
 from .enclosure import UnsupportedOperation
-from .attraction import attraction_set, orbit_bounds, orbit_hull
 from .invariance import invariant_component
 from .lyapunov import lyapunov_certificate
-from .reach import close_tubes, orbit_bounder
 from .rate import ClosedLoop
 from .transfer import ModelErrorData, transfer_terms
 
@@ -52,29 +47,28 @@ class VerifyConfig(FrozenConfig):
     """Settings of :func:`verify_policy`."""
 
     beta: float = 0.999
-    budget_s: float = 600.0
+    #: the work budgets, which decide the verdicts (the same on any machine): boxes bounded by the search
+    #: over the region, by each of the (at most 16) searches for the largest verified box and ball about
+    #: x_r, by the search of the metric ball that holds X0, and cells of the Lyapunov search in all
+    boxes: int = 100_000
+    centred_boxes: int = 512
+    x0_ball_boxes: int = 8192
+    lyapunov_cells: int = 30_000
+    #: one wall-clock cap for all the searches (compilation not counted): where it ends a search before its
+    #: work budget, the result names that search (``Verification.cut_short``)
+    budget_s: float = 900.0
     max_boxes: int = 2_000_000
     # boxes per compiled call (None: :func:`default_batch`): 256 hung XLA (no CPU used) on a 2-core CPU
     # for the drone's true closed loop; 32 ran; at 64 the real pendulum's learned loop took 0.65 ms a box
     batch: int | None = None
     counterexamples: int = 20   # the worst ones kept (largest rho at a falsified box's centre)
     starts: int = 256           # closed-loop starts in X0 for "where the robot goes" (true dynamics)
-    centred_budget_s: float = 60.0  # the search for the largest verified box centred at x_r (and again for the ball)
-    #: the search of the metric ball about x_r that, verified whole, carries the guarantee for every start
-    #: in X0 (verify/basin.py); it reaches beyond X0, since trajectories from X0 leave it. 0: not searched
-    x0_ball_budget_s: float = 60.0
-    #: the reach tubes that carry every cell of X0 into the guaranteed ball (verify/reach.py): seconds, and
-    #: steps of each tube (None: the system's horizon). 0 s: not searched
-    tube_budget_s: float = 0.0
-    tube_steps: int | None = None
-    #: the region of attraction (verify/attraction.py): seconds for the partition of a box about X0's
-    #: trajectories whose cells are proven, by ``reach_steps``-step orbit bounds, to reach the guaranteed
-    #: ball. 0 s: not searched (on the double pendulum's true loop its compilation alone takes 150 s)
-    reach_budget_s: float = 0.0
-    reach_steps: int = 4
-    #: the quadratic Lyapunov function fitted on sampled transitions and proven to fall on a set that holds
-    #: X0, down to the guaranteed ball (verify/lyapunov.py): seconds of its search. 0 s: not searched
-    lyapunov_budget_s: float = 120.0
+    #: search the metric ball about x_r that, verified whole, carries the guarantee for every start in X0
+    #: (verify/basin.py); it reaches beyond X0, since trajectories from X0 leave it
+    x0_ball: bool = True
+    #: fit a quadratic Lyapunov function on sampled transitions and prove it falls on a set that holds X0,
+    #: down to the guaranteed ball (verify/lyapunov.py)
+    lyapunov: bool = True
     #: also bound rho by the second-order (Taylor) form, and keep the smaller bound (verify/rate.py).
     #: None: on the learned closed loop only. On the double pendulum's true loop (RK4 substeps, third
     #: derivatives enclosed) it compiled in 513 s against 148 s here, too long for a 15-minute run.
@@ -85,10 +79,13 @@ class VerifyConfig(FrozenConfig):
     seed: int = 0
 
     def __post_init__(self):
-        if not 0.0 < self.beta < 1.0:  # the basin's radius and the tube divide by 1 - beta
-            from ..errors import InputError
+        from ..errors import InputError
 
+        if not 0.0 < self.beta < 1.0:  # the basin's radius and the tube divide by 1 - beta
             raise InputError("VerifyConfig", "beta", f"expected a rate in (0, 1), got {self.beta}")
+        for name in ("boxes", "centred_boxes", "x0_ball_boxes", "lyapunov_cells"):
+            if int(getattr(self, name)) < 1:
+                raise InputError("VerifyConfig", name, f"expected a positive number of boxes, got {getattr(self, name)}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,10 +111,6 @@ class Verification:
     #: the search of the metric ball that would carry X0's guarantee: its radius (E-norm, scaled), whether
     #: it was verified whole, its box counts and time; None where not searched
     x0_ball: dict[str, Any] | None
-    #: the reach tubes from X0 into the guaranteed ball (verify/reach.py); None where not searched
-    reach_tubes: dict[str, Any] | None
-    #: the states proven to reach the guaranteed ball (verify/attraction.py); None where not searched
-    attraction: dict[str, Any] | None
     #: the quadratic Lyapunov function that carries X0 into the guaranteed ball (verify/lyapunov.py); None
     #: where not searched
     lyapunov: dict[str, Any] | None
@@ -125,6 +118,8 @@ class Verification:
     #: model's error on the data (verify/transfer.py); None where not computed
     transfer: dict[str, Any] | None
     visited_in_verified: float | None   # true closed loop from X0, every step; None without true dynamics
+    #: the searches the wall-clock cap ended before their work budget (their verdicts depend on the machine)
+    cut_short: list[str]
     time_s: dict[str, float]
     config: dict[str, Any]
 
@@ -179,16 +174,20 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
     loop, exact = closed_loop_of(system, model, policy, metric, dynamics)
     taylor = (config.taylor if config.taylor is not None else dynamics == "learned") and not config.taylor_model
     batch = config.batch or default_batch(system.n, taylor, config.taylor_model)
-    settings = SearchSettings(beta=config.beta, budget_s=config.budget_s, max_boxes=config.max_boxes, batch=batch)
+    clock = _Clock(config.budget_s)
+    settings = SearchSettings(beta=config.beta, boxes=config.boxes, budget_s=config.budget_s,
+                              max_boxes=config.max_boxes, batch=batch)
     step = bounder(loop, exact, taylor=taylor, taylor_model=config.taylor_model)
     try:
         part, timing = search(step, lo, hi, settings, progress)
     except UnsupportedOperation as exc:
         raise ValueError(f"cannot enclose the {dynamics} closed loop: {exc}") from None
+    clock.note("the search over the region", timing["cut_short"])
     leaves = part.leaves
     verdicts = part.verdict[leaves]
     z_ref = np.asarray(scaling.to_scaled(jnp.asarray(system.x_ref, jnp.float64)), np.float64)
-    searched, centred_part = largest_centred_box(step, z_ref, lo, hi, settings, config.centred_budget_s)
+    searched, centred_part = largest_centred_box(step, z_ref, lo, hi, clock.settings(settings, config.centred_boxes))
+    clock.note("the largest verified box at x_r")
     centred = max(part.largest_centred(z_ref), searched)
 
     all_verified = bool(np.all(verdicts == VERIFIED))
@@ -215,21 +214,25 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
     # the fixed point is sought on the float64 networks: the function the bounds enclose
     loop64, _ = closed_loop_of(system, *(cast_floats(m, jnp.float64) for m in (model, policy, metric)), dynamics)
     estimate = estimate_fixed_point(loop, z_ref, point_map=_point_map(step, batch), iterate=loop64.g)
-    ball, ball_part = largest_verified_ball(step, loop, z_ref, lo, hi, settings, config.centred_budget_s,
+    ball, ball_part = largest_verified_ball(step, loop, z_ref, lo, hi, clock.settings(settings, config.centred_boxes),
                                             lt=estimate.lt)
+    clock.note("the largest verified ball about x_r")
     within, within_part = ball_in_partition(part, estimate.lt, z_ref)
     candidates = [(part if all_verified else None, None), (centred_part, None), (ball_part, ball),
                   (within_part, within)]
     x0_ball = None
-    if guarantee is None and config.x0_ball_budget_s > 0:
-        x0_ball, x0_part = _search_x0_ball(step, loop, estimate, z_ref, x0_lo, x0_hi, settings, config)
+    if guarantee is None and config.x0_ball:
+        x0_ball, x0_part = _search_x0_ball(step, loop, estimate, z_ref, x0_lo, x0_hi,
+                                           clock.settings(settings, config.x0_ball_boxes), config)
+        clock.note("the metric ball that holds X0", x0_ball.get("cut_short", False))
         candidates.append((x0_part, x0_ball["radius"]))
     basin = _best_basin(loop, candidates, z_ref, lo, hi, estimate, x0=(x0_lo, x0_hi))
     lyapunov = None
-    if guarantee is None and basin is not None and not basin.contains_x0 and config.lyapunov_budget_s > 0:
+    if guarantee is None and basin is not None and not basin.contains_x0 and config.lyapunov:
         lyapunov = lyapunov_certificate(loop, loop64.g, basin, estimate.lt, x0_lo, x0_hi, batch=batch,
-                                        budget_s=config.lyapunov_budget_s, seed=config.seed,
+                                        cells=config.lyapunov_cells, budget_s=clock.left(), seed=config.seed,
                                         progress=_staged(progress, "lyapunov"))
+        clock.note("the Lyapunov search", lyapunov.cut_short)
         if lyapunov.holds:
             guarantee = (f"every start in X0 converges, on the {dynamics} closed loop, to its one fixed point: "
                          f"with V(z) = (z - p)^T P (z - p), V(g(z)) <= {lyapunov.rate**2:.4f} V(z) on "
@@ -238,29 +241,6 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
                          f"metric shrink by {basin.rate:.4f} each step; {{V <= 1}} and the trajectories from that "
                          f"ball form a forward-invariant set. rho < 1 is verified in the ball's set, not along "
                          f"the way")
-    tubes = None
-    if guarantee is None and basin is not None and not basin.contains_x0 and config.tube_budget_s > 0:
-        steps = config.tube_steps or int(getattr(system, "horizon", 100))
-        tubes = close_tubes(orbit_bounder(loop, steps), step, part, basin, estimate.lt, x0_lo, x0_hi, beta=config.beta,
-                            batch=batch, budget_s=config.tube_budget_s,
-                            cells_per_axis=max(1, round(256 ** (1.0 / system.n))))
-        if tubes.holds_x0:
-            guarantee = (f"every start in X0 reaches, on the {dynamics} closed loop, the ball of guaranteed starts "
-                         f"within {tubes.steps} steps, along boxes where rho <= {tubes.rate:.4f} is verified, and "
-                         f"converges to its one fixed point there, exponentially at rate {tubes.rate:.4f} per step; "
-                         f"X0's trajectories form a forward-invariant set on which rho <= {tubes.rate:.4f}")
-    attraction = None
-    if guarantee is None and basin is not None and not basin.contains_x0 and config.reach_budget_s > 0:
-        r_lo, r_hi = orbit_hull(loop64.g, x0_lo, x0_hi, int(getattr(system, "horizon", 100)), config.starts, config.seed)
-        attraction = attraction_set(orbit_bounds(loop, config.reach_steps), basin, estimate.lt, r_lo, r_hi, x0_lo,
-                                    x0_hi, batch=batch, budget_s=config.reach_budget_s,
-                                    progress=_staged(progress, "attraction"))
-        if attraction.holds_x0:
-            guarantee = (f"every start in X0 reaches, on the {dynamics} closed loop, the ball of guaranteed starts "
-                         f"within {attraction.steps} steps (orbit bounds of {attraction.orbit_steps} steps over "
-                         f"{attraction.leaves} cells about X0's trajectories), and converges to its one fixed point "
-                         f"there, exponentially at rate {basin.rate:.4f} per step; X0's trajectories form a "
-                         f"forward-invariant set. rho < 1 is verified in the ball's set, not along the way")
     if guarantee is None and basin is not None:
         guarantee = basin_statement(basin, dynamics)
     transfer = None
@@ -289,11 +269,9 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
         counterexamples=counter, forward_invariant=invariant, invariant_set=invariant_set,
         x0_verified_fraction=_verified_share_of(part, x0_lo, x0_hi), guarantee=guarantee,
         guaranteed_starts=None if basin is None else basin.to_json(), x0_ball=x0_ball,
-        reach_tubes=None if tubes is None else tubes.to_json(),
-        attraction=None if attraction is None else attraction.to_json(),
         lyapunov=None if lyapunov is None else lyapunov.to_json(),
         transfer=None if transfer is None else transfer.to_json(), visited_in_verified=visited,
-        time_s={**timing, "total_s": time.perf_counter() - t0},
+        cut_short=clock.cut, time_s={**timing, "total_s": time.perf_counter() - t0},
         config=config.replace(taylor=taylor, batch=batch).to_json())  # as run: the defaults resolved
     return result, part
 
@@ -303,18 +281,38 @@ def _staged(progress: Callable[[dict], None] | None, stage: str) -> Callable[[di
     return None if progress is None else (lambda d: progress({**d, "stage": stage}))
 
 
-def largest_centred_box(step, z_ref, lo, hi, settings: SearchSettings, budget_s: float,
+def largest_centred_box(step, z_ref, lo, hi, settings: SearchSettings,
                         steps: int = 12) -> tuple[float, Partition | None]:
     """The largest s (found by bisection on s) such that the box z_ref +- s h, h the region's half-widths,
-    is verified whole by its own branch and bound within a share of ``budget_s``; and that box's partition
+    is verified whole by its own branch and bound of ``settings.boxes`` boxes; and that box's partition
     (None where no box was verified)."""
     h = 0.5 * (hi - lo)
-    each = dataclasses.replace(settings, budget_s=budget_s / steps, max_boxes=4096)
+    each = dataclasses.replace(settings, max_boxes=4096)
 
     def attempt(s):
         part, _ = search(step, z_ref - s * h, z_ref + s * h, each)
         return part if np.all(part.verdict[part.leaves] == VERIFIED) else None
     return largest_whole(attempt, float(np.min(np.minimum(z_ref - lo, hi - z_ref) / h)), steps)
+
+
+class _Clock:
+    """The one wall-clock cap of a verify run: each later search gets what is left of it, and the searches
+    it ends before their work budget are named."""
+
+    def __init__(self, cap_s: float):
+        self.end, self.cut = time.perf_counter() + cap_s, []
+
+    def left(self) -> float:
+        return max(self.end - time.perf_counter(), 0.0)
+
+    def settings(self, base: SearchSettings, boxes: int) -> SearchSettings:
+        return dataclasses.replace(base, boxes=boxes, deadline=self.end)
+
+    def note(self, stage: str, cut: bool | None = None) -> None:
+        """Record ``stage`` as cut short: where ``cut`` says so, or, where it is not known, where the cap has
+        been reached by the stage's end."""
+        if (cut if cut is not None else self.left() <= 0.0) and stage not in self.cut:
+            self.cut.append(stage)
 
 
 def _search_x0_ball(step, loop, estimate, z_ref, x0_lo, x0_hi, settings: SearchSettings, config: VerifyConfig):
@@ -326,14 +324,14 @@ def _search_x0_ball(step, loop, estimate, z_ref, x0_lo, x0_hi, settings: SearchS
     if not np.isfinite(radius):
         return summary, None
     reach = np.linalg.norm(np.linalg.inv(estimate.lt), axis=1)
-    each = dataclasses.replace(settings, budget_s=config.x0_ball_budget_s)
-    part, _ = search(step, z_ref - radius * reach, z_ref + radius * reach, each,
-                     keep=meets_ball(estimate.lt, z_ref, radius))
+    part, timing = search(step, z_ref - radius * reach, z_ref + radius * reach, settings,
+                          keep=meets_ball(estimate.lt, z_ref, radius))
     leaves = part.leaves
     verdicts = part.verdict[leaves]
     inside = verdicts[verdicts != OUTSIDE]
     whole = bool(inside.size and np.all(inside == VERIFIED))
-    summary.update(verified=whole, time_s=time.perf_counter() - t0,
+    summary.update(verified=whole, time_s=time.perf_counter() - t0, bounded=timing["bounded"],
+                   cut_short=timing["cut_short"],
                    boxes={name: int(np.sum(inside == v)) for name, v in
                           (("verified", VERIFIED), ("falsified", FALSIFIED), ("undecided", UNDECIDED))})
     return summary, part if whole else None
