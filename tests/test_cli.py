@@ -82,6 +82,7 @@ def test_help_loads_no_jax_and_version_prints():
 @pytest.mark.parametrize("args, message", [
     (["export", "--run", "x", "--format", "bad"], "'bad' is not one of"),
     (["reproduce", "--methods", "contraction,mpc"], "mpc goes in --baselines, not here"),
+    (["reproduce", "--verify-boxes", "10"], "--verify-boxes needs --verify"),
     (["export", "--bogus"], "No such option: --bogus"),
     (["certify"], "Missing option '--run'"),
     (["export", "--run", "no/such/folder"], "no/such/folder: no such folder; expected a system folder"),

@@ -20,7 +20,10 @@ def test_smoke_study_writes_valid_metrics_and_caches(tmp_path):
     first_run = tmp_path / "a"
     # the car: a drone study once stopped making progress inside XLA on this CPU (see the notes)
     # one scenario (noise, which has the tube): each scenario's effect is test_robustness.py's
-    config = StudyConfig.smoke().replace(family_systems=("car",), scenarios=("noise",))
+    # and the verifiable policy, verified on both closed loops in a small search (`reproduce --verify`)
+    smoke = StudyConfig.smoke()
+    config = smoke.replace(family_systems=("car",), scenarios=("noise",),
+                           methods=smoke.methods + ("contraction_verifiable",), verify_boxes=64)
     run_study(["car"], config, first_run)
     doc = json.loads((first_run / "metrics.json").read_text())
     result = StudyResult.from_json(doc)  # the schema
@@ -30,19 +33,34 @@ def test_smoke_study_writes_valid_metrics_and_caches(tmp_path):
     figures = sorted(p.name for p in (first_run / "figures").iterdir())
     assert "car_error_vs_time.png" in figures and "car_rmse_vs_model_error.png" in figures
     assert "car_robustness.png" in figures
-    # every method under the scenario, and the tube of the two policies with a metric
+    # every method under the scenario, and the tube of the policies with a metric
     rb = result.systems["car"].robustness
     assert list(rb.results) == ["noise"] and all(set(r) == set(doc["methods"]) for r in rb.results.values())
-    assert set(rb.tubes) == {"contraction", "contraction_rate"}
+    assert set(rb.tubes) == {"contraction", "contraction_rate", "contraction_verifiable"}
     assert "### Robustness" in (first_run / "report.md").read_text()
     # one of the paper's systems: its contraction policies train on the paper's L_tr, and the report says so
     assert json.loads((first_run / "car" / "policy_contraction_0" / "policy.json").read_text())["config"]["tracking"] == "final"
     assert "by its final error after k steps (the paper's)" in (first_run / "report.md").read_text()
+    # the verifiable preset trains with its own networks, at the study's sizes
+    verifiable = json.loads((first_run / "car" / "policy_contraction_verifiable_0" / "policy.json").read_text())["config"]
+    assert (verifiable["metric_constant"], verifiable["policy_width"], verifiable["steps"]) == (True, 32, smoke.policy_steps)
+    assert verifiable["objective"]["margin"] == 0.12
+    # its verifications are in the folder's verification.json, and the report's rows are theirs
+    entries = json.loads((first_run / "car" / "verification.json").read_text())
+    assert set(entries) == {"contraction_verifiable/learned", "contraction_verifiable/true"}
+    x0 = json.loads((first_run / "car" / "system.json").read_text())["card"]
+    assert all(e["region_low"] == pytest.approx(x0["initial_box"]["low"]) for e in entries.values())
+    report = (first_run / "report.md").read_text()
+    for key, e in entries.items():
+        row = next(line for line in report.splitlines() if line.startswith(f"| {key} |"))
+        assert f"| {e['x0_verified_fraction']:.2%} | {e['falsified_fraction']:.2%} |" in row
 
     def markers(pattern):
         return {p: p.stat().st_mtime_ns for p in first_run.glob(pattern)}
 
     evaluations = {**markers("car/*/evaluation/stage.json"), **markers("car/mpc_*/stage.json")}
+    verifications = markers("car/policy_contraction_verifiable_0/verification_*/stage.json")
+    assert len(verifications) == 2
     # every policy, the in-family ones on model 2 too, both MPC models, BC and CQL (when installed) were
     # evaluated once
     offline = [m for m in ("bc", "cql") if m in doc["methods"]]
@@ -52,7 +70,7 @@ def test_smoke_study_writes_valid_metrics_and_caches(tmp_path):
     # nothing changed: every stage (data, models, policies, evaluations, scenarios) comes from the cache,
     # so none of their stage records is written again
     stages = markers("car/**/stage.json")
-    assert set(evaluations) <= set(stages) and len(stages) > len(evaluations)
+    assert set(evaluations) | set(verifications) <= set(stages) and len(stages) > len(evaluations)
     run_study(["car"], config, first_run)
     again = json.loads((first_run / "metrics.json").read_text())
     assert again["methods"] == doc["methods"] and again["model_family"] == doc["model_family"]
@@ -94,6 +112,20 @@ def test_study_config_refuses_unknown_methods_and_needs_the_contraction_policy()
     # a misspelt baseline is an error, not a study without it
     with pytest.raises(InputError, match="baselines"):
         StudyConfig(baselines=("mcp",))
+    # a verification budget names the policy it verifies
+    with pytest.raises(InputError, match="verify_boxes.*contraction_verifiable"):
+        StudyConfig(verify_boxes=100)
+    assert StudyConfig(verify_boxes=100, methods=("contraction", "contraction_verifiable")).verify_boxes == 100
+
+
+def test_a_study_verification_at_the_default_boxes_is_verify_s_default_and_smaller_ones_keep_its_proportions():
+    from contractlearn.study.verification import verify_config
+    from contractlearn.verify import VerifyConfig
+
+    assert verify_config(VerifyConfig().boxes) == VerifyConfig()
+    small = verify_config(20_000)
+    assert (small.boxes, small.centred_boxes, small.x0_ball_boxes, small.lyapunov_cells) == (20_000, 102, 1638, 6000)
+    assert verify_config(10).centred_boxes == 64 and verify_config(10).lyapunov_cells == 1024
 
 
 def test_a_reduced_study_says_so_in_its_report():

@@ -121,8 +121,42 @@ def test_too_few_data_in_the_ball_are_not_estimated():
     loop, basin, lt, data, _ = _setting()
     far = ModelErrorData(data.inputs + 5.0, data.residuals, data.period)
     out = transfer_terms(loop, lambda z: jnp.asarray(K) @ z, far, basin, lt, constant_metric=True)
-    assert out.data_points == 0 and out.rate_true == {"sampled": None, "evt": None}
+    assert out.data_points == 0 and out.rate_true == {"sampled": None, "evt": None, "conformal": None}
     assert out.verdict.startswith("not estimated")
+
+
+def test_the_conformal_bound_is_the_order_statistic_of_held_out_residuals_and_covers_new_transitions():
+    """The robot's next state carries noise N(0, 0.002^2 I) beside the model's known linear error. The
+    held-out transitions in the ball give q, the k-th smallest residual norm, k = ceil((n + 1) 0.95), by
+    hand; fresh transitions drawn as they were fall under q at 95% within two standard errors; and the
+    conformal eps is q plus the reverse-Weibull L times the data's distance to the loop's states."""
+    loop, basin, lt, data, (_, _, _, z_star, _) = _setting()
+    rng = np.random.default_rng(5)
+
+    def transitions(count):
+        xs = rng.uniform(-0.4, 0.4, (count, 2))
+        us = rng.uniform(-1.0, 1.0, (count, 1))
+        nxt = xs @ A.T + us @ B.T + 0.002 * rng.normal(size=(count, 2))
+        model = lambda x, u: jnp.asarray(A - E_A) @ x + jnp.asarray(B - E_B) @ u + jnp.asarray(C)  # noqa: E731
+        return ModelErrorData.of(_robot(), model, xs, us, nxt)
+    held = transitions(3000)
+    out = transfer_terms(loop, lambda z: jnp.asarray(K) @ z, data, basin, lt, constant_metric=True,
+                         calibration=held, delta=0.05)
+    inside = np.linalg.norm((held.inputs[:, :2] - z_star) @ lt.T, axis=1) <= out.set_radius
+    scores = np.sort(np.linalg.norm(held.residuals[inside], axis=1))
+    k = int(np.ceil((scores.size + 1) * 0.95))
+    assert out.conformal == {"confidence": 0.95, "held_out_points": int(inside.sum()), "q": pytest.approx(scores[k - 1])}
+    fresh = transitions(40000)
+    near = np.linalg.norm((fresh.inputs[:, :2] - z_star) @ lt.T, axis=1) <= out.set_radius
+    covered = np.linalg.norm(fresh.residuals[near], axis=1) <= out.conformal["q"]
+    se = np.sqrt(0.95 * 0.05 / covered.size)
+    assert abs(covered.mean() - 0.95) <= 2 * se + 1.0 / (scores.size + 1)
+    assert out.epsilon["conformal"] == pytest.approx(out.conformal["q"] + out.lipschitz_model_error["evt"] * out.coverage)
+    assert "with confidence 95% per transition" in out.verdict
+    # too few held-out transitions for the confidence asked: no conformal estimate, said so
+    few = transfer_terms(loop, lambda z: jnp.asarray(K) @ z, data, basin, lt, constant_metric=True,
+                         calibration=transitions(40), delta=0.001)
+    assert few.epsilon["conformal"] is None and "too few held-out transitions" in few.verdict
 
 
 def test_verify_reports_the_transfer_of_a_learned_loop_whose_model_is_off_by_a_constant():

@@ -853,3 +853,13 @@ def test_no_lyapunov_function_is_proven_where_x0_holds_a_start_that_diverges():
                                                   lyapunov_cells=4000, starts=16))
     assert not result.lyapunov["holds"] and result.lyapunov["rate"] is None
     assert not result.guarantee.startswith("every start in X0")
+
+
+@pytest.mark.parametrize("field,value", [("beta", 1.0), ("delta", 0.0), ("delta", 1.0), ("boxes", 0),
+                                         ("lyapunov_cells", -3)])
+def test_a_verify_config_out_of_range_is_refused_naming_the_field(field, value):
+    from contractlearn.errors import InputError
+    from contractlearn.verify import VerifyConfig
+
+    with pytest.raises(InputError, match=field):
+        VerifyConfig(**{field: value})

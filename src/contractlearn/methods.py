@@ -37,6 +37,9 @@ class PolicyMethod(Method):
 
     loss: str = "PaperLoss"
     loss_args: tuple[tuple[str, object], ...] = ()
+    #: settings of :class:`~contractlearn.policy_training.PolicyConfig` the method fixes (its networks'
+    #: shapes, a constant metric); the study's own sizes (steps, batches, seed) apply to every method alike
+    config_args: tuple[tuple[str, object], ...] = ()
     #: whether the objective learns a contraction metric Theta (its ``uses_metric``; a test checks they agree)
     has_metric: bool = True
 
@@ -65,6 +68,13 @@ CONTRACTION_RATE = PolicyMethod("contraction_rate", "contraction (rate variant)"
 #: The rate variant trained also where a verifier must cover: X0, at points a falsifier found (RateLoss)
 CONTRACTION_CEGIS = PolicyMethod("contraction_cegis", "contraction (rate, counterexample-guided)",
                                  loss="RateLoss", loss_args=(("region_points", 64),))
+#: The rate variant shaped for sound verification (docs/certificate.md): a constant metric, a small policy,
+#: a margin below rho = 1 and the falsifier's points in X0. Its closed loop is what ``verify`` can bound
+#: over boxes of X0's scale; the paper's networks enclose 5 to 13 times wider than they spread.
+CONTRACTION_VERIFIABLE = PolicyMethod("contraction_verifiable", "contraction (verifiable: rate, constant metric)",
+                                      loss="RateLoss", loss_args=(("margin", 0.12), ("region_points", 64)),
+                                      config_args=(("metric_constant", True), ("policy_width", 32),
+                                                   ("policy_depth", 2)))
 CONTRACTION_RATIO = PolicyMethod("contraction_ratio", "contraction (ratio variant)", loss="RatioLoss")
 #: The paper's ablation: the paper loss without its contraction penalty (the same L_tr, k and Y)
 NO_CONTRACTION = PolicyMethod("no_contraction", "no contraction (paper's ablation)", in_family=True,
@@ -76,8 +86,9 @@ MPC = MPCMethod("mpc", "MPC (iLQR)", in_family=True)
 CQL = OfflineRLMethod("cql", "CQL", algorithm="cql")
 BC = OfflineRLMethod("bc", "behaviour cloning", algorithm="bc")
 
-REGISTRY: dict[str, Method] = {m.name: m for m in (CONTRACTION, CONTRACTION_RATE, CONTRACTION_CEGIS, CONTRACTION_RATIO,
-                                                    NO_CONTRACTION, TRACKING_ONLY, MPC, BC, CQL)}
+REGISTRY: dict[str, Method] = {m.name: m for m in (CONTRACTION, CONTRACTION_RATE, CONTRACTION_CEGIS,
+                                                    CONTRACTION_VERIFIABLE, CONTRACTION_RATIO, NO_CONTRACTION,
+                                                    TRACKING_ONLY, MPC, BC, CQL)}
 #: The policies a full study trains, in this order.
 STUDY_POLICIES: tuple[str, ...] = (CONTRACTION.name, CONTRACTION_RATE.name, NO_CONTRACTION.name, TRACKING_ONLY.name)
 POLICIES: tuple[str, ...] = tuple(n for n, m in REGISTRY.items() if isinstance(m, PolicyMethod))

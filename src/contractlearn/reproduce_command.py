@@ -11,6 +11,11 @@ from rich.console import Console
 from .console import SYSTEM_HELP, console, progress_bar as _progress, results_table, system_option
 from .options import ACCEPT_REFERENCE, MIN_KEPT, TRACKING, Executor, Tracking, load_dataset as _load_dataset, name_list
 
+#: boxes bounded by each verification of ``--verify``: the full study's (``verify``'s own default), and the
+#: quick study's (a first look at the report's Verified section, its verdicts from a small search)
+VERIFY_BOXES = 100_000
+QUICK_VERIFY_BOXES = 500
+
 
 def reproduce(
     system: Optional[str] = typer.Option(None, help=SYSTEM_HELP + ", or all (the three built-in systems); "
@@ -33,6 +38,11 @@ def reproduce(
                                                        "delay, wide, or none (default: all; with --quick, "
                                                        "none); see docs/robustness.md"),
     tracking: Optional[Tracking] = TRACKING,
+    verify: bool = typer.Option(False, "--verify", help="also train the verifiable policy (contraction_verifiable) and "
+                                "verify it soundly on its learned closed loop, and the true one where there is one, "
+                                "into the report's Verified section"),
+    verify_boxes: Optional[int] = typer.Option(None, min=1, help="with --verify: boxes bounded by each verification "
+                                               f"(default {VERIFY_BOXES}; with --quick, {QUICK_VERIFY_BOXES})"),
     seed: int = typer.Option(0, help="seed of the data, the networks and the evaluation starts"),
     min_kept: float = MIN_KEPT,
     seeds: int = typer.Option(1, min=1, help="full replicates, seeds SEED onwards, each in OUT/seed_S; the claims "
@@ -92,6 +102,12 @@ def reproduce(
                                                other=("--methods", registry.POLICIES)))
     if scenarios is not None:
         cfg = cfg.replace(scenarios=name_list(scenarios, "--scenarios", SCENARIOS))
+    if verify_boxes is not None and not verify:
+        raise typer.BadParameter("--verify-boxes needs --verify", param_hint="--verify-boxes")
+    if verify:
+        verifiable = registry.CONTRACTION_VERIFIABLE.name
+        boxes = verify_boxes or (QUICK_VERIFY_BOXES if quick or smoke else VERIFY_BOXES)
+        cfg = cfg.replace(methods=cfg.methods + (verifiable,) * (verifiable not in cfg.methods), verify_boxes=boxes)
     with _progress() as bar:
         task = bar.add_task("study", total=None, info="")
 

@@ -50,6 +50,9 @@ class StudyConfig(FrozenConfig):
     #: The perturbation scenarios every method is evaluated under, on the true dynamics
     #: (:mod:`contractlearn.scenarios`; "shift" stands for each parameter shift the system declares).
     scenarios: tuple[str, ...] = SCENARIOS
+    #: Boxes bounded by each sound verification of the verifiable policy (``reproduce --verify``;
+    #: :mod:`.verification`), on its learned closed loop and, where there is one, the true loop. 0: none.
+    verify_boxes: int = 0
 
     def __post_init__(self):
         policies = registry.POLICIES
@@ -61,6 +64,10 @@ class StudyConfig(FrozenConfig):
         if unknown:
             raise InputError("StudyConfig", "scenarios", f"expected names among {list(SCENARIOS)}; got "
                                                          f"{list(self.scenarios)}")
+        if self.verify_boxes < 0 or (self.verify_boxes and registry.CONTRACTION_VERIFIABLE.name not in self.methods):
+            raise InputError("StudyConfig", "verify_boxes", f"expected 0, or a positive number of boxes with "
+                                                            f"{registry.CONTRACTION_VERIFIABLE.name!r} among the methods; "
+                                                            f"got {self.verify_boxes} with {list(self.methods)}")
         unknown = sorted(set(self.baselines) - set(registry.BASELINES))
         if unknown:
             raise InputError("StudyConfig", "baselines", f"expected names among {sorted(registry.BASELINES)}; "

@@ -177,14 +177,21 @@ class RunFolder:
 
         return load_policy(self.policy(method, index) / "policy", system)
 
-    def dynamics_split(self, dataset, index: int = 0):
-        """The (train, held-out) episodes of model ``index``: its own split, validation and test together."""
+    def _model_splits(self, dataset, index: int):
         path = self.dynamics(index) / "dynamics.json"
         try:
             dyn_cfg = json.loads(path.read_text())["config"]
         except (OSError, KeyError, json.JSONDecodeError) as exc:
             raise InputError(path, "config", f"needed for the model's data split ({exc})") from None
-        train, val, test = dataset.split(seed=int(dyn_cfg.get("split_seed", 0)))
+        return dataset.split(seed=int(dyn_cfg.get("split_seed", 0)))
+
+    def dynamics_test_split(self, dataset, index: int = 0):
+        """The test episodes of model ``index``: neither fitted on nor used to select it."""
+        return self._model_splits(dataset, index)[2]
+
+    def dynamics_split(self, dataset, index: int = 0):
+        """The (train, held-out) episodes of model ``index``: its own split, validation and test together."""
+        train, val, test = self._model_splits(dataset, index)
         held = dataclasses.replace(val, **{k: np.concatenate([getattr(val, k), getattr(test, k)])
                                            for k in ("states", "controls", "next_states", "episode_ids")})
         return train, held

@@ -36,7 +36,7 @@ class PolicyInputs:
     def stage(self, method: PolicyMethod, i: int, config: StudyConfig, run: RunFolder) -> PolicyStage:
         sizes = {k: v for k, v in (("batch_size", config.policy_batch), ("n_starts", config.policy_starts)) if v}
         cfg = PolicyConfig(objective=method.objective, steps=config.policy_steps, seed=config.seed,
-                           tracking=config.tracking_of(self.views[i].name), **sizes)
+                           tracking=config.tracking_of(self.views[i].name), **sizes, **dict(method.config_args))
         return PolicyStage(self.views[i], method, cfg, self.models[i], self.dyn_keys[i], self.states, run, i)
 
 

@@ -55,9 +55,10 @@ def stage_count(system, config: StudyConfig) -> int:
     per_extra_model = 2 * len(family_policies) + (config.mpc_method is not None and config.mpc_method.in_family)
     n_offline = len(config.offline_methods)
     per_scenario = len(config.policies) + (config.mpc_method is not None) + n_offline
+    n_verifications = (1 + bool(system.has_true_dynamics)) if config.verify_boxes else 0
     return (1 + n_models + 2 * len(config.policies) + (config.mpc_method is not None)
             + (n_models - 1) * per_extra_model + 2 * n_offline
-            + len(scenarios_of(system, config)) * per_scenario)
+            + len(scenarios_of(system, config)) * per_scenario + n_verifications)
 
 
 def scenario_stage(system, config: StudyConfig, criterion: Criterion, folder: Path, key: str, label: str,
@@ -296,7 +297,8 @@ def summary_job(ref, config_json, folder, force, results: dict[str, Any], tag: s
     # in the order of the report's tables: the policies as configured, then MPC
     parts: list[PartOutput] = [results[f"{name} {p}"] for p in [f"policy {m.name}" for m in config.policies]
                                + ["MPC", "family"] if f"{name} {p}" in results]
-    timings = {"data": results[f"{name} data"], **core.timings_s, **results.get(f"{name} family models", {})}
+    timings = {"data": results[f"{name} data"], **core.timings_s, **results.get(f"{name} family models", {}),
+               **results.get(f"{name} verification", {})}
     methods, curves, skipped = {}, {}, []
     robustness: dict[str, dict[str, MethodResult]] = {}
     tubes: dict[str, dict[str, Any]] = {}
@@ -382,6 +384,14 @@ def system_jobs(ref, config: StudyConfig, folder: Path, force: bool, *, spec=Non
         per_step = 0.15 if m.algorithm == "cql" else 0.015
         jobs.append(Job(f"{tag}{job_name(name, m)}", offline_job, args + (m.name,), after=(data,),
                         cost=config.offline_config(m).steps * per_step))
+    if config.verify_boxes:
+        from ..methods import CONTRACTION_VERIFIABLE
+        from .verification import verification_job
+
+        # compilation, then some 2 to 8 ms a box on the learned loop, per closed loop verified
+        jobs.append(Job(f"{tag}{name} verification", verification_job, args,
+                        after=(f"{tag}{name} policy {CONTRACTION_VERIFIABLE.name}",),
+                        cost=(1 + bool(system.has_true_dynamics)) * (60 + 0.005 * config.verify_boxes)))
     jobs.append(Job(f"{tag}{name} summary", summary_job, (ref, cfg, where, force, results, tag),
                     after=tuple(j.name for j in jobs), local=True))
     return jobs

@@ -67,15 +67,10 @@ def verify(
                                   "guaranteed ball"),
 ):
     """Verify contraction soundly: bound rho over boxes of a region, split until verified or falsified."""
-    import jax.numpy as jnp
-
-    from .._io import write_json, write_npz
     from ..errors import InputError
-    from ..policy import cast_floats
     from ..study import RunFolder
-    from .figure import plot_slices
-    from .transfer import ModelErrorData
-    from .verify import VerifyConfig, verify_policy
+    from .run import verify_run
+    from .verify import VerifyConfig
 
     dynamics, form = dynamics.value, form.value
     if not 0.0 < beta < 1.0:  # the guaranteed ball's radius divides by 1 - beta
@@ -87,8 +82,6 @@ def verify(
     if system is None:
         raise InputError(folder.system_file, None, "verify needs the run's system.json (a folder of `reproduce`)")
     box = _region(region, system)
-    model = folder.load_dynamics(system)
-    pol, met, _ = folder.load_policy(policy, system)
     cfg = VerifyConfig(beta=beta, boxes=boxes, budget_s=budget_s, batch=batch, taylor=taylor,
                        taylor_model=form == "taylor-model", x0_ball=x0_ball, lyapunov=lyapunov)
     with progress_bar() as bar:
@@ -100,22 +93,8 @@ def verify(
             else:
                 bar.update(task, completed=min(d["bounded"], boxes),
                            info=f"{d['boxes']} boxes, {d['verified']:.1%} verified, {d['elapsed_s']:.0f} s")
-        data = None
-        if dynamics == "learned":  # the model's error on the data: what carries the guarantee to the robot
-            ds = folder.load_dataset(system)
-            data = ModelErrorData.of(system, cast_floats(model, jnp.float64), ds.states, ds.controls, ds.next_states)
-        result, part = verify_policy(system, model, pol, met, dynamics=dynamics, region=box, config=cfg,
-                                     progress=show, data=data)
-    doc = json.loads(folder.verification.read_text()) if folder.verification.exists() else {}
-    doc[f"{policy}/{dynamics}"] = result.to_json()
-    write_json(folder.verification, doc)
-    leaves = part.leaves
-    boxes = folder.path / f"verification_{policy}_{dynamics}.npz"
-    write_npz(boxes, lo=part.lo[leaves], hi=part.hi[leaves], verdict=part.verdict[leaves], bound=part.bound[leaves],
-              g_lo=part.g_lo[leaves], g_hi=part.g_hi[leaves], rho_center=part.rho_center[leaves])
-    z_ref = met.scaling.to_scaled(system.x_ref)
-    fig = plot_slices(part, z_ref, met.scaling, system.state_names, folder.path / f"verification_{policy}_{dynamics}.png",
-                      f"{system.name}, {policy}, {dynamics} closed loop: rho <= {beta} verified")
+        done = verify_run(folder, policy, dynamics, region=box, config=cfg, progress=show)
+    result = done.result
     console.print(f"{policy} on the {dynamics} closed loop over {'X0' if region == 'x0' else region}: "
                   f"verified {result.verified_fraction:.2%} of the volume, falsified {result.falsified_fraction:.2%}, "
                   f"undecided {result.undecided_fraction:.2%} ({sum(result.boxes.values())} boxes)")
@@ -155,4 +134,4 @@ def verify(
     console.print(f"guarantee: {result.guarantee}" if result.guarantee else
                   "no guarantee: no verified box about x_r holds a ball of starts that provably converge "
                   "(docs/certificate.md)")
-    console.print(f"wrote {folder.verification}, {fig} and {boxes} (the boxes, scaled coordinates)")
+    console.print(f"wrote {done.json}, {done.figure} and {done.boxes} (the boxes, scaled coordinates)")

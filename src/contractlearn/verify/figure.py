@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 
 import matplotlib
@@ -24,7 +25,17 @@ def slice_pairs(n: int) -> list[tuple[int, int]]:
 
 
 def plot_slices(part: Partition, z_ref, scaling, state_names, path: str | Path, title: str) -> Path:
-    """Boxes that hold x_r in every other coordinate, drawn in the system's units."""
+    """Boxes that hold x_r in every other coordinate, drawn in the system's units, written to ``path``."""
+    fig = slices_figure(part, z_ref, scaling, state_names, title)
+    path = Path(path)
+    with atomic_path(path, ".png") as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return path
+
+
+def slices_figure(part: Partition, z_ref, scaling, state_names, title: str):
+    """The figure of :func:`plot_slices`, its title wrapped to fit its width."""
     z_ref = np.asarray(z_ref, float)
     center, half = np.asarray(scaling.center, float), np.asarray(scaling.half_width, float)
     leaves = part.leaves
@@ -48,10 +59,11 @@ def plot_slices(part: Partition, z_ref, scaling, state_names, path: str | Path, 
         ax.set_ylabel(state_names[j])
     handles = [Rectangle((0, 0), 1, 1, color=COLOURS[v]) for v in NAMES]
     fig.legend(handles, list(NAMES.values()), loc="lower center", ncol=3, fontsize=8, frameon=False)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout(rect=(0, 0.07, 1, 0.93))
-    path = Path(path)
-    with atomic_path(path, ".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    return path
+    # wrapped to the figure's width: a one-panel figure (the car's three states) is 4.2 inches wide, and
+    # a 10-point character some 0.08 inch
+    width_in = fig.get_size_inches()[0]
+    wrapped = textwrap.fill(title, width=max(20, int(width_in * 11)))
+    lines = wrapped.count("\n") + 1
+    fig.suptitle(wrapped, fontsize=10)
+    fig.tight_layout(rect=(0, 0.07, 1, 1 - 0.07 * lines))
+    return fig

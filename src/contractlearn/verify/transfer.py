@@ -30,6 +30,13 @@ e_max' + L D, with e_max' the largest residual among those nearest points).
 
 Both rest on the estimates above holding for the real robot; neither is sound the way the bound on rho
 is. A sampled value that already fails says the argument cannot carry the guarantee over.
+
+With a confidence (``calibration``: held-out transitions the model was not fitted on). Split conformal
+prediction (:mod:`contractlearn.conformal`) of the residual's norm on the held-out transitions whose state
+lies in the R_p ball gives q, with P(||residual|| <= q) >= 1 - delta for a new transition drawn as they
+were. States of the closed loop away from the data add the Lipschitz term: eps = q + L_{f-f'} D (at the
+reverse-Weibull L). It assumes exchangeability of the robot's transitions with the held-out ones, holds
+per transition (a trajectory of T steps by the union bound, 1 - T delta), and is as good as L and D are.
 """
 
 from __future__ import annotations
@@ -43,14 +50,16 @@ import numpy as np
 
 from ..angles import angles_of, difference, on_torus, periodic_tree, periods_in_scaled_units
 from ..certify import _scaled_input
+from ..conformal import conformal_quantile
 from ..lipschitz import MIN_PAIR_DISTANCE, pair_slopes, reverse_weibull, spectral_norms
 from ..tube import ultimate_bound
 from .basin import Basin
 from .enclosure import F64
 from .rate import ClosedLoop
 
-#: the Lipschitz estimates reported side by side (the naive product of layer norms needs f, which is unknown)
-KINDS = ("sampled", "evt")
+#: the estimates reported side by side: the sampled Lipschitz value, the reverse-Weibull one (the naive
+#: product of layer norms needs f, which is unknown), and the split-conformal bound with the latter's L
+KINDS = ("sampled", "evt", "conformal")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,15 +103,20 @@ class Transfer:
     ultimate_radius: dict[str, float | None]  # (b / a) delta / (1 - beta), E-norm about z*
     starts_radius: dict[str, float | None]    # r - D - delta / (1 - beta): the starts it covers (E-norm)
     verdict: str
+    #: the split-conformal bound on the residual's norm: confidence 1 - delta, held-out transitions in the
+    #: ball, and q; None where no calibration data were given
+    conformal: dict[str, Any] | None = None
 
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
 
 def transfer_terms(loop: ClosedLoop, u_scaled: Callable, data: ModelErrorData, basin: Basin, lt: np.ndarray, *,
-                   constant_metric: bool, samples: int = 4096, seed: int = 0) -> Transfer:
+                   constant_metric: bool, samples: int = 4096, seed: int = 0,
+                   calibration: ModelErrorData | None = None, delta: float = 0.05) -> Transfer:
     """The estimates and the two statements of the module docstring for ``basin`` (the learned loop's ball
-    of starts, E-norm factor ``lt``). ``u_scaled(z)``: the policy's input, box-scaled (w in [-1, 1])."""
+    of starts, E-norm factor ``lt``). ``u_scaled(z)``: the policy's input, box-scaled (w in [-1, 1]).
+    ``calibration``: held-out transitions for the split-conformal bound, at confidence ``1 - delta``."""
     n = loop.n
     lt = np.asarray(lt, np.float64)
     p = np.asarray(basin.centre, np.float64)
@@ -144,24 +158,30 @@ def transfer_terms(loop: ClosedLoop, u_scaled: Callable, data: ModelErrorData, b
         fit = reverse_weibull(rng.permutation(slopes), seed=seed)
         lips["evt"], note = max(float(fit.evt_upper), lips["sampled"]), fit.note
     kappa = norm_lt * norm_inv
+    conformal = None
+    if calibration is not None:
+        held = np.linalg.norm((calibration.inputs[:, :n] - p) @ lt.T, axis=1) <= big
+        q = conformal_quantile(np.linalg.norm(calibration.residuals[held], axis=1), delta)
+        conformal = {"confidence": 1.0 - delta, "held_out_points": int(np.count_nonzero(held)), "q": q}
     eps, rate, ultimate, starts = {}, {}, {}, {}
     for kind in KINDS:
-        lip = lips[kind]
-        if lip is None:
+        lip = lips["evt" if kind == "conformal" else kind]
+        if lip is None or (kind == "conformal" and (conformal is None or not np.isfinite(conformal["q"]))):
             eps[kind] = rate[kind] = ultimate[kind] = starts[kind] = None
             continue
         d_j = lip * (1.0 + l_u)
-        # Lemma 1 at each sampled state: its nearest data point's residual, plus L times the distance to it
-        eps[kind] = float(np.max(r_near + lip * dist))
+        # Lemma 1 at each sampled state: its nearest data point's residual (or the conformal bound on a
+        # residual), plus L times the distance to it
+        eps[kind] = float(conformal["q"] + lip * np.max(dist)) if kind == "conformal" else float(np.max(r_near + lip * dist))
         rate[kind] = beta + (b / a) * kappa * d_j + l_theta * eps[kind] * norm_inv * (j_norm + d_j) / a
-        delta = norm_lt * eps[kind]
-        ultimate[kind] = ultimate_bound(beta, delta, sigma_hi=b, sigma_lo=a)  # in the E-norm, about z*
-        starts[kind] = basin.radius - basin.fixed_point_within - delta / (1.0 - beta)
+        push = norm_lt * eps[kind]  # the disturbance's E-norm per step
+        ultimate[kind] = ultimate_bound(beta, push, sigma_hi=b, sigma_lo=a)  # in the E-norm, about z*
+        starts[kind] = basin.radius - basin.fixed_point_within - push / (1.0 - beta)
     return Transfer(big, int(np.count_nonzero(inside)), e_max, float(np.max(dist)), l_u, l_theta, lips, note, eps, rate,
-                    ultimate, starts, _verdict(rate, starts, ultimate, note))
+                    ultimate, starts, _verdict(rate, starts, ultimate, note, conformal), conformal)
 
 
-def _verdict(rate: dict, starts: dict, ultimate: dict, note: str) -> str:
+def _verdict(rate: dict, starts: dict, ultimate: dict, note: str, conformal: dict | None = None) -> str:
     def one(kind, label):
         if rate[kind] is None:
             return f"{label}: not estimated"
@@ -171,7 +191,13 @@ def _verdict(rate: dict, starts: dict, ultimate: dict, note: str) -> str:
                 f"within E-distance {ultimate[kind]:.3g} of the learned loop's fixed point" if starts[kind] > 0 else
                 "the model error is too large for the ball to hold the true trajectories")
         return f"{label}: {contracts}; {tube}"
-    return ("if the model's error on the robot is as the data show (estimates, not bounds): "
-            + "; ".join([one("sampled", "at the sampled values, lower bounds (a failure here is final for this "
-                                        "argument)"),
-                         one("evt", "at the reverse-Weibull estimates" + (f" ({note})" if note else ""))]))
+    parts = [one("sampled", "at the sampled values, lower bounds (a failure here is final for this argument)"),
+             one("evt", "at the reverse-Weibull estimates" + (f" ({note})" if note else ""))]
+    if conformal is not None:
+        label = (f"with confidence {conformal['confidence']:.0%} per transition (split conformal on "
+                 f"{conformal['held_out_points']} held-out transitions in the ball, q = {conformal['q']:.3g}, plus the "
+                 "reverse-Weibull L times the distance to the data; assumes the robot's transitions exchangeable "
+                 "with the held-out ones)")
+        parts.append(one("conformal", label) if rate["conformal"] is not None else
+                     f"{label}: not estimated (too few held-out transitions in the ball for that confidence)")
+    return "if the model's error on the robot is as the data show (estimates, not bounds): " + "; ".join(parts)

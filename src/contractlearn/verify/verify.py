@@ -76,6 +76,8 @@ class VerifyConfig(FrozenConfig):
     #: bound rho by second-order Taylor models of the closed loop (verify/taylor_model.py): 15 to 20 times
     #: tighter beyond the first order than the mean-value form on the double pendulum; ``taylor`` is then unused
     taylor_model: bool = True
+    #: 1 - delta: the confidence of the split-conformal bound on the model's error (verify/transfer.py)
+    delta: float = 0.05
     seed: int = 0
 
     def __post_init__(self):
@@ -83,6 +85,8 @@ class VerifyConfig(FrozenConfig):
 
         if not 0.0 < self.beta < 1.0:  # the basin's radius and the tube divide by 1 - beta
             raise InputError("VerifyConfig", "beta", f"expected a rate in (0, 1), got {self.beta}")
+        if not 0.0 < self.delta < 1.0:  # a confidence 1 - delta strictly between 0 and 1
+            raise InputError("VerifyConfig", "delta", f"expected a probability in (0, 1), got {self.delta}")
         for name in ("boxes", "centred_boxes", "x0_ball_boxes", "lyapunov_cells"):
             if int(getattr(self, name)) < 1:
                 raise InputError("VerifyConfig", name, f"expected a positive number of boxes, got {getattr(self, name)}")
@@ -163,10 +167,11 @@ def closed_loop_of(system, model, policy, metric, dynamics: str) -> tuple[Closed
 
 def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", region=None,
                   config: VerifyConfig = VerifyConfig(), progress: Callable[[dict], None] | None = None,
-                  data: ModelErrorData | None = None):
+                  data: ModelErrorData | None = None, calibration: ModelErrorData | None = None):
     """Verify ``policy`` with ``metric`` on the closed loop ``dynamics`` over ``region`` (a Box in the
     system's units; default X0). ``data``: the model's error on the data set, for what carries a
-    learned-loop guarantee over to the true system (:mod:`.transfer`). Returns ``(Verification, Partition)``."""
+    learned-loop guarantee over to the true system (:mod:`.transfer`); ``calibration``: held-out transitions the
+    model was not fitted on, for that error's split-conformal bound. Returns ``(Verification, Partition)``."""
     t0 = time.perf_counter()
     region = region or system.initial_box
     scaling = metric.scaling
@@ -247,7 +252,8 @@ def verify_policy(system, model, policy, metric, *, dynamics: str = "learned", r
     if dynamics == "learned" and data is not None and basin is not None:
         cu, hu = (jnp.asarray(v, jnp.float64) for v in (system.control_box.center, system.control_box.half_width))
         transfer = transfer_terms(loop, lambda z: (policy(scaling.from_scaled(z)) - cu) / hu, data, basin,
-                                  estimate.lt, constant_metric=bool(metric.constant), seed=config.seed)
+                                  estimate.lt, constant_metric=bool(metric.constant), seed=config.seed,
+                                  calibration=calibration, delta=config.delta)
 
     bad = leaves[verdicts == FALSIFIED]
     worst_bad = bad[np.argsort(-part.rho_center[bad])][: config.counterexamples]
