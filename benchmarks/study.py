@@ -31,6 +31,8 @@ if __name__ == "__main__":
     p.add_argument("--out", type=Path, default=None, help="study folder (default: a fresh temporary one)")
     p.add_argument("--workers", type=int, default=None, help="passed to reproduce (default: its own)")
     p.add_argument("--seeds", type=int, default=1, help="passed to reproduce: full replicates, seeds 0 onwards")
+    p.add_argument("--baselines", default=None, help="passed to reproduce (default: its own)")
+    p.add_argument("--scenarios", default=None, help="passed to reproduce (default: its own)")
     p.add_argument("--xla-cache", choices=("cold", "warm", "off"), default="cold",
                    help="JAX's compilation cache: new and empty (default), the user's as it is, or none")
     a = p.parse_args()
@@ -45,7 +47,9 @@ if __name__ == "__main__":
     cached_before = len(list(cache.glob("*"))) if cache is not None and cache.exists() else 0
     cmd = [sys.executable, "-c", "from contractlearn.cli import main; main()", "reproduce", "--system", a.system,
            "--out", str(out)] + (["--quick"] if a.quick else []) + (
-        ["--workers", str(a.workers)] if a.workers else []) + (["--seeds", str(a.seeds)] if a.seeds > 1 else [])
+        ["--workers", str(a.workers)] if a.workers else []) + (["--seeds", str(a.seeds)] if a.seeds > 1 else []) + [
+        arg for name in ("baselines", "scenarios") if getattr(a, name) is not None
+        for arg in (f"--{name}", getattr(a, name))]
     t0 = time.perf_counter()
     rc = subprocess.run(cmd, env=env).returncode
     wall = time.perf_counter() - t0

@@ -12,6 +12,7 @@ observations through :class:`contractlearn.circles.ObservationPolicy`.
 
     python experiments/real_pendulum.py --out runs/real_pendulum [--quick] [--tracking final] [--logging cos_sin]
     python experiments/real_pendulum.py --robot swing_up --out runs/swing_up --logging cos_sin [--seed S]
+        [--teacher-weight W]
 
 writes OUT/results.json and prints the table of docs/results.md.
 
@@ -93,6 +94,8 @@ def main(argv=None):
     ap.add_argument("--robot", choices=("strong", "swing_up"), default="strong",
                     help="strong: the 4.5 actuator, which holds every start; swing_up: 1.7, which holds within 19.9 deg")
     ap.add_argument("--seed", type=int, default=0, help="passed to reproduce: the training seed")
+    ap.add_argument("--teacher-weight", type=float, default=0.0,
+                    help="passed to reproduce: MPC on the learned model as every policy's teacher (0: none)")
     args = ap.parse_args(argv)
     swing = args.robot == "swing_up"
     args.out.mkdir(parents=True, exist_ok=True)
@@ -120,7 +123,7 @@ def main(argv=None):
         study = args.out / f"study_{logging}"
         cmd = [sys.executable, "-m", "contractlearn.cli", "reproduce", "--data", str(csv), "--system",
                str(args.out / f"{logging}_card.json"), "--out", str(study), "--no-family", "--baselines", "mpc",
-               "--scenarios", "none", "--seed", str(args.seed)]
+               "--scenarios", "none", "--seed", str(args.seed), "--teacher-weight", str(args.teacher_weight)]
         cmd += (["--tracking", args.tracking] if args.tracking else []) + (["--quick"] if args.quick else [])
         print("$", " ".join(cmd), flush=True)
         subprocess.run(cmd, check=True)
@@ -131,6 +134,8 @@ def main(argv=None):
         dyn = json.loads((folder.dynamics() / "dynamics.json").read_text())
         row = {"test_mse": dyn["test_mse"], "on_learned_model": {m: r["stabilized_fraction"]
                                                                 for m, r in sysdoc["methods"].items()},
+               "rho_lt_1_on_data": {m: r.get("rho_lt_1_fraction") for m, r in sysdoc["methods"].items()
+                                    if r.get("rho_lt_1_fraction") is not None},
                "on_simulator": {}}
         for method in sysdoc["methods"]:
             if method in ("mpc", "cql"):

@@ -59,3 +59,32 @@ def test_mpc_teaches_only_the_closed_loops_that_reach_x_ref():
     assert np.all(np.abs(teacher.controls) <= 4.0)
     none = mpc_teacher(SYSTEM, _linear, starts=8, horizon=5, keep=1e-9)  # none arrives in 5 steps
     assert none.converged == 0.0 and none.states.shape == (0, 2)
+
+
+def test_the_studys_teacher_stage_is_mpc_on_the_model_cached_and_part_of_each_policys_key(tmp_path):
+    """`reproduce --teacher-weight W`: the teacher is a cached stage of the run folder (MPC from X0 on the
+    learned model, here a linear one that MPC stabilises from every start), and a policy trained with it
+    has its own stage key, so that a cached policy without a teacher is never taken for one with."""
+    from contractlearn.methods import CONTRACTION
+    from contractlearn.mpc import MPCConfig
+    from contractlearn.study import RunFolder, StudyConfig
+    from contractlearn.study.jobs import stage_count
+    from contractlearn.study.stages import Context, PolicyStage, TeacherStage
+
+    folder, ctx = RunFolder(tmp_path / "di"), Context(RunFolder(tmp_path / "di"))
+    stage = TeacherStage(SYSTEM, _linear, "model-key", MPCConfig(), 0, folder, 0)
+    made = stage.get(ctx)
+    assert made.converged == 1.0 and made.states.shape == (256 * 60, 2)
+    again = TeacherStage(SYSTEM, _linear, "model-key", MPCConfig(), 0, folder, 0)
+    assert again.done and not TeacherStage(SYSTEM, _linear, "other-model", MPCConfig(), 0, folder, 0).done
+    loaded = again.finished()
+    np.testing.assert_array_equal(loaded.states, made.states)
+    np.testing.assert_array_equal(loaded.controls, made.controls)
+    states = np.zeros((4, 2))
+    plain = PolicyStage(SYSTEM, CONTRACTION, PolicyConfig(), _linear, "model-key", states, folder, 0)
+    taught = PolicyStage(SYSTEM, CONTRACTION, PolicyConfig(teacher_weight=10.0), _linear, "model-key", states, folder,
+                         0, loaded, again.key)
+    assert plain.key != taught.key
+    # one teacher stage per learned model in the progress bar's count
+    cfg = StudyConfig.smoke()
+    assert stage_count(SYSTEM, cfg.replace(teacher_weight=10.0)) == stage_count(SYSTEM, cfg) + cfg.family_size_of("di")

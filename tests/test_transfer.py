@@ -115,6 +115,32 @@ def test_a_model_too_wrong_for_the_ball_says_so():
         C = saved
     assert out.starts_radius["sampled"] < 0 and out.starts_radius["evt"] < 0
     assert "too large for the ball" in out.verdict
+    # what stops it: epsilon, by the factor printed
+    st = out.stops["evt"]
+    assert st["times"] > 1 and f"({st['times']:.3g} times)" in out.verdict
+    assert "What stops it (evt): the tube needs epsilon below" in out.verdict
+
+
+def test_the_epsilon_the_tube_needs_is_the_one_that_closes_it():
+    """Statement 2 holds starts exactly when epsilon < (r - D) (1 - beta) / ||L^T||: the shortfall's
+    arithmetic by hand, its split of epsilon into residual and distance terms, and its sign against the
+    tube's own radius of starts, for the model that closes and for one with an error 4 times larger."""
+    global C
+    for scale in (1.0, 4.0):
+        saved, C = C, scale * C
+        try:
+            loop, basin, lt, data, _ = _setting()
+            out = transfer_terms(loop, lambda z: jnp.asarray(K) @ z, data, basin, lt, constant_metric=True)
+        finally:
+            C = saved
+        for kind in ("sampled", "evt"):
+            st = out.stops[kind]
+            needed = (basin.radius - basin.fixed_point_within) * (1 - basin.rate) / np.linalg.norm(lt, 2)
+            assert st["epsilon_needed"] == pytest.approx(needed, rel=1e-12)
+            assert st["from_residual"] + st["from_distance"] == pytest.approx(out.epsilon[kind], rel=1e-12)
+            assert (st["times"] < 1) == (out.starts_radius[kind] > 0)
+            assert st["rate_room"] == pytest.approx(1 - basin.rate)
+        assert ("What stops it" in out.verdict) == (out.starts_radius["evt"] <= 0 or out.rate_true["evt"] >= 1)
 
 
 def test_too_few_data_in_the_ball_are_not_estimated():

@@ -132,6 +132,8 @@ def _system_section(name: str, r: SystemResult, note: str) -> list[str]:
              f"Dynamics: one-step test MSE {r.dynamics['test_mse']:.3g}, {rollout_error_text(r.dynamics)} "
              "(open-loop, held-out test episodes).", "",
              *_tracking_text(st.get("tracking")),
+             *([f"Every policy was also pulled toward MPC's closed loops on the learned model (the teacher, weight "
+                f"{st['teacher_weight']:g}; `--teacher-weight`), alike.", ""] if st.get("teacher_weight") else []),
              *_equilibrium_text(r.equilibrium),
              f"Evaluated on: {r.evaluated_on}.", "",
              "| method | RMSE | stabilised | diverged | median converged error | median converged position error | rho<1 on data | E[C]<0 on data |",

@@ -43,6 +43,9 @@ def reproduce(
                                 "into the report's Verified section"),
     verify_boxes: Optional[int] = typer.Option(None, min=1, help="with --verify: boxes bounded by each verification "
                                                f"(default {VERIFY_BOXES}; with --quick, {QUICK_VERIFY_BOXES})"),
+    teacher_weight: float = typer.Option(0.0, min=0.0, help="pull every policy toward MPC's closed loops on the "
+                                         "learned model with this weight (for robots whose inputs saturate; "
+                                         "0: none, the paper's method)"),
     seed: int = typer.Option(0, help="seed of the data, the networks and the evaluation starts"),
     min_kept: float = MIN_KEPT,
     seeds: int = typer.Option(1, min=1, help="full replicates, seeds SEED onwards, each in OUT/seed_S; the claims "
@@ -90,7 +93,8 @@ def reproduce(
 
     if not family:
         cfg = cfg.replace(family_systems=())
-    cfg = cfg.replace(tracking=tracking.value if tracking else None, data_min_kept=min_kept)
+    cfg = cfg.replace(tracking=tracking.value if tracking else None, data_min_kept=min_kept,
+                      teacher_weight=teacher_weight)
     if methods is not None:
         picked = name_list(methods, "--methods", registry.POLICIES, other=("--baselines", registry.BASELINES),
                             none_ok=False)

@@ -53,6 +53,11 @@ class StudyConfig(FrozenConfig):
     #: Boxes bounded by each sound verification of the verifiable policy (``reproduce --verify``;
     #: :mod:`.verification`), on its learned closed loop and, where there is one, the true loop. 0: none.
     verify_boxes: int = 0
+    #: Weight of the MPC teacher (:mod:`contractlearn.teacher`; ``PolicyConfig.teacher_weight``): MPC's
+    #: closed loops on each learned model from starts in X0, which every policy of the study is pulled
+    #: toward alike. For robots whose inputs saturate, where a policy must swing up (docs/results.md).
+    #: 0: none, the paper's method as it stands.
+    teacher_weight: float = 0.0
 
     def __post_init__(self):
         policies = registry.POLICIES
@@ -64,6 +69,8 @@ class StudyConfig(FrozenConfig):
         if unknown:
             raise InputError("StudyConfig", "scenarios", f"expected names among {list(SCENARIOS)}; got "
                                                          f"{list(self.scenarios)}")
+        if not self.teacher_weight >= 0.0:
+            raise InputError("StudyConfig", "teacher_weight", f"expected a weight >= 0, got {self.teacher_weight}")
         if self.verify_boxes < 0 or (self.verify_boxes and registry.CONTRACTION_VERIFIABLE.name not in self.methods):
             raise InputError("StudyConfig", "verify_boxes", f"expected 0, or a positive number of boxes with "
                                                             f"{registry.CONTRACTION_VERIFIABLE.name!r} among the methods; "

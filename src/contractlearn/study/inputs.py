@@ -16,7 +16,7 @@ from ..equilibrium import data_view
 from ..methods import PolicyMethod
 from .config import StudyConfig
 from .folder import RunFolder
-from .stages import Context, DynamicsStage, PolicyStage
+from .stages import Context, DynamicsStage, PolicyStage, TeacherStage
 
 
 @dataclasses.dataclass(frozen=True)
@@ -32,12 +32,18 @@ class PolicyInputs:
     views: dict[int, Any]
     estimates: dict[int, Any]
     states: np.ndarray
+    #: member index -> (the MPC teacher on that model, its stage key), where the study has one
+    teachers: dict[int, tuple[Any, str]] = dataclasses.field(default_factory=dict)
 
     def stage(self, method: PolicyMethod, i: int, config: StudyConfig, run: RunFolder) -> PolicyStage:
         sizes = {k: v for k, v in (("batch_size", config.policy_batch), ("n_starts", config.policy_starts)) if v}
+        if config.teacher_weight:
+            sizes["teacher_weight"] = config.teacher_weight
         cfg = PolicyConfig(objective=method.objective, steps=config.policy_steps, seed=config.seed,
                            tracking=config.tracking_of(self.views[i].name), **sizes, **dict(method.config_args))
-        return PolicyStage(self.views[i], method, cfg, self.models[i], self.dyn_keys[i], self.states, run, i)
+        teacher, teacher_key = self.teachers.get(i, (None, None))
+        return PolicyStage(self.views[i], method, cfg, self.models[i], self.dyn_keys[i], self.states, run, i,
+                           teacher, teacher_key)
 
 
 def dynamics_stages(system, config: StudyConfig, run: RunFolder) -> list[DynamicsStage]:
@@ -64,9 +70,16 @@ def policy_inputs(system, config: StudyConfig, ctx: Context, members: Sequence[i
     # the states of D: in dataset-only mode only the training episodes, since the evaluation starts are
     # the first states of the held-out ones
     states = ds.states if system.has_true_dynamics else ds.split(seed=base.split_seed)[0].states
+    teachers = {}
+    if config.teacher_weight:
+        for i in members:
+            stage = TeacherStage(viewed[i][0], models[i], dyn_stages[i].key, config.mpc, config.seed, ctx.folder, i)
+            # model 0's teacher is made by the job that fits it, before the policy jobs that read it; the
+            # family's members have one job, which makes theirs
+            teachers[i] = (stage.finished() if fitted and i == 0 else stage.get(ctx), stage.key)
     return PolicyInputs(ds, data_key, models, {i: r for i, (_, r) in got.items()},
                         {i: dyn_stages[i].key for i in members}, {i: v for i, (v, _) in viewed.items()},
-                        {i: e for i, (_, e) in viewed.items()}, states)
+                        {i: e for i, (_, e) in viewed.items()}, states, teachers)
 
 
 def planned_policies(config: StudyConfig, n_models: int) -> list[tuple[PolicyMethod, int]]:

@@ -56,7 +56,8 @@ def stage_count(system, config: StudyConfig) -> int:
     n_offline = len(config.offline_methods)
     per_scenario = len(config.policies) + (config.mpc_method is not None) + n_offline
     n_verifications = (1 + bool(system.has_true_dynamics)) if config.verify_boxes else 0
-    return (1 + n_models + 2 * len(config.policies) + (config.mpc_method is not None)
+    n_teachers = n_models if config.teacher_weight else 0
+    return (1 + n_models + n_teachers + 2 * len(config.policies) + (config.mpc_method is not None)
             + (n_models - 1) * per_extra_model + 2 * n_offline
             + len(scenarios_of(system, config)) * per_scenario + n_verifications)
 
@@ -333,7 +334,8 @@ def summary_job(ref, config_json, folder, force, results: dict[str, Any], tag: s
         start_tests = tuple(start_claims(curves[CONTRACTION.name], curves[NO_CONTRACTION.name],
                                          Criterion.from_json(core.criterion).ratio, seed=config.seed))
     return SystemResult(
-        system=name, settings={**system.describe(), "tracking": config.tracking_of(name)},
+        system=name, settings={**system.describe(), "tracking": config.tracking_of(name),
+                                **({"teacher_weight": config.teacher_weight} if config.teacher_weight else {})},
         data={"episodes": ds.num_episodes, "transitions": len(ds),
               **{k: v for k, v in ds.info.items() if k not in ("generator_settings", "system_card")}},
         dynamics=core.dynamics, equilibrium=core.equilibrium, criterion=core.criterion, evaluated_on=core.evaluated_on,

@@ -160,6 +160,37 @@ class DynamicsStage(Stage):
         return model, json.loads((self.folder / "dynamics.json").read_text())
 
 
+class TeacherStage(Stage):
+    """MPC's closed loops on learned model ``index`` from starts in X0 (:func:`~contractlearn.teacher.mpc_teacher`),
+    the teacher every policy of the study is pulled toward (``StudyConfig.teacher_weight``)."""
+
+    def __init__(self, system, model, dyn_key: str, mpc_config, seed: int, folder, index: int):
+        self.system, self.model, self.dyn_key, self.mpc_config, self.seed = system, model, dyn_key, mpc_config, seed
+        self.folder = folder.path / f"teacher_{index}"
+        self.label = f"{system.name}: MPC teacher on model {index + 1}"
+
+    @property
+    def key(self) -> str:
+        # the system here is the data view: the boxes, x_r and u_r estimated from the model
+        return key_of(self.dyn_key, self.system.describe(), self.mpc_config.to_json(), self.seed)
+
+    def run(self):
+        from ..teacher import mpc_teacher
+
+        teacher = mpc_teacher(self.system, self.model, seed=self.seed, config=self.mpc_config)
+        if not len(teacher.states):
+            raise RuntimeError(f"{self.label}: no closed loop of MPC reached x_r, so there is nothing to teach; "
+                               "train without the teacher (teacher_weight 0)")
+        write_npz(self.folder / "teacher.npz", states=teacher.states, controls=teacher.controls)
+        return teacher, {"converged": teacher.converged, "states": len(teacher.states)}
+
+    def load(self, info):
+        from ..teacher import Teacher
+
+        with np.load(self.folder / "teacher.npz", allow_pickle=False) as f:
+            return Teacher(f["states"], f["controls"], info["converged"])
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainedPolicy:
     policy: Any
@@ -172,9 +203,9 @@ class PolicyStage(Stage):
     """A policy of ``method`` trained on learned model ``index``."""
 
     def __init__(self, system, method: PolicyMethod, config: PolicyConfig, model, dyn_key: str, states, folder,
-                 index: int):
+                 index: int, teacher=None, teacher_key: str | None = None):
         self.system, self.method, self.config, self.model = system, method, config, model
-        self.dyn_key, self.states = dyn_key, states
+        self.dyn_key, self.states, self.teacher, self.teacher_key = dyn_key, states, teacher, teacher_key
         self.folder = folder.policy(method.name, index)
         self.label = f"{system.name}: {method.name} policy on model {index + 1}"
 
@@ -182,10 +213,12 @@ class PolicyStage(Stage):
     def key(self) -> str:
         # the system here is the data view: its u_r is the estimate from the model
         digest = hashlib.sha256(np.ascontiguousarray(self.states).tobytes()).hexdigest()[:16]
-        return key_of(self.dyn_key, self.system.describe(), self.config.to_json(), digest, OPTIMISER)
+        parts = (self.dyn_key, self.system.describe(), self.config.to_json(), digest, OPTIMISER)
+        return key_of(*parts, self.teacher_key) if self.teacher_key is not None else key_of(*parts)
 
     def run(self):
-        res = train_policy(self.system, self.model, self.states, self.config, checkpoint_dir=self.folder)
+        res = train_policy(self.system, self.model, self.states, self.config, checkpoint_dir=self.folder,
+                           teacher=self.teacher)
         save_policy(self.folder / "policy", res.policy, res.metric, self.system, {"config": res.config.to_json()})
         return TrainedPolicy(res.policy, res.metric, res.train_time_s, self.key), {"train_time_s": res.train_time_s}
 
@@ -233,6 +266,8 @@ def train_together(stages: list[PolicyStage], ctx: Context, checkpoint_dir: Path
     model and data) as one batch of seeds (:func:`~contractlearn.policy_seeds.train_policies`), and
     write each one's files and marker, so that each seed's study then finds its policy done.
     Returns how many were trained."""
+    if any(s.teacher is not None for s in stages):
+        raise ValueError("a batch of seeds trains without a teacher; train each seed's policies in its own study")
     todo = _batch_to_run(stages, ctx, "policy")
     if not todo:
         return 0

@@ -106,6 +106,10 @@ class Transfer:
     #: the split-conformal bound on the residual's norm: confidence 1 - delta, held-out transitions in the
     #: ball, and q; None where no calibration data were given
     conformal: dict[str, Any] | None = None
+    #: what stops each statement, per estimate: the tube's starts need ``epsilon`` below ``epsilon_needed``
+    #: (``times`` is their ratio; ``from_residual`` and ``from_distance`` split epsilon into the residual and
+    #: L_{f-f'} D), and contraction carrying over needs ``rate_model_term`` below ``rate_room`` = 1 - beta
+    stops: dict[str, dict[str, float] | None] | None = None
 
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -163,25 +167,37 @@ def transfer_terms(loop: ClosedLoop, u_scaled: Callable, data: ModelErrorData, b
         held = np.linalg.norm((calibration.inputs[:, :n] - p) @ lt.T, axis=1) <= big
         q = conformal_quantile(np.linalg.norm(calibration.residuals[held], axis=1), delta)
         conformal = {"confidence": 1.0 - delta, "held_out_points": int(np.count_nonzero(held)), "q": q}
-    eps, rate, ultimate, starts = {}, {}, {}, {}
+    eps, rate, ultimate, starts, stops = {}, {}, {}, {}, {}
     for kind in KINDS:
         lip = lips["evt" if kind == "conformal" else kind]
         if lip is None or (kind == "conformal" and (conformal is None or not np.isfinite(conformal["q"]))):
-            eps[kind] = rate[kind] = ultimate[kind] = starts[kind] = None
+            eps[kind] = rate[kind] = ultimate[kind] = starts[kind] = stops[kind] = None
             continue
         d_j = lip * (1.0 + l_u)
         # Lemma 1 at each sampled state: its nearest data point's residual (or the conformal bound on a
         # residual), plus L times the distance to it
-        eps[kind] = float(conformal["q"] + lip * np.max(dist)) if kind == "conformal" else float(np.max(r_near + lip * dist))
-        rate[kind] = beta + (b / a) * kappa * d_j + l_theta * eps[kind] * norm_inv * (j_norm + d_j) / a
+        if kind == "conformal":
+            residual, far = conformal["q"], lip * float(np.max(dist))
+        else:
+            worst = int(np.argmax(r_near + lip * dist))
+            residual, far = float(r_near[worst]), lip * float(dist[worst])
+        eps[kind] = residual + far
+        model_term = (b / a) * kappa * d_j
+        rate[kind] = beta + model_term + l_theta * eps[kind] * norm_inv * (j_norm + d_j) / a
         push = norm_lt * eps[kind]  # the disturbance's E-norm per step
         ultimate[kind] = ultimate_bound(beta, push, sigma_hi=b, sigma_lo=a)  # in the E-norm, about z*
-        starts[kind] = basin.radius - basin.fixed_point_within - push / (1.0 - beta)
+        room = basin.radius - basin.fixed_point_within
+        starts[kind] = room - push / (1.0 - beta)
+        needed = max(room, 0.0) * (1.0 - beta) / norm_lt
+        stops[kind] = {"epsilon": eps[kind], "epsilon_needed": needed,
+                       "times": eps[kind] / needed if needed > 0 else float("inf"), "from_residual": residual,
+                       "from_distance": far, "rate_model_term": model_term, "rate_room": 1.0 - beta}
     return Transfer(big, int(np.count_nonzero(inside)), e_max, float(np.max(dist)), l_u, l_theta, lips, note, eps, rate,
-                    ultimate, starts, _verdict(rate, starts, ultimate, note, conformal), conformal)
+                    ultimate, starts, _verdict(rate, starts, ultimate, note, conformal, stops), conformal, stops)
 
 
-def _verdict(rate: dict, starts: dict, ultimate: dict, note: str, conformal: dict | None = None) -> str:
+def _verdict(rate: dict, starts: dict, ultimate: dict, note: str, conformal: dict | None = None,
+             stops: dict | None = None) -> str:
     def one(kind, label):
         if rate[kind] is None:
             return f"{label}: not estimated"
@@ -200,4 +216,17 @@ def _verdict(rate: dict, starts: dict, ultimate: dict, note: str, conformal: dic
                  "with the held-out ones)")
         parts.append(one("conformal", label) if rate["conformal"] is not None else
                      f"{label}: not estimated (too few held-out transitions in the ball for that confidence)")
-    return "if the model's error on the robot is as the data show (estimates, not bounds): " + "; ".join(parts)
+    text = "if the model's error on the robot is as the data show (estimates, not bounds): " + "; ".join(parts)
+    # what stops it, at the estimate with a confidence where there is one
+    kind = next((k for k in ("conformal", "evt", "sampled") if stops and stops.get(k)), None)
+    if kind is None:
+        return text
+    st, said = stops[kind], []
+    if starts[kind] <= 0:
+        said.append(f"the tube needs epsilon below {st['epsilon_needed']:.3g} and it is {st['epsilon']:.3g} "
+                    f"({st['times']:.3g} times), of which the residual is {st['from_residual']:.3g} and L_{{f-f'}} "
+                    f"times the distance to the data {st['from_distance']:.3g}")
+    if rate[kind] >= 1:
+        said.append(f"contraction carrying over needs (b / a) kappa L_{{f-f'}} (1 + L_u) below 1 - beta = "
+                    f"{st['rate_room']:.3g} and it is {st['rate_model_term']:.3g}")
+    return text + (f". What stops it ({kind}): " + "; ".join(said) if said else "")
