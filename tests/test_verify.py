@@ -494,7 +494,8 @@ def test_the_report_shows_the_guaranteed_starts_or_none(tmp_path):
     basin = {"volume_fraction": 2.5e-9, "box_fraction": 0.0119, "contains_region": False}
     invariant = {"volume_fraction": 0.97, "rate": 0.998, "boxes": 10, "contains_x0": True}
     doc = {"a/true": {**row, "guarantee": "every start ...", "guaranteed_starts": basin, "invariant_set": invariant,
-                      "x0_verified_fraction": 0.985}, "b/learned": row,
+                      "x0_verified_fraction": 0.985},
+           "b/learned": {**row, "transfer": {"data_points": 7992, "verdict": "if the model's error ... closes"}},
            "c/true": {**row, "guarantee": "every start in X0 ...", "x0_verified_fraction": 0.99,
                       "guaranteed_starts": {**basin, "contains_x0": True}},
            "d/true": {**row, "guarantee": "every start in the region ...", "guaranteed_starts":
@@ -515,6 +516,8 @@ def test_the_report_shows_the_guaranteed_starts_or_none(tmp_path):
     assert a_row.startswith("| a/true | 98.50% |") and "| 97.0% / yes |" in a_row
     assert b_row.startswith("| b/learned | 0.00% |")
     assert [c.strip() for c in b_row.split("|")].count("none") == 3  # no starts, no invariant set, no guarantee
+    # the learned loop's transfer to the robot, under the table
+    assert "- **b/learned, to the robot** (7992 data transitions in the verified ball): if the model's error ... closes." in lines
 
 
 def test_the_largest_verified_ball_reaches_where_rho_stays_below_beta():

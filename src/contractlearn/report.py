@@ -86,6 +86,9 @@ def verified_section(folder: Path) -> list[str]:
         lines.append(f"| {key} | {v.get('x0_verified_fraction', v['verified_fraction']):.2%} | "
                      f"{v['falsified_fraction']:.2%} | {v['undecided_fraction']:.2%} | {v['largest_centred_box']:.3g} | "
                      f"{starts} | {invariant} | {visited} | {v['guarantee'] or 'none'} |")
+    carried = [f"- **{key}, to the robot** ({v['transfer']['data_points']} data transitions in the verified ball): "
+               f"{v['transfer']['verdict']}." for key, v in doc.items() if v.get("transfer")]
+    lines += [""] + carried if carried else []
     return lines + ["", "Falsified and undecided shares, and the boxes at x_r, are of the region verified (X0 unless "
                     "given); boxes at x_r are fractions of its half-widths. The guaranteed starts are a ball inside a "
                     "verified set (a box, or a metric ball about x_r that may reach beyond X0) from which every trajectory "
