@@ -80,3 +80,26 @@ def test_poisoned_true_system_changes_no_policy_and_no_mpc_plan(tmp_path):
         plans.append(np.asarray(ctrl.act(ctrl.reset(x0s), x0s)[0]))
     assert np.all(np.isfinite(plans[0]))
     np.testing.assert_array_equal(plans[0], plans[1])
+
+
+def test_poisoned_true_system_changes_nothing_trained_on_data_it_generated(tmp_path):
+    """The generated-data path: iLQR data made by the clean twin (the data stage's key names the system
+    and the generator's settings, not its field), then a study of the poisoned system on that run folder.
+    The data are taken from the cache, not regenerated from NaN, and the model and policy are the same
+    bytes as the clean study's: nothing after the data reads the true field or its u_r."""
+    import shutil
+
+    clean = _car_twin()
+    nan_field = lambda x, u: jnp.full_like(x, jnp.nan)  # noqa: E731
+    poisoned = dataclasses.replace(clean, fn=nan_field, u_ref=jnp.full_like(clean.u_ref, jnp.nan))
+    config = StudyConfig.smoke().replace(baselines=(), family_systems=(), methods=("contraction",))
+    run_study([clean], config, tmp_path / "clean")
+    shutil.copytree(tmp_path / "clean" / "car" / "data", tmp_path / "poisoned" / "car" / "data")
+    data_before = (tmp_path / "poisoned" / "car" / "data" / "dataset.npz").read_bytes()
+    run_study([poisoned], config, tmp_path / "poisoned")
+    runs = {label: RunFolder(tmp_path / label / "car") for label in ("clean", "poisoned")}
+    assert (runs["poisoned"].data / "dataset.npz").read_bytes() == data_before  # loaded, not regenerated
+    assert np.isfinite(np.load(runs["poisoned"].data / "dataset.npz")["states"]).all()
+    for part in (runs["clean"].dynamics() / "model.eqx", runs["clean"].policy("contraction") / "policy.eqx"):
+        twin = runs["poisoned"].path / part.relative_to(runs["clean"].path)
+        assert part.read_bytes() == twin.read_bytes(), part.name
