@@ -93,7 +93,7 @@ def verify(
             else:
                 bar.update(task, completed=min(d["bounded"], boxes),
                            info=f"{d['boxes']} boxes, {d['verified']:.1%} verified, {d['elapsed_s']:.0f} s")
-        done = verify_run(folder, policy, dynamics, region=box, config=cfg, progress=show)
+        done = verify_run(folder, policy, dynamics, region=box, config=cfg, progress=show, system=system)
     result = done.result
     console.print(f"{policy} on the {dynamics} closed loop over {'X0' if region == 'x0' else region}: "
                   f"verified {result.verified_fraction:.2%} of the volume, falsified {result.falsified_fraction:.2%}, "

@@ -46,9 +46,10 @@ def record(folder, policy: str, dynamics: str, result_json: dict) -> Path:
 
 
 def verify_run(folder, policy: str, dynamics: str = "learned", *, region=None, config: VerifyConfig = VerifyConfig(),
-               progress: Callable[[dict], None] | None = None) -> VerificationRun:
+               progress: Callable[[dict], None] | None = None, system=None) -> VerificationRun:
     """Verify ``policy`` of the run folder ``folder`` (a :class:`~contractlearn.study.RunFolder`) on its
-    ``dynamics`` closed loop over ``region`` (default X0), and write the result, the boxes and the figure."""
+    ``dynamics`` closed loop over ``region`` (default X0), and write the result, the boxes and the figure.
+    ``system``: the folder's system, where the caller has loaded it already."""
     import jax.numpy as jnp
 
     from .._io import write_npz
@@ -57,7 +58,7 @@ def verify_run(folder, policy: str, dynamics: str = "learned", *, region=None, c
     from .figure import plot_slices
     from .transfer import ModelErrorData
 
-    system = folder.load_system()
+    system = system or folder.load_system()
     if system is None:
         raise InputError(folder.system_file, None, "verify needs the run's system.json (a folder of `reproduce`)")
     model = folder.load_dynamics(system)
