@@ -12,9 +12,11 @@ observations through :class:`contractlearn.circles.ObservationPolicy`.
 
     python experiments/real_pendulum.py --out runs/real_pendulum [--quick] [--tracking final] [--logging cos_sin]
     python experiments/real_pendulum.py --robot swing_up --out runs/swing_up --logging cos_sin [--seed S]
-        [--teacher-weight W]
+        [--teacher-weight W] [--evaluate-only]
 
-writes OUT/results.json and prints the table of docs/results.md.
+writes OUT/results.json and prints the table of docs/results.md. Each policy runs on the simulator twice:
+as contractlearn loads it, and as a user deploys it (``contractlearn export``, then the exported NumPy
+file alone, reading the robot's observations).
 
 ``--robot swing_up`` is the weaker actuator (1.7, tests/independent_sims.py): it holds the arm only
 within 19.9 degrees of upright, a third of X0's 60, so a policy must swing away and back. Its data are
@@ -83,6 +85,16 @@ def run_swing_up(act, observe):
     return {"all": float(ok.mean()), **{f"{a}-{b} deg": float(ok[(deg >= a) & (deg < b)].mean()) for a, b in ANGLE_BINS}}
 
 
+def load_exported(path):
+    """The exported NumPy policy, loaded from the file ``export`` copied beside it (no contractlearn)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("policy_numpy", Path(path).parent / "policy_numpy.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.load(path)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("runs/real_pendulum"))
@@ -96,6 +108,8 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0, help="passed to reproduce: the training seed")
     ap.add_argument("--teacher-weight", type=float, default=0.0,
                     help="passed to reproduce: MPC on the learned model as every policy's teacher (0: none)")
+    ap.add_argument("--evaluate-only", action="store_true",
+                    help="skip the study: evaluate (and export) the policies of an earlier run in OUT")
     args = ap.parse_args(argv)
     swing = args.robot == "swing_up"
     args.out.mkdir(parents=True, exist_ok=True)
@@ -126,7 +140,8 @@ def main(argv=None):
                "--scenarios", "none", "--seed", str(args.seed), "--teacher-weight", str(args.teacher_weight)]
         cmd += (["--tracking", args.tracking] if args.tracking else []) + (["--quick"] if args.quick else [])
         print("$", " ".join(cmd), flush=True)
-        subprocess.run(cmd, check=True)
+        if not args.evaluate_only:
+            subprocess.run(cmd, check=True)
         doc = json.loads((study / "metrics.json").read_text())
         name, sysdoc = (next(iter(doc["systems"].items())) if "systems" in doc else (doc["system"], doc))
         folder = RunFolder(study / name)
@@ -136,15 +151,21 @@ def main(argv=None):
                                                                 for m, r in sysdoc["methods"].items()},
                "rho_lt_1_on_data": {m: r.get("rho_lt_1_fraction") for m, r in sysdoc["methods"].items()
                                     if r.get("rho_lt_1_fraction") is not None},
-               "on_simulator": {}}
+               "on_simulator": {}, "exported_on_simulator": {}}
+        run = run_swing_up if swing else run_on_simulator
         for method in sysdoc["methods"]:
             if method in ("mpc", "cql"):
                 continue
             policy, _, _ = folder.load_policy(method, system)
             deployed = ObservationPolicy(policy, system.observation) if system.observation else policy
             act = jax.jit(jax.vmap(deployed))
-            run = run_swing_up if swing else run_on_simulator
             row["on_simulator"][method] = run(lambda o: act(jnp.asarray(o, jnp.float32)), observe[logging])
+            # as a user deploys it: `contractlearn export`, then the NumPy file alone, reading observations
+            target = study / "export" / method
+            subprocess.run([sys.executable, "-m", "contractlearn.cli", "export", "--run", str(folder.path),
+                            "--method", method, "--out", str(target)], check=True)
+            exported = load_exported(target / "policy.npz")
+            row["exported_on_simulator"][method] = run(exported, observe[logging])
         results[logging] = row
         print(logging, json.dumps(row), flush=True)
     # the model on the raw (cos, sin, omega) observations, unconverted, for the test-MSE comparison

@@ -1,5 +1,6 @@
 """The claims across seeds: paired tests with known answers, and the replicated study's files."""
 
+import dataclasses
 import json
 import math
 
@@ -223,6 +224,10 @@ def test_the_report_says_when_a_policy_fails_and_mpc_does_better():
     # both policies under 90%, MPC above both: each named with its fraction, and MPC's offered
     assert "contraction (paper loss) 47%" in text and "no contraction (paper's ablation) 0%" in text
     assert "stabilised 90%" in text and "MPCController.for_system" in text
+    # without a teacher it offers one; a study that had one is not told to add it
+    assert "--teacher-weight" in text
+    taught = dataclasses.replace(result(0.47, 0.0, 0.90), settings={"teacher_weight": 10.0})
+    assert "--teacher-weight" not in " ".join(fallback_text(taught))
     # a policy at the threshold, or MPC no better, is not reported as failing
     assert fallback_text(result(FALLBACK_BELOW, FALLBACK_BELOW, 1.0)) == []
     assert fallback_text(result(0.5, 0.5, 0.5)) == []

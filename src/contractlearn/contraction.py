@@ -278,6 +278,8 @@ class RateLoss(ContractionObjective):
     """
 
     kind: ClassVar[str] = "rate"
+    #: The hinge's weight against alpha L_tr (and a teacher's term, where one is given)
+    penalty_weight: float = 1.0
     margin: float = 0.02
     points: int = 256
     chunk: int = LAPACK_CHUNK

@@ -232,9 +232,13 @@ def fallback_text(r: SystemResult) -> list[str]:
     if not failing:
         return []
     which = ", ".join(f"{label(m)} {r.methods[m].stabilized_fraction:.0%}" for m in failing)
+    teacher = ("" if (r.settings or {}).get("teacher_weight") else
+               " To train the policies toward it, rerun with MPC as their teacher (`reproduce --teacher-weight 10`): "
+               "on a torque-limited pendulum that must swing up, that took every policy from 64% to 100% "
+               "(docs/results.md).")
     return [f"**Policies that fail here.** Stabilised on {r.evaluated_on}, under {FALLBACK_BELOW:.0%}: {which}; "
             f"MPC on the same learned model stabilised {mpc.stabilized_fraction:.0%} of the same starts. The model "
-            "knows a way to x_r that these policies did not learn. What works today is MPC: "
+            f"knows a way to x_r that these policies did not learn.{teacher} MPC itself: "
             "`contractlearn.MPCController.for_system(system, model)` runs it on the learned model from Python "
             "(docs/baselines.md). `export` writes policies only; MPC needs an iLQR solve each step beside the "
             "model.", ""]
