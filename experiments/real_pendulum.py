@@ -12,7 +12,7 @@ observations through :class:`contractlearn.circles.ObservationPolicy`.
 
     python experiments/real_pendulum.py --out runs/real_pendulum [--quick] [--tracking final] [--logging cos_sin]
     python experiments/real_pendulum.py --robot swing_up --out runs/swing_up --logging cos_sin [--seed S]
-        [--teacher-weight W] [--evaluate-only]
+        [--teacher-weight W] [--policy-steps N] [--metric-gamma G] [--evaluate-only]
 
 writes OUT/results.json and prints the table of docs/results.md. Each policy runs on the simulator twice:
 as contractlearn loads it, and as a user deploys it (``contractlearn export``, then the exported NumPy
@@ -108,6 +108,8 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0, help="passed to reproduce: the training seed")
     ap.add_argument("--teacher-weight", type=float, default=0.0,
                     help="passed to reproduce: MPC on the learned model as every policy's teacher (0: none)")
+    ap.add_argument("--policy-steps", type=int, default=None, help="passed to reproduce: every policy's training steps")
+    ap.add_argument("--metric-gamma", type=float, default=None, help="passed to reproduce: the metrics' bound gamma")
     ap.add_argument("--evaluate-only", action="store_true",
                     help="skip the study: evaluate (and export) the policies of an earlier run in OUT")
     args = ap.parse_args(argv)
@@ -139,6 +141,8 @@ def main(argv=None):
                str(args.out / f"{logging}_card.json"), "--out", str(study), "--no-family", "--baselines", "mpc",
                "--scenarios", "none", "--seed", str(args.seed), "--teacher-weight", str(args.teacher_weight)]
         cmd += (["--tracking", args.tracking] if args.tracking else []) + (["--quick"] if args.quick else [])
+        cmd += ["--policy-steps", str(args.policy_steps)] if args.policy_steps else []
+        cmd += ["--metric-gamma", str(args.metric_gamma)] if args.metric_gamma else []
         print("$", " ".join(cmd), flush=True)
         if not args.evaluate_only:
             subprocess.run(cmd, check=True)

@@ -4,8 +4,10 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from contractlearn.contraction import NoContraction, PolicyConfig, train_policy
+from contractlearn.errors import InputError
 from contractlearn.systems import define_system
 from contractlearn.teacher import Teacher, mpc_teacher
 
@@ -88,3 +90,30 @@ def test_the_studys_teacher_stage_is_mpc_on_the_model_cached_and_part_of_each_po
     # one teacher stage per learned model in the progress bar's count
     cfg = StudyConfig.smoke()
     assert stage_count(SYSTEM, cfg.replace(teacher_weight=10.0)) == stage_count(SYSTEM, cfg) + cfg.family_size_of("di")
+
+
+def test_the_studys_metric_gamma_and_rate_margin_reach_the_policies_they_name(tmp_path):
+    """`reproduce --metric-gamma G --rate-margin M`: G is the bound of every state-dependent metric (not
+    the ablation's, which has none, nor the verifiable preset's constant one), M the rate variant's margin
+    alone (the verifiable preset keeps its 0.12), and each is part of the policy's stage key."""
+    from contractlearn.methods import CONTRACTION, CONTRACTION_RATE, CONTRACTION_VERIFIABLE, NO_CONTRACTION
+    from contractlearn.study import RunFolder, StudyConfig
+    from contractlearn.study.inputs import PolicyInputs
+
+    inputs = PolicyInputs(None, "data-key", {0: _linear}, {0: {}}, {0: "model-key"}, {0: SYSTEM}, {0: None},
+                          np.zeros((4, 2)))
+    folder = RunFolder(tmp_path / "di")
+    base = StudyConfig.smoke().replace(methods=(CONTRACTION.name, CONTRACTION_RATE.name, NO_CONTRACTION.name,
+                                                CONTRACTION_VERIFIABLE.name))
+    tuned = base.replace(metric_gamma=3.0, rate_margin=0.05)
+    stage = lambda method, cfg: inputs.stage(method, 0, cfg, folder)  # noqa: E731
+    assert stage(CONTRACTION, tuned).config.gamma == 3.0 and stage(CONTRACTION_RATE, tuned).config.gamma == 3.0
+    assert stage(CONTRACTION_RATE, tuned).config.objective.margin == 0.05
+    assert stage(CONTRACTION_RATE, base).config.objective.margin == CONTRACTION_RATE.objective.margin == 0.02
+    assert stage(NO_CONTRACTION, tuned).config == stage(NO_CONTRACTION, base).config
+    verifiable = stage(CONTRACTION_VERIFIABLE, tuned).config
+    assert verifiable.gamma == 1.0 and verifiable.objective.margin == 0.12
+    assert stage(CONTRACTION_RATE, tuned).key != stage(CONTRACTION_RATE, base).key
+    for bad in ({"metric_gamma": 0.0}, {"rate_margin": 1.0}, {"rate_margin": -0.1}):
+        with pytest.raises(InputError, match=next(iter(bad))):
+            base.replace(**bad)

@@ -137,6 +137,8 @@ def _system_section(name: str, r: SystemResult, note: str) -> list[str]:
              *_tracking_text(st.get("tracking")),
              *([f"Every policy was also pulled toward MPC's closed loops on the learned model (the teacher, weight "
                 f"{st['teacher_weight']:g}; `--teacher-weight`), alike.", ""] if st.get("teacher_weight") else []),
+             *([f"Metric and rate settings: {'; '.join(f'{k} {st[k]:g}' for k in ('metric_gamma', 'rate_margin') if st.get(k))} "
+                "(`--metric-gamma`, `--rate-margin`).", ""] if st.get("metric_gamma") or st.get("rate_margin") else []),
              *_equilibrium_text(r.equilibrium),
              f"Evaluated on: {r.evaluated_on}.", "",
              "| method | RMSE | stabilised | diverged | median converged error | median converged position error | rho<1 on data | E[C]<0 on data |",

@@ -46,6 +46,12 @@ def reproduce(
     teacher_weight: float = typer.Option(0.0, min=0.0, help="pull every policy toward MPC's closed loops on the "
                                          "learned model with this weight (for robots whose inputs saturate; "
                                          "0: none, the paper's method)"),
+    policy_steps: Optional[int] = typer.Option(None, min=1, help="training steps of every policy, the ablations' "
+                                               "alike (default 2000; with --quick, 200)"),
+    metric_gamma: Optional[float] = typer.Option(None, help="the bound gamma of every "
+                                                 "policy's state-dependent metric (default 1)"),
+    rate_margin: Optional[float] = typer.Option(None, help="the rate variant's "
+                                                "margin: its hinge is on rho above 1 - margin (default 0.02)"),
     seed: int = typer.Option(0, help="seed of the data, the networks and the evaluation starts"),
     min_kept: float = MIN_KEPT,
     seeds: int = typer.Option(1, min=1, help="full replicates, seeds SEED onwards, each in OUT/seed_S; the claims "
@@ -95,6 +101,9 @@ def reproduce(
         cfg = cfg.replace(family_systems=())
     cfg = cfg.replace(tracking=tracking.value if tracking else None, data_min_kept=min_kept,
                       teacher_weight=teacher_weight)
+    if policy_steps is not None:
+        cfg = cfg.replace(policy_steps=policy_steps)
+    cfg = cfg.replace(metric_gamma=metric_gamma, rate_margin=rate_margin)
     if methods is not None:
         picked = name_list(methods, "--methods", registry.POLICIES, other=("--baselines", registry.BASELINES),
                             none_ok=False)

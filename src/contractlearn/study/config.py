@@ -58,6 +58,11 @@ class StudyConfig(FrozenConfig):
     #: toward alike. For robots whose inputs saturate, where a policy must swing up (docs/results.md).
     #: 0: none, the paper's method as it stands.
     teacher_weight: float = 0.0
+    #: The metric's bound gamma (``PolicyConfig.gamma``) of every policy with a state-dependent metric, and
+    #: the rate variant's margin (``RateLoss.margin``); None: their defaults. A loop that must swing needs a
+    #: metric whose scale changes more along the swing than gamma 1 allows (docs/results.md).
+    metric_gamma: float | None = None
+    rate_margin: float | None = None
 
     def __post_init__(self):
         policies = registry.POLICIES
@@ -69,6 +74,10 @@ class StudyConfig(FrozenConfig):
         if unknown:
             raise InputError("StudyConfig", "scenarios", f"expected names among {list(SCENARIOS)}; got "
                                                          f"{list(self.scenarios)}")
+        if self.metric_gamma is not None and not self.metric_gamma > 0.0:
+            raise InputError("StudyConfig", "metric_gamma", f"expected gamma > 0, got {self.metric_gamma}")
+        if self.rate_margin is not None and not 0.0 <= self.rate_margin < 1.0:
+            raise InputError("StudyConfig", "rate_margin", f"expected a margin in [0, 1), got {self.rate_margin}")
         if not self.teacher_weight >= 0.0:
             raise InputError("StudyConfig", "teacher_weight", f"expected a weight >= 0, got {self.teacher_weight}")
         if self.verify_boxes < 0 or (self.verify_boxes and registry.CONTRACTION_VERIFIABLE.name not in self.methods):

@@ -13,7 +13,7 @@ from ..policy_training import PolicyConfig
 from ..data import Dataset
 from ..dynamics import DynamicsConfig, family_configs
 from ..equilibrium import data_view
-from ..methods import PolicyMethod
+from ..methods import CONTRACTION_RATE, PolicyMethod
 from .config import StudyConfig
 from .folder import RunFolder
 from .stages import Context, DynamicsStage, PolicyStage, TeacherStage
@@ -39,8 +39,14 @@ class PolicyInputs:
         sizes = {k: v for k, v in (("batch_size", config.policy_batch), ("n_starts", config.policy_starts)) if v}
         if config.teacher_weight:
             sizes["teacher_weight"] = config.teacher_weight
-        cfg = PolicyConfig(objective=method.objective, steps=config.policy_steps, seed=config.seed,
-                           tracking=config.tracking_of(self.views[i].name), **sizes, **dict(method.config_args))
+        args = dict(method.config_args)
+        if config.metric_gamma is not None and method.objective.uses_metric and not args.get("metric_constant"):
+            sizes["gamma"] = config.metric_gamma
+        objective = method.objective
+        if config.rate_margin is not None and method.name == CONTRACTION_RATE.name:  # the verifiable preset keeps its own
+            objective = dataclasses.replace(objective, margin=config.rate_margin)
+        cfg = PolicyConfig(objective=objective, steps=config.policy_steps, seed=config.seed,
+                           tracking=config.tracking_of(self.views[i].name), **sizes, **args)
         teacher, teacher_key = self.teachers.get(i, (None, None))
         return PolicyStage(self.views[i], method, cfg, self.models[i], self.dyn_keys[i], self.states, run, i,
                            teacher, teacher_key)

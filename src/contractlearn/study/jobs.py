@@ -335,7 +335,7 @@ def summary_job(ref, config_json, folder, force, results: dict[str, Any], tag: s
                                          Criterion.from_json(core.criterion).ratio, seed=config.seed))
     return SystemResult(
         system=name, settings={**system.describe(), "tracking": config.tracking_of(name),
-                                **({"teacher_weight": config.teacher_weight} if config.teacher_weight else {})},
+                                **{k: v for k in ("teacher_weight", "metric_gamma", "rate_margin") if (v := getattr(config, k))}},
         data={"episodes": ds.num_episodes, "transitions": len(ds),
               **{k: v for k, v in ds.info.items() if k not in ("generator_settings", "system_card")}},
         dynamics=core.dynamics, equilibrium=core.equilibrium, criterion=core.criterion, evaluated_on=core.evaluated_on,
