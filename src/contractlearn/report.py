@@ -127,6 +127,12 @@ def _data_text(data: dict) -> str:
             f"{data['reached_fraction']:.1%} of those kept end within {data.get('reach_tolerance', 0.1)} of x_r.{short} ")
 
 
+def _tuning_text(settings: dict) -> list[str]:
+    """The metric's bound and the rate variant's margin, where the study set them."""
+    given = [f"{k} {settings[k]:g}" for k in ("metric_gamma", "rate_margin") if settings.get(k)]
+    return [f"Metric and rate settings: {'; '.join(given)} (`--metric-gamma`, `--rate-margin`).", ""] if given else []
+
+
 def _system_section(name: str, r: SystemResult, note: str) -> list[str]:
     st = r.settings
     lines = [f"## {name}", "", f"Boxes and reference: `{st['state_box']}` (X), "
@@ -137,8 +143,7 @@ def _system_section(name: str, r: SystemResult, note: str) -> list[str]:
              *_tracking_text(st.get("tracking")),
              *([f"Every policy was also pulled toward MPC's closed loops on the learned model (the teacher, weight "
                 f"{st['teacher_weight']:g}; `--teacher-weight`), alike.", ""] if st.get("teacher_weight") else []),
-             *([f"Metric and rate settings: {'; '.join(f'{k} {st[k]:g}' for k in ('metric_gamma', 'rate_margin') if st.get(k))} "
-                "(`--metric-gamma`, `--rate-margin`).", ""] if st.get("metric_gamma") or st.get("rate_margin") else []),
+             *_tuning_text(st),
              *_equilibrium_text(r.equilibrium),
              f"Evaluated on: {r.evaluated_on}.", "",
              "| method | RMSE | stabilised | diverged | median converged error | median converged position error | rho<1 on data | E[C]<0 on data |",
