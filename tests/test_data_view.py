@@ -103,3 +103,36 @@ def test_poisoned_true_system_changes_nothing_trained_on_data_it_generated(tmp_p
     for part in (runs["clean"].dynamics() / "model.eqx", runs["clean"].policy("contraction") / "policy.eqx"):
         twin = runs["poisoned"].path / part.relative_to(runs["clean"].path)
         assert part.read_bytes() == twin.read_bytes(), part.name
+
+
+def test_the_studys_u_r_estimate_is_made_once_per_model_and_kept_beside_it(tmp_path, monkeypatch):
+    """Every job on a learned model needs its data view; the estimate is made once, kept in the model's
+    folder under the model's stage key, and made again for another model or an unreadable file."""
+    import types
+
+    import contractlearn.equilibrium as equilibrium
+    from contractlearn.study.inputs import data_view_of
+
+    car = Car()
+    rng = np.random.default_rng(1)
+    a, b = np.eye(4) + 0.01 * rng.normal(size=(4, 4)), rng.normal(size=(4, 2))
+    want = np.array([0.5, -0.3])  # inside U; x_r is a fixed point under it
+    c = np.asarray(car.x_ref) - a @ np.asarray(car.x_ref) - b @ want
+    model = lambda x, u: jnp.asarray(a) @ x + jnp.asarray(b) @ u + jnp.asarray(c)  # noqa: E731
+    calls = []
+    real = equilibrium.estimate_u_ref
+    monkeypatch.setattr(equilibrium, "estimate_u_ref", lambda *args, **kw: calls.append(1) or real(*args, **kw))
+
+    stage = types.SimpleNamespace(folder=tmp_path, key="model-a")
+    view, est = data_view_of(car, model, stage, seed=0)
+    again_view, again = data_view_of(car, model, stage, seed=0)
+    assert len(calls) == 1 and (tmp_path / "equilibrium.json").exists()
+    assert again == est and np.array_equal(np.asarray(again_view.u_ref), np.asarray(view.u_ref))
+    np.testing.assert_allclose(est.u_ref, want, atol=1e-5)
+    assert est.distance_to_true is not None  # compared with the true u_r for the report, as data_view does
+
+    data_view_of(car, model, types.SimpleNamespace(folder=tmp_path, key="model-b"), seed=0)  # another model
+    data_view_of(car, model, stage, seed=1)  # another seed
+    (tmp_path / "equilibrium.json").write_text("{not json")
+    data_view_of(car, model, stage, seed=0)
+    assert len(calls) == 4

@@ -43,6 +43,14 @@ class EquilibriumEstimate:
     def to_json(self) -> dict[str, Any]:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
 
+    @classmethod
+    def from_json(cls, doc: dict[str, Any]) -> "EquilibriumEstimate":
+        def floats(v):
+            return None if v is None else tuple(float(x) for x in v)
+
+        return cls(floats(doc["u_ref"]), float(doc["residual"]), floats(doc.get("u_ref_true")),
+                   None if doc.get("distance_to_true") is None else float(doc["distance_to_true"]))
+
     def compared_with(self, u_true) -> "EquilibriumEstimate":
         u_true = np.asarray(u_true, np.float64)
         if not np.all(np.isfinite(u_true)):
@@ -79,15 +87,17 @@ def estimate_u_ref(model, x_ref, control_box, *, starts: int = 8, seed: int = 0)
     return EquilibriumEstimate(tuple(float(v) for v in u), float(np.sqrt(max(float(drift2(jnp.asarray(u))), 0.0))))
 
 
-def data_view(system, model, *, seed: int = 0):
+def data_view(system, model, *, seed: int = 0, estimate: EquilibriumEstimate | None = None):
     """``(view, estimate)``: the :class:`DataSystem` the learned methods get (module docstring) and
-    the estimate of u_r it carries, compared with the true u_r where the system has one."""
+    the estimate of u_r it carries, compared with the true u_r where the system has one. An ``estimate``
+    made earlier for the same model and seed is used as it is."""
     from .systems import DataSystem
 
     card = system.describe()
     view_card = {k: card[k] for k in VIEW_FIELDS if k in card}
     view = DataSystem.from_card(view_card, "system card")  # u_r: the centre of U until estimated
-    estimate = estimate_u_ref(model, view.x_ref, view.control_box, seed=seed)
-    if system.has_true_dynamics:
-        estimate = estimate.compared_with(card["u_ref"])
+    if estimate is None:
+        estimate = estimate_u_ref(model, view.x_ref, view.control_box, seed=seed)
+        if system.has_true_dynamics:
+            estimate = estimate.compared_with(card["u_ref"])
     return dataclasses.replace(view, u_ref=jnp.asarray(estimate.u_ref, jnp.float64)), estimate

@@ -5,6 +5,7 @@ batched training of seeds (:mod:`.replicates`)."""
 from __future__ import annotations
 
 import dataclasses
+import json
 from typing import Any, Sequence
 
 import numpy as np
@@ -12,11 +13,12 @@ import numpy as np
 from ..policy_training import PolicyConfig
 from ..data import Dataset
 from ..dynamics import DynamicsConfig, family_configs
-from ..equilibrium import data_view
+from .._io import write_json
+from ..equilibrium import EquilibriumEstimate, data_view
 from ..methods import CONTRACTION_RATE, PolicyMethod
 from .config import StudyConfig
 from .folder import RunFolder
-from .stages import Context, DynamicsStage, PolicyStage, TeacherStage
+from .stages import Context, DynamicsStage, PolicyStage, TeacherStage, key_of
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,6 +64,23 @@ def dynamics_stages(system, config: StudyConfig, run: RunFolder) -> list[Dynamic
     return [DynamicsStage(system, ds, data_key, cfg, run, i, len(dyn_cfgs)) for i, cfg in enumerate(dyn_cfgs)]
 
 
+def data_view_of(system, model, stage: DynamicsStage, seed: int):
+    """:func:`~contractlearn.equilibrium.data_view` of ``stage``'s model, its u_r estimate kept beside the
+    model (``equilibrium.json``): every job on the model needs it, and each estimate costs two
+    compilations and some hundred L-BFGS steps (about a second here)."""
+    path = stage.folder / "equilibrium.json"
+    key = key_of(stage.key, seed, {k: v for k, v in system.describe().items() if k in ("x_ref", "control_box", "u_ref")})
+    try:
+        doc = json.loads(path.read_text())
+        if doc.get("key") == key:
+            return data_view(system, model, seed=seed, estimate=EquilibriumEstimate.from_json(doc["estimate"]))
+    except (OSError, ValueError, KeyError, TypeError):
+        pass  # missing or unreadable: estimated again, and the file rewritten
+    view, estimate = data_view(system, model, seed=seed)
+    write_json(path, {"key": key, "estimate": estimate.to_json()})
+    return view, estimate
+
+
 def policy_inputs(system, config: StudyConfig, ctx: Context, members: Sequence[int] | None = None, *,
                   fitted: bool = False) -> PolicyInputs:
     """Fit (or load) the family ``members`` of one system (all by default), and build the data views
@@ -72,7 +91,7 @@ def policy_inputs(system, config: StudyConfig, ctx: Context, members: Sequence[i
     got = {i: dyn_stages[i].finished() if fitted else dyn_stages[i].get(ctx) for i in members}
     models = {i: model for i, (model, _) in got.items()}
     # what training and MPC see of the system: its card, and u_r estimated from each learned model
-    viewed = {i: data_view(system, model, seed=config.seed) for i, model in models.items()}
+    viewed = {i: data_view_of(system, model, dyn_stages[i], config.seed) for i, model in models.items()}
     # the states of D: in dataset-only mode only the training episodes, since the evaluation starts are
     # the first states of the held-out ones
     states = ds.states if system.has_true_dynamics else ds.split(seed=base.split_seed)[0].states

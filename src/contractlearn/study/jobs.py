@@ -2,8 +2,9 @@
 
 ``data`` -> ``models`` (learned model 0) -> a ``policy`` job per method, and ``MPC``, on it, each
 evaluated -> the rest of the graded ``family``, whose models ``family models`` fits beside them;
-beside them too, after ``data``, the d3rlpy baselines (:mod:`.offline_jobs`); then ``summary`` (their
-evaluation, the figures, the :class:`SystemResult`) in the calling process.
+beside them too, after ``data``, the d3rlpy baselines, trained and evaluated (:mod:`.offline_jobs`); then
+``summary`` (the figures and the :class:`SystemResult`) in the calling process. Where each method is
+evaluated is :mod:`.evaluations`.
 A job takes plain arguments (a system spec, the config as JSON, a folder) so that it runs unchanged
 in this process, on a worker process or as a Ray task; it finds its inputs in the run folder.
 """
@@ -20,18 +21,18 @@ import numpy as np
 
 from ..controllers import PolicyController
 from ..data import Dataset
-from ..dynamics import DTYPE, DynamicsConfig
+from ..dynamics import DTYPE
 from ..evaluation import Criterion, evaluate, rollout
 from ..methods import CONTRACTION, NO_CONTRACTION, PolicyMethod
 from ..mpc import MPCController
 from ..results import FamilyRow, MethodResult, Robustness, SystemResult
 from ..policy_training import PolicyConfig
-from ..scenarios import ProcessNoise, Scenario, disturbance_of, evaluate_scenario, scenarios_for
 from .config import StudyConfig
 from .executors import Job, emit
 from .folder import RunFolder
+from .evaluations import eval_setup, evaluation_id, scenario_stage, scenarios_of
 from .inputs import PolicyInputs, dynamics_stages, policy_inputs
-from .offline_jobs import evaluate_offline, job_name, offline_job
+from .offline_jobs import gather_offline, job_name, offline_job
 from .stages import Context, DataStage, EvaluationStage, curves_of, key_of, rate_on_data
 
 
@@ -41,11 +42,6 @@ def _context(ref, config_json: dict, folder, force: bool):
     system = make_system(ref) if isinstance(ref, str) else ref
     ctx = Context(RunFolder(folder), force, say=lambda msg: emit(("say", msg)), advance=lambda n=1: emit(("advance", n)))
     return system, StudyConfig.from_json(config_json), ctx
-
-
-def scenarios_of(system, config: StudyConfig) -> list[Scenario]:
-    """The perturbation scenarios of the study: none where there are no true dynamics to perturb."""
-    return scenarios_for(system, config.scenarios) if system.has_true_dynamics else []
 
 
 def stage_count(system, config: StudyConfig) -> int:
@@ -62,42 +58,11 @@ def stage_count(system, config: StudyConfig) -> int:
             + len(scenarios_of(system, config)) * per_scenario + n_verifications)
 
 
-def scenario_stage(system, config: StudyConfig, criterion: Criterion, folder: Path, key: str, label: str,
-                   scenario: Scenario, make_controller, metric_of=None) -> EvaluationStage:
-    """One method under one scenario, from the nominal evaluation's starts. With ``metric_of``, a
-    function returning ``(policy, metric)``, the summary carries the contraction tube under noise."""
-
-    def go():
-        ev, traj = evaluate_scenario(system, make_controller(), scenario, n_starts=config.n_starts,
-                                     seed=config.seed + 1000, criterion=criterion)
-        summary = ev.summary()
-        if metric_of is not None and isinstance(scenario, ProcessNoise):
-            from ..tube import predict_tube
-
-            w = disturbance_of(system, scenario, n_starts=config.n_starts, seed=config.seed + 1000)
-            summary["tube"] = predict_tube(system, *metric_of(), traj.states, w, seed=config.seed).to_json()
-        return summary, {"error": np.asarray(ev.error, np.float32)}
-
-    return EvaluationStage(RunFolder.scenario(folder, scenario.name), key_of(key, scenario.to_json()),
-                           f"{label} under {scenario.name}", go)
-
-
 def data_job(ref, config_json, folder, force, spec=None, given: Dataset | None = None) -> float:
     system, config, ctx = _context(ref, config_json, folder, force)
     t = time.perf_counter()
     DataStage(system, config, ctx.folder, spec, given).get(ctx)
     return time.perf_counter() - t
-
-
-def eval_setup(system, config: StudyConfig, ds: Dataset, model0) -> tuple[dict[str, Any], str]:
-    """Where evaluation runs: the true dynamics from X0, or (dataset-only) the learned model."""
-    if system.has_true_dynamics:
-        return {"n_starts": config.n_starts, "seed": config.seed + 1000}, "true dynamics, starts drawn from X0"
-    # the first states of episodes the model was not trained on
-    _, val, test = ds.split(seed=DynamicsConfig().split_seed)
-    firsts = np.stack([x[0] for d in (val, test) for x, _ in d.episodes()])
-    return ({"x0s": jax.numpy.asarray(firsts, DTYPE), "step": model0},
-            f"learned model 0, from the first states of the {len(firsts)} held-out episodes")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -137,8 +102,7 @@ class _Evaluator:
         self.system, self.config, self.ctx, self.inputs = system, config, ctx, inputs
         self.criterion = Criterion()
         self.eval_kw, self.evaluated_on = eval_setup(system, config, inputs.ds, model0)
-        self.eval_id = key_of(config.n_starts, config.seed, self.criterion.to_json(), self.evaluated_on,
-                              inputs.data_key)
+        self.eval_id = evaluation_id(config, self.criterion, self.evaluated_on, inputs.data_key)
         self._trained: dict[tuple[str, int], Any] = {}
         self._mpc: dict[int, MPCController] = {}
 
@@ -288,7 +252,7 @@ def _traces(system, model, policy, seed) -> dict[str, np.ndarray]:
 
 
 def summary_job(ref, config_json, folder, force, results: dict[str, Any], tag: str = "") -> SystemResult:
-    """Evaluate the d3rlpy baselines, draw the figures and assemble the system's result, from the other jobs' results
+    """Draw the figures and assemble the system's result, from the other jobs' results
     (named with ``tag``, :func:`system_jobs`)."""
     system, config, ctx = _context(ref, config_json, folder, force)
     run, name = ctx.folder, system.name
@@ -319,7 +283,7 @@ def summary_job(ref, config_json, folder, force, results: dict[str, Any], tag: s
         in_family = [m for m in config.policies if m.in_family] + ([mpc] if mpc is not None and mpc.in_family else [])
         model_family = [FamilyRow(core.dynamics["test_mse"], {m.name: methods[m.name] for m in in_family})]
         model_family += results[f"{name} family"].family
-    evaluate_offline(system, config, ctx, ds, core, results, methods, curves, robustness, timings, skipped)
+    gather_offline(system, config, results, methods, curves, robustness, timings, skipped)
     scenarios = scenarios_of(system, config)
     from ..figures import system_figures
 
@@ -384,7 +348,9 @@ def system_jobs(ref, config: StudyConfig, folder: Path, force: bool, *, spec=Non
         # starts before the policy jobs rather than three of them making the study's tail; BC's step is
         # a regression, some ten times cheaper
         per_step = 0.15 if m.algorithm == "cql" else 0.015
-        jobs.append(Job(f"{tag}{job_name(name, m)}", offline_job, args + (m.name,), after=(data,),
+        # dataset-only, it evaluates on learned model 0
+        after = (data,) if system.has_true_dynamics else (data, f"{tag}{name} models")
+        jobs.append(Job(f"{tag}{job_name(name, m)}", offline_job, args + (m.name,), after=after,
                         cost=config.offline_config(m).steps * per_step))
     if config.verify_boxes:
         from ..methods import CONTRACTION_VERIFIABLE

@@ -1,5 +1,6 @@
-"""The study's jobs for the d3rlpy baselines (BC, CQL): training beside the JAX stages, and their
-evaluation in the summary, nominally and under every scenario, from the same starts as every method."""
+"""The study's jobs for the d3rlpy baselines (BC, CQL): training beside the JAX stages, then their
+evaluation, nominally and under every scenario, from the same starts as every method. Both run in the
+job's worker, which has torch loaded already; the summary only gathers what the job hands back."""
 
 from __future__ import annotations
 
@@ -12,17 +13,24 @@ from ..errors import MissingExtra
 from ..evaluation import Criterion, evaluate
 from ..methods import OfflineRLMethod
 from ..results import MethodResult, Skipped
+from .evaluations import eval_setup, evaluation_id, scenario_stage, scenarios_of
 from .stages import EvaluationStage, OfflineStage, curves_of, key_of
 
 
 @dataclasses.dataclass(frozen=True)
 class OfflineOutput:
-    """What an offline baseline's training job hands to the summary (plain values: it crosses processes)."""
+    """What an offline baseline's job hands to the summary (plain values: it crosses processes)."""
 
     train_time_s: float
     config: dict[str, Any]
+    #: the job's time: training (or finding it) and the nominal evaluation
     stage_time_s: float
     key: str
+    summary: dict[str, Any]
+    curves: dict[str, Any]
+    #: scenario name -> the summary under it
+    robustness: dict[str, dict[str, Any]]
+    robustness_time_s: float
 
 
 def job_name(name: str, method: OfflineRLMethod) -> str:
@@ -30,8 +38,8 @@ def job_name(name: str, method: OfflineRLMethod) -> str:
 
 
 def offline_job(ref, config_json, folder, force, method_name: str) -> OfflineOutput | Skipped:
-    """Train one d3rlpy baseline (or find it cached); :class:`Skipped` says why it was not."""
-    from .jobs import _context, scenarios_of
+    """Train one d3rlpy baseline (or find it cached) and evaluate it; :class:`Skipped` says why it was not."""
+    from .jobs import _context
 
     system, config, ctx = _context(ref, config_json, folder, force)
     method = next(m for m in config.offline_methods if m.name == method_name)
@@ -43,49 +51,50 @@ def offline_job(ref, config_json, folder, force, method_name: str) -> OfflineOut
     except MissingExtra as exc:
         ctx.advance(2 + len(scenarios_of(system, config)))  # its training, evaluation and scenarios
         return Skipped(method.name, str(exc))
+    from ..offline_rl import OfflineController, load_offline
+
     run = ctx.folder
     cfg = config.offline_config(method)
-    stage = OfflineStage(system, run.load_dataset(system), run.stage_key(run.data), method, cfg, run)
+    ds, data_key = run.load_dataset(system), run.stage_key(run.data)
+    stage = OfflineStage(system, ds, data_key, method, cfg, run)
     train_time = stage.get(ctx)
-    return OfflineOutput(train_time, cfg.to_json(), time.perf_counter() - t, stage.key)
+
+    criterion = Criterion()
+    # dataset-only: on learned model 0, which the models job has fitted (this job runs after it there)
+    eval_kw, evaluated_on = eval_setup(system, config, ds, None if system.has_true_dynamics else run.load_dynamics(system))
+    key = key_of(stage.key, evaluation_id(config, criterion, evaluated_on, data_key))
+    folder = run.offline(method.name)
+    # loaded once, when first needed (a cached evaluation needs none); it holds no state between rollouts
+    controller = functools.cache(lambda: OfflineController(load_offline(folder / method.name, system), system))
+
+    def go():
+        ev, traj = evaluate(system, controller(), criterion=criterion, **eval_kw)
+        return ev.summary(), curves_of(ev, traj)
+
+    summary, curves = EvaluationStage(folder / "evaluation", key, f"{system.name}: evaluating {method.label}",
+                                      go).get(ctx)
+    stage_time = time.perf_counter() - t
+    t = time.perf_counter()
+    robustness = {sc.name: scenario_stage(system, config, criterion, folder, key, f"{system.name}: {method.label}",
+                                          sc, controller).get(ctx)[0] for sc in scenarios_of(system, config)}
+    return OfflineOutput(train_time, cfg.to_json(), stage_time, stage.key, summary, curves, robustness,
+                         time.perf_counter() - t)
 
 
-def evaluate_offline(system, config, ctx, ds, core, results: dict[str, Any], methods: dict, curves: dict,
-                     robustness: dict, timings: dict, skipped: list) -> None:
-    """Evaluate each trained offline baseline of ``results`` (its job's output) into the summary's parts."""
-    from ..offline_rl import OfflineController, load_offline
-    from .jobs import eval_setup, scenario_stage, scenarios_of
-
-    run, name = ctx.folder, system.name
-    criterion = Criterion.from_json(core.criterion)
+def gather_offline(system, config, results: dict[str, Any], methods: dict, curves: dict, robustness: dict,
+                   timings: dict, skipped: list) -> None:
+    """Put each offline baseline's job output (in ``results``) into the summary's parts."""
     for method in config.offline_methods:
-        out = results.get(job_name(name, method))
+        out = results.get(job_name(system.name, method))
         if out is None:
             continue
         if isinstance(out, Skipped):
             skipped.append(out)
             continue
-        folder = run.offline(method.name)
-        # loaded once, when first needed (a cached evaluation needs none); it holds no state between rollouts
-        controller = functools.cache(lambda folder=folder, name=method.name:
-                                     OfflineController(load_offline(folder / name, system), system))
-        t = time.perf_counter()
-
-        def go(controller=controller):
-            model0 = None if system.has_true_dynamics else run.load_dynamics(system)
-            eval_kw, _ = eval_setup(system, config, ds, model0)
-            ev, traj = evaluate(system, controller(), criterion=criterion, **eval_kw)
-            return ev.summary(), curves_of(ev, traj)
-
-        summary, curves[method.name] = EvaluationStage(folder / "evaluation", key_of(out.key, core.eval_id),
-                                                       f"{name}: evaluating {method.label}", go).get(ctx)
-        methods[method.name] = MethodResult(**summary, train_time_s=out.train_time_s, config=out.config)
-        timings[method.name] = out.stage_time_s + time.perf_counter() - t
-        scenarios = scenarios_of(system, config)
-        t = time.perf_counter()
-        for sc in scenarios:
-            stage = scenario_stage(system, config, criterion, folder, key_of(out.key, core.eval_id),
-                                   f"{name}: {method.label}", sc, controller)
-            robustness.setdefault(sc.name, {})[method.name] = MethodResult(**stage.get(ctx)[0])
-        if scenarios:
-            timings["robustness"] = timings.get("robustness", 0.0) + time.perf_counter() - t
+        methods[method.name] = MethodResult(**out.summary, train_time_s=out.train_time_s, config=out.config)
+        curves[method.name] = out.curves
+        timings[method.name] = out.stage_time_s
+        for sc, summary in out.robustness.items():
+            robustness.setdefault(sc, {})[method.name] = MethodResult(**summary)
+        if out.robustness:
+            timings["robustness"] = timings.get("robustness", 0.0) + out.robustness_time_s

@@ -149,6 +149,7 @@ class DynamicsStage(Stage):
         return key_of(self.data_key, self.config.to_json())
 
     def run(self):
+        (self.folder / "equilibrium.json").unlink(missing_ok=True)  # the estimate on the model this replaces
         model, rep = fit_dynamics(self.ds, angle_indices=self.system.angle_indices, config=self.config,
                                   checkpoint_dir=self.folder)
         model.save(self.folder / "model", system=self.system.name)
