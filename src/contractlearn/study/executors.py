@@ -231,9 +231,13 @@ class ProcessExecutor(_Pool):
         self._messages = ctx.SimpleQueue()
         self._pool = concurrent.futures.ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=_init_worker,
                                                             initargs=(self._messages, os.getpid()))
+        self._inflight: set[concurrent.futures.Future] = set()
 
     def _submit(self, job):
-        return self._pool.submit(_call_in_worker, job.name, job.fn, job.args)
+        future = self._pool.submit(_call_in_worker, job.name, job.fn, job.args)
+        self._inflight.add(future)
+        future.add_done_callback(self._inflight.discard)
+        return future
 
     def _done(self, handle):
         return handle.done()
@@ -246,7 +250,8 @@ class ProcessExecutor(_Pool):
         while not self._messages.empty():
             out.append(self._messages.get())
         if not out and timeout:
-            time.sleep(timeout)
+            # woken by a job that ends, so that the next starts at once rather than at the next poll
+            concurrent.futures.wait(list(self._inflight), timeout, concurrent.futures.FIRST_COMPLETED)
         return out
 
     def _stop(self, failed):
