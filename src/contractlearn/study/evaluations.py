@@ -5,6 +5,7 @@ that an evaluation has the same key whichever job runs it."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -25,20 +26,31 @@ def scenarios_of(system, config: StudyConfig) -> list[Scenario]:
     return scenarios_for(system, config.scenarios) if system.has_true_dynamics else []
 
 
-def eval_setup(system, config: StudyConfig, ds: Dataset, model0) -> tuple[dict[str, Any], str]:
-    """Where evaluation runs: the true dynamics from X0, or (dataset-only) the learned model."""
+@dataclasses.dataclass(frozen=True)
+class EvaluationSetup:
+    """Where one system's methods are evaluated, and the id that keys every evaluation there."""
+
+    criterion: Criterion
+    #: the keyword arguments of :func:`~contractlearn.evaluation.evaluate` (the starts, and the learned model
+    #: where evaluation runs on it)
+    kwargs: dict[str, Any]
+    evaluated_on: str
+    id: str
+
+
+def evaluation_setup(system, config: StudyConfig, ds: Dataset, data_key: str, model0) -> EvaluationSetup:
+    """The true dynamics from X0, or (dataset-only) learned model 0 from the first states of the held-out
+    episodes; the id covers the starts, the criterion and the data."""
+    criterion = Criterion()
     if system.has_true_dynamics:
-        return {"n_starts": config.n_starts, "seed": config.seed + 1000}, "true dynamics, starts drawn from X0"
-    # the first states of episodes the model was not trained on
-    _, val, test = ds.split(seed=DynamicsConfig().split_seed)
-    firsts = np.stack([x[0] for d in (val, test) for x, _ in d.episodes()])
-    return ({"x0s": jax.numpy.asarray(firsts, DTYPE), "step": model0},
-            f"learned model 0, from the first states of the {len(firsts)} held-out episodes")
-
-
-def evaluation_id(config: StudyConfig, criterion: Criterion, evaluated_on: str, data_key: str) -> str:
-    """The key every evaluation of the system shares: the starts, the criterion and the data."""
-    return key_of(config.n_starts, config.seed, criterion.to_json(), evaluated_on, data_key)
+        kwargs, evaluated_on = {"n_starts": config.n_starts, "seed": config.seed + 1000}, "true dynamics, starts drawn from X0"
+    else:
+        _, val, test = ds.split(seed=DynamicsConfig().split_seed)
+        firsts = np.stack([x[0] for d in (val, test) for x, _ in d.episodes()])
+        kwargs = {"x0s": jax.numpy.asarray(firsts, DTYPE), "step": model0}
+        evaluated_on = f"learned model 0, from the first states of the {len(firsts)} held-out episodes"
+    return EvaluationSetup(criterion, kwargs, evaluated_on,
+                           key_of(config.n_starts, config.seed, criterion.to_json(), evaluated_on, data_key))
 
 
 def scenario_stage(system, config: StudyConfig, criterion: Criterion, folder: Path, key: str, label: str,

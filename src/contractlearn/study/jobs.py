@@ -30,7 +30,7 @@ from ..policy_training import PolicyConfig
 from .config import StudyConfig
 from .executors import Job, emit
 from .folder import RunFolder
-from .evaluations import eval_setup, evaluation_id, scenario_stage, scenarios_of
+from .evaluations import evaluation_setup, scenario_stage, scenarios_of
 from .inputs import PolicyInputs, dynamics_stages, policy_inputs
 from .offline_jobs import gather_offline, job_name, offline_job
 from .stages import Context, DataStage, EvaluationStage, curves_of, key_of, rate_on_data
@@ -100,9 +100,9 @@ class _Evaluator:
 
     def __init__(self, system, config: StudyConfig, ctx: Context, inputs: PolicyInputs, model0):
         self.system, self.config, self.ctx, self.inputs = system, config, ctx, inputs
-        self.criterion = Criterion()
-        self.eval_kw, self.evaluated_on = eval_setup(system, config, inputs.ds, model0)
-        self.eval_id = evaluation_id(config, self.criterion, self.evaluated_on, inputs.data_key)
+        setup = evaluation_setup(system, config, inputs.ds, inputs.data_key, model0)
+        self.criterion, self.eval_kw, self.evaluated_on, self.eval_id = (setup.criterion, setup.kwargs,
+                                                                          setup.evaluated_on, setup.id)
         self._trained: dict[tuple[str, int], Any] = {}
         self._mpc: dict[int, MPCController] = {}
 

@@ -10,10 +10,10 @@ import time
 from typing import Any
 
 from ..errors import MissingExtra
-from ..evaluation import Criterion, evaluate
+from ..evaluation import evaluate
 from ..methods import OfflineRLMethod
 from ..results import MethodResult, Skipped
-from .evaluations import eval_setup, evaluation_id, scenario_stage, scenarios_of
+from .evaluations import evaluation_setup, scenario_stage, scenarios_of
 from .stages import EvaluationStage, OfflineStage, curves_of, key_of
 
 
@@ -25,7 +25,6 @@ class OfflineOutput:
     config: dict[str, Any]
     #: the job's time: training (or finding it) and the nominal evaluation
     stage_time_s: float
-    key: str
     summary: dict[str, Any]
     curves: dict[str, Any]
     #: scenario name -> the summary under it
@@ -59,16 +58,16 @@ def offline_job(ref, config_json, folder, force, method_name: str) -> OfflineOut
     stage = OfflineStage(system, ds, data_key, method, cfg, run)
     train_time = stage.get(ctx)
 
-    criterion = Criterion()
     # dataset-only: on learned model 0, which the models job has fitted (this job runs after it there)
-    eval_kw, evaluated_on = eval_setup(system, config, ds, None if system.has_true_dynamics else run.load_dynamics(system))
-    key = key_of(stage.key, evaluation_id(config, criterion, evaluated_on, data_key))
+    setup = evaluation_setup(system, config, ds, data_key,
+                             None if system.has_true_dynamics else run.load_dynamics(system))
+    criterion, key = setup.criterion, key_of(stage.key, setup.id)
     folder = run.offline(method.name)
     # loaded once, when first needed (a cached evaluation needs none); it holds no state between rollouts
     controller = functools.cache(lambda: OfflineController(load_offline(folder / method.name, system), system))
 
     def go():
-        ev, traj = evaluate(system, controller(), criterion=criterion, **eval_kw)
+        ev, traj = evaluate(system, controller(), criterion=criterion, **setup.kwargs)
         return ev.summary(), curves_of(ev, traj)
 
     summary, curves = EvaluationStage(folder / "evaluation", key, f"{system.name}: evaluating {method.label}",
@@ -77,7 +76,7 @@ def offline_job(ref, config_json, folder, force, method_name: str) -> OfflineOut
     t = time.perf_counter()
     robustness = {sc.name: scenario_stage(system, config, criterion, folder, key, f"{system.name}: {method.label}",
                                           sc, controller).get(ctx)[0] for sc in scenarios_of(system, config)}
-    return OfflineOutput(train_time, cfg.to_json(), stage_time, stage.key, summary, curves, robustness,
+    return OfflineOutput(train_time, cfg.to_json(), stage_time, summary, curves, robustness,
                          time.perf_counter() - t)
 
 
