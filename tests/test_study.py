@@ -7,7 +7,7 @@ import pytest
 import contractlearn  # noqa: F401
 from contractlearn.errors import InputError
 from contractlearn.results import FamilyRow, MethodResult, StudyResult, SystemResult
-from contractlearn.study import StudyConfig, run_study
+from contractlearn.study import RunFolder, StudyConfig, run_study
 from metrics_util import strip_times
 
 
@@ -45,6 +45,16 @@ def test_smoke_study_writes_valid_metrics_and_caches(tmp_path):
     verifiable = json.loads((first_run / "car" / "policy_contraction_verifiable_0" / "policy.json").read_text())["config"]
     assert (verifiable["metric_constant"], verifiable["policy_width"], verifiable["steps"]) == (True, 32, smoke.policy_steps)
     assert verifiable["objective"]["margin"] == 0.12
+    # on the verifiable learned model, fitted beside model 0 with its settings but its own network and
+    # four times its steps; the policy's header names it, and verify and certify find it there
+    header = json.loads((first_run / "car" / "policy_contraction_verifiable_0" / "policy.json").read_text())
+    assert header["model"] == "verifiable" == RunFolder(first_run / "car").model_of("contraction_verifiable")
+    fitted = json.loads((first_run / "car" / "dynamics_verifiable" / "dynamics.json").read_text())["config"]
+    base = json.loads((first_run / "car" / "dynamics_0" / "dynamics.json").read_text())["config"]
+    assert (fitted["width"], fitted["depth"], fitted["steps"]) == (32, 2, 4 * base["steps"])
+    assert {k: v for k, v in fitted.items() if k not in ("width", "depth", "steps", "weight_decay")} == \
+        {k: v for k, v in base.items() if k not in ("width", "depth", "steps", "weight_decay")}
+    assert RunFolder(first_run / "car").model_of("contraction") == 0
     # its verifications are in the folder's verification.json, and the report's rows are theirs
     entries = json.loads((first_run / "car" / "verification.json").read_text())
     assert set(entries) == {"contraction_verifiable/learned", "contraction_verifiable/true"}

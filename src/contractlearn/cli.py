@@ -280,14 +280,15 @@ def certify(
         ds, sys_ = _load_dataset(folder.dataset_file, None, accept_reference=True)  # the run's own choice
     else:
         ds, sys_ = folder.load_dataset(run_sys), run_sys
-    model = folder.load_dynamics(sys_)
-    train, held = folder.dynamics_split(ds)
     cfg = CertifyConfig(seed=seed)
     if quick:
         cfg = cfg.replace(coverage_samples=10000, state_samples=2048, data_points=1024, displacements=8)
     doc = json.loads(folder.certificate.read_text()) if folder.certificate.exists() else {}
     for name in policy:
         pol, met, header = folder.load_policy(name, sys_)
+        index = folder.model_of(name)  # each policy is certified on the model it was trained on
+        model = folder.load_dynamics(sys_, index)
+        train, held = folder.dynamics_split(ds, index)
         cfg_n = cfg.replace(lambda_=float(header.get("config", {}).get("lambda_", cfg.lambda_)))
         with _progress() as bar:
             task = bar.add_task(f"certify {name}", total=6, info="")

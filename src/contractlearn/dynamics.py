@@ -338,6 +338,18 @@ def fit_dynamics(
                                      run.elapsed_s)
 
 
+#: The learned model that ``verify`` can bound over boxes of X0's scale (docs/certificate.md, "A learned
+#: model that can be verified"): two silu layers of 32 and weight decay, fitted four times as long as the
+#: study's model, since it is a tenth of its cost a step. On the double pendulum its test MSE is within
+#: 3 times the 256 x 3 model's, and its closed loop is bounded at a quarter of the cost a box.
+VERIFIABLE_MODEL = dict(width=32, depth=2, weight_decay=0.1)
+
+
+def verifiable_config(base: DynamicsConfig) -> DynamicsConfig:
+    """``base`` (the study's model settings) with the verifiable model's network and four times its steps."""
+    return base.replace(**VERIFIABLE_MODEL, steps=4 * base.steps)
+
+
 def family_configs(base: DynamicsConfig, count: int = 5, *, shared_network: bool = False) -> list[DynamicsConfig]:
     """A graded family for the model-mismatch study: each member has less data, fewer steps and a
     smaller network than the one before (documented in docs/dynamics.md). With ``shared_network``

@@ -42,6 +42,9 @@ class PolicyMethod(Method):
     config_args: tuple[tuple[str, object], ...] = ()
     #: whether the objective learns a contraction metric Theta (its ``uses_metric``; a test checks they agree)
     has_metric: bool = True
+    #: whether it trains on the study's verifiable learned model (:data:`contractlearn.dynamics.VERIFIABLE_MODEL`,
+    #: the run folder's ``dynamics_verifiable``) rather than on the accurate one
+    verifiable_model: bool = False
 
     @property
     def objective(self):
@@ -69,12 +72,13 @@ CONTRACTION_RATE = PolicyMethod("contraction_rate", "contraction (rate variant)"
 CONTRACTION_CEGIS = PolicyMethod("contraction_cegis", "contraction (rate, counterexample-guided)",
                                  loss="RateLoss", loss_args=(("region_points", 64),))
 #: The rate variant shaped for sound verification (docs/certificate.md): a constant metric, a small policy,
-#: a margin below rho = 1 and the falsifier's points in X0. Its closed loop is what ``verify`` can bound
-#: over boxes of X0's scale; the paper's networks enclose 5 to 13 times wider than they spread.
+#: a margin below rho = 1 and the falsifier's points in X0, trained on the study's verifiable model. Its
+#: closed loop is what ``verify`` can bound over boxes of X0's scale; the paper's networks, and the 256 x 3
+#: model, enclose 5 to 13 times wider than they spread.
 CONTRACTION_VERIFIABLE = PolicyMethod("contraction_verifiable", "contraction (verifiable: rate, constant metric)",
                                       loss="RateLoss", loss_args=(("margin", 0.12), ("region_points", 64)),
                                       config_args=(("metric_constant", True), ("policy_width", 32),
-                                                   ("policy_depth", 2)))
+                                                   ("policy_depth", 2)), verifiable_model=True)
 CONTRACTION_RATIO = PolicyMethod("contraction_ratio", "contraction (ratio variant)", loss="RatioLoss")
 #: The paper's ablation: the paper loss without its contraction penalty (the same L_tr, k and Y)
 NO_CONTRACTION = PolicyMethod("no_contraction", "no contraction (paper's ablation)", in_family=True,

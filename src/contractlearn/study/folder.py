@@ -46,7 +46,8 @@ class RunFolder:
         for name, value in where.items():
             object.__setattr__(self, name, value)
 
-    def dynamics(self, index: int = 0) -> Path:
+    def dynamics(self, index: int | str = 0) -> Path:
+        """Learned model ``index`` of the family, or :data:`VERIFIABLE` (the verifiable model)."""
         return self.path / f"dynamics_{index}"
 
     def policy(self, method: str, index: int = 0) -> Path:
@@ -167,17 +168,33 @@ class RunFolder:
         """The key recorded by a finished stage in ``folder``."""
         return json.loads((folder / "stage.json").read_text())["key"]
 
-    def load_dynamics(self, system, index: int = 0):
+    def load_dynamics(self, system, index: int | str = 0):
         from ..dynamics import LearnedDynamics
 
         return LearnedDynamics.load(self.dynamics(index) / "model", n=system.n, m=system.m)
+
+    def model_of(self, method: str, index: int = 0) -> int | str:
+        """The learned model policy ``method`` (its ``index``) was trained on, as :meth:`dynamics` names it:
+        what its header records (``model``), else model ``index``. Its learned closed loop is that model's."""
+        from ..checkpoint import CheckpointError, read_header
+
+        try:
+            recorded = read_header(self.policy(method, index) / "policy", kind="policy").get("model")
+        except (CheckpointError, OSError, ValueError):  # the policy's own loader reports what is wrong
+            recorded = None
+        if recorded is None:
+            return index
+        if not self.dynamics(recorded).is_dir():
+            raise InputError(self.policy(method, index) / "policy.json", "model",
+                             f"the folder {self.dynamics(recorded)} of the model it was trained on")
+        return recorded
 
     def load_policy(self, method: str, system, index: int = 0):
         from ..policy import load_policy
 
         return load_policy(self.policy(method, index) / "policy", system)
 
-    def _model_splits(self, dataset, index: int):
+    def _model_splits(self, dataset, index: int | str):
         path = self.dynamics(index) / "dynamics.json"
         try:
             dyn_cfg = json.loads(path.read_text())["config"]
@@ -185,16 +202,20 @@ class RunFolder:
             raise InputError(path, "config", f"needed for the model's data split ({exc})") from None
         return dataset.split(seed=int(dyn_cfg.get("split_seed", 0)))
 
-    def dynamics_test_split(self, dataset, index: int = 0):
+    def dynamics_test_split(self, dataset, index: int | str = 0):
         """The test episodes of model ``index``: neither fitted on nor used to select it."""
         return self._model_splits(dataset, index)[2]
 
-    def dynamics_split(self, dataset, index: int = 0):
+    def dynamics_split(self, dataset, index: int | str = 0):
         """The (train, held-out) episodes of model ``index``: its own split, validation and test together."""
         train, val, test = self._model_splits(dataset, index)
         held = dataclasses.replace(val, **{k: np.concatenate([getattr(val, k), getattr(test, k)])
                                            for k in ("states", "controls", "next_states", "episode_ids")})
         return train, held
+
+
+#: the :meth:`RunFolder.dynamics` index of the verifiable learned model (``reproduce --verify``)
+VERIFIABLE = "verifiable"
 
 
 def _has_metric(header: Path) -> bool:

@@ -12,30 +12,36 @@ import numpy as np
 
 from ..policy_training import PolicyConfig
 from ..data import Dataset
-from ..dynamics import DynamicsConfig, family_configs
+from ..dynamics import DynamicsConfig, family_configs, verifiable_config
 from .._io import write_json
 from ..equilibrium import EquilibriumEstimate, data_view
 from ..methods import CONTRACTION_RATE, PolicyMethod
 from .config import StudyConfig
-from .folder import RunFolder
+from .folder import VERIFIABLE, RunFolder
 from .stages import Context, DynamicsStage, PolicyStage, TeacherStage, key_of
 
 
 @dataclasses.dataclass(frozen=True)
 class PolicyInputs:
-    """What the policies of one system train on: learned models of the family by member index, their
-    stage keys and data views (u_r estimated from each), and the states of D."""
+    """What the policies of one system train on: learned models of the family by member index (and the
+    verifiable model, :data:`~.folder.VERIFIABLE`, where a method trains on it), their stage keys and data
+    views (u_r estimated from each), and the states of D."""
 
     ds: Dataset
     data_key: str
-    models: dict[int, Any]
-    dyn_reports: dict[int, dict[str, Any]]
-    dyn_keys: dict[int, str]
-    views: dict[int, Any]
-    estimates: dict[int, Any]
+    models: dict[int | str, Any]
+    dyn_reports: dict[int | str, dict[str, Any]]
+    dyn_keys: dict[int | str, str]
+    views: dict[int | str, Any]
+    estimates: dict[int | str, Any]
     states: np.ndarray
     #: member index -> (the MPC teacher on that model, its stage key), where the study has one
     teachers: dict[int, tuple[Any, str]] = dataclasses.field(default_factory=dict)
+
+    @staticmethod
+    def model_index(method: PolicyMethod, i: int) -> int | str:
+        """Which learned model ``method``'s policy for member ``i`` trains on."""
+        return VERIFIABLE if method.verifiable_model else i
 
     def stage(self, method: PolicyMethod, i: int, config: StudyConfig, run: RunFolder) -> PolicyStage:
         sizes = {k: v for k, v in (("batch_size", config.policy_batch), ("n_starts", config.policy_starts)) if v}
@@ -47,11 +53,12 @@ class PolicyInputs:
         objective = method.objective
         if config.rate_margin is not None and method.name == CONTRACTION_RATE.name:  # the verifiable preset keeps its own
             objective = dataclasses.replace(objective, margin=config.rate_margin)
+        j = self.model_index(method, i)
         cfg = PolicyConfig(objective=objective, steps=config.policy_steps, seed=config.seed,
-                           tracking=config.tracking_of(self.views[i].name), **sizes, **args)
-        teacher, teacher_key = self.teachers.get(i, (None, None))
-        return PolicyStage(self.views[i], method, cfg, self.models[i], self.dyn_keys[i], self.states, run, i,
-                           teacher, teacher_key)
+                           tracking=config.tracking_of(self.views[j].name), **sizes, **args)
+        teacher, teacher_key = self.teachers.get(j, (None, None))
+        return PolicyStage(self.views[j], method, cfg, self.models[j], self.dyn_keys[j], self.states, run, i,
+                           teacher, teacher_key, model_index=j)
 
 
 def dynamics_stages(system, config: StudyConfig, run: RunFolder) -> list[DynamicsStage]:
@@ -62,6 +69,15 @@ def dynamics_stages(system, config: StudyConfig, run: RunFolder) -> list[Dynamic
     n_models = config.family_size_of(system.name)
     dyn_cfgs = family_configs(base, n_models, shared_network=config.family_shared_network) if n_models > 1 else [base]
     return [DynamicsStage(system, ds, data_key, cfg, run, i, len(dyn_cfgs)) for i, cfg in enumerate(dyn_cfgs)]
+
+
+def verifiable_stage(system, config: StudyConfig, run: RunFolder) -> DynamicsStage | None:
+    """The stage of the verifiable learned model (:func:`~contractlearn.dynamics.verifiable_config` of
+    model 0's settings), where one of the study's policies trains on it; else None."""
+    if not any(m.verifiable_model for m in config.policies):
+        return None
+    first = dynamics_stages(system, config, run)[0]
+    return DynamicsStage(system, first.ds, first.data_key, verifiable_config(first.config), run, VERIFIABLE, 1)
 
 
 def data_view_of(system, model, stage: DynamicsStage, seed: int):
@@ -88,10 +104,14 @@ def policy_inputs(system, config: StudyConfig, ctx: Context, members: Sequence[i
     dyn_stages = dynamics_stages(system, config, ctx.folder)
     members = range(len(dyn_stages)) if members is None else members
     ds, data_key, base = dyn_stages[0].ds, dyn_stages[0].data_key, dyn_stages[0].config
-    got = {i: dyn_stages[i].finished() if fitted else dyn_stages[i].get(ctx) for i in members}
+    stages: dict[int | str, DynamicsStage] = {i: dyn_stages[i] for i in members}
+    verifiable = verifiable_stage(system, config, ctx.folder) if 0 in members else None
+    if verifiable is not None:
+        stages[VERIFIABLE] = verifiable
+    got = {i: stage.finished() if fitted else stage.get(ctx) for i, stage in stages.items()}
     models = {i: model for i, (model, _) in got.items()}
     # what training and MPC see of the system: its card, and u_r estimated from each learned model
-    viewed = {i: data_view_of(system, model, dyn_stages[i], config.seed) for i, model in models.items()}
+    viewed = {i: data_view_of(system, model, stages[i], config.seed) for i, model in models.items()}
     # the states of D: in dataset-only mode only the training episodes, since the evaluation starts are
     # the first states of the held-out ones
     states = ds.states if system.has_true_dynamics else ds.split(seed=base.split_seed)[0].states
@@ -103,7 +123,7 @@ def policy_inputs(system, config: StudyConfig, ctx: Context, members: Sequence[i
             # family's members have one job, which makes theirs
             teachers[i] = (stage.finished() if fitted and i == 0 else stage.get(ctx), stage.key)
     return PolicyInputs(ds, data_key, models, {i: r for i, (_, r) in got.items()},
-                        {i: dyn_stages[i].key for i in members}, {i: v for i, (v, _) in viewed.items()},
+                        {i: stage.key for i, stage in stages.items()}, {i: v for i, (v, _) in viewed.items()},
                         {i: e for i, (_, e) in viewed.items()}, states, teachers)
 
 

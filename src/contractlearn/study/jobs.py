@@ -53,7 +53,8 @@ def stage_count(system, config: StudyConfig) -> int:
     per_scenario = len(config.policies) + (config.mpc_method is not None) + n_offline
     n_verifications = (1 + bool(system.has_true_dynamics)) if config.verify_boxes else 0
     n_teachers = n_models if config.teacher_weight else 0
-    return (1 + n_models + n_teachers + 2 * len(config.policies) + (config.mpc_method is not None)
+    n_verifiable = any(m.verifiable_model for m in config.policies)
+    return (1 + n_models + n_verifiable + n_teachers + 2 * len(config.policies) + (config.mpc_method is not None)
             + (n_models - 1) * per_extra_model + 2 * n_offline
             + len(scenarios_of(system, config)) * per_scenario + n_verifications)
 
@@ -122,7 +123,8 @@ class _Evaluator:
             ev, traj = self._evaluate(PolicyController(tp.policy))
             summary = ev.summary()
             if with_rate:
-                summary.update(rate_on_data(self.system, self.inputs.models[i], tp.policy, tp.metric,
+                model = self.inputs.models[self.inputs.model_index(method, i)]
+                summary.update(rate_on_data(self.system, model, tp.policy, tp.metric,
                                             self.inputs.states, self.config.seed, lambda_=PolicyConfig().lambda_))
             return summary, curves_of(ev, traj)
 

@@ -142,7 +142,9 @@ class DynamicsStage(Stage):
 
     def __init__(self, system, ds: Dataset, data_key: str, config: DynamicsConfig, folder, index: int, count: int):
         self.system, self.ds, self.data_key, self.config, self.index = system, ds, data_key, config, index
-        self.folder, self.label = folder.dynamics(index), f"{system.name}: dynamics model {index + 1}/{count}"
+        self.folder = folder.dynamics(index)
+        self.label = (f"{system.name}: dynamics model {index + 1}/{count}" if isinstance(index, int)
+                      else f"{system.name}: the {index} dynamics model")
 
     @property
     def key(self) -> str:
@@ -201,14 +203,17 @@ class TrainedPolicy:
 
 
 class PolicyStage(Stage):
-    """A policy of ``method`` trained on learned model ``index``."""
+    """A policy of ``method`` for member ``index`` of the family, trained on learned model ``model_index``
+    (``index`` itself, or :data:`~.folder.VERIFIABLE`), which its header records."""
 
     def __init__(self, system, method: PolicyMethod, config: PolicyConfig, model, dyn_key: str, states, folder,
-                 index: int, teacher=None, teacher_key: str | None = None):
+                 index: int, teacher=None, teacher_key: str | None = None, model_index: int | str | None = None):
         self.system, self.method, self.config, self.model = system, method, config, model
         self.dyn_key, self.states, self.teacher, self.teacher_key = dyn_key, states, teacher, teacher_key
         self.folder = folder.policy(method.name, index)
-        self.label = f"{system.name}: {method.name} policy on model {index + 1}"
+        self.model_index = index if model_index is None else model_index
+        on = f"model {index + 1}" if self.model_index == index else f"the {self.model_index} model"
+        self.label = f"{system.name}: {method.name} policy on {on}"
 
     @property
     def key(self) -> str:
@@ -220,7 +225,8 @@ class PolicyStage(Stage):
     def run(self):
         res = train_policy(self.system, self.model, self.states, self.config, checkpoint_dir=self.folder,
                            teacher=self.teacher)
-        save_policy(self.folder / "policy", res.policy, res.metric, self.system, {"config": res.config.to_json()})
+        save_policy(self.folder / "policy", res.policy, res.metric, self.system,
+                    {"config": res.config.to_json(), "model": self.model_index})
         return TrainedPolicy(res.policy, res.metric, res.train_time_s, self.key), {"train_time_s": res.train_time_s}
 
     def load(self, info):
@@ -275,7 +281,8 @@ def train_together(stages: list[PolicyStage], ctx: Context, checkpoint_dir: Path
     results = train_policies([s.system for s in todo], [s.model for s in todo], [s.states for s in todo],
                              todo[0].config, seeds=[s.config.seed for s in todo], checkpoint_dir=checkpoint_dir)
     for s, res in zip(todo, results):
-        save_policy(s.folder / "policy", res.policy, res.metric, s.system, {"config": res.config.to_json()})
+        save_policy(s.folder / "policy", res.policy, res.metric, s.system,
+                    {"config": res.config.to_json(), "model": s.model_index})
         write_json(s.folder / "stage.json", {"key": s.key, "train_time_s": res.train_time_s,
                                              "trained_with_seeds": len(todo)})
     return len(todo)

@@ -61,14 +61,15 @@ def verify_run(folder, policy: str, dynamics: str = "learned", *, region=None, c
     system = system or folder.load_system()
     if system is None:
         raise InputError(folder.system_file, None, "verify needs the run's system.json (a folder of `reproduce`)")
-    model = folder.load_dynamics(system)
+    index = folder.model_of(policy)  # its learned closed loop is the model it was trained on
+    model = folder.load_dynamics(system, index)
     pol, met, _ = folder.load_policy(policy, system)
     data = calibration = None
     if dynamics == "learned":  # the model's error on the data: what carries the guarantee to the robot
         ds = folder.load_dataset(system)
         model64 = cast_floats(model, jnp.float64)
         data = ModelErrorData.of(system, model64, ds.states, ds.controls, ds.next_states)
-        test = folder.dynamics_test_split(ds)
+        test = folder.dynamics_test_split(ds, index)
         calibration = ModelErrorData.of(system, model64, test.states, test.controls, test.next_states)
     result, part = verify_policy(system, model, pol, met, dynamics=dynamics, region=region, config=config,
                                  progress=progress, data=data, calibration=calibration)
