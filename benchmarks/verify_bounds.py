@@ -25,7 +25,7 @@ FORMS = ("first_order", "taylor", "taylor_model")
 BOXES = 64
 
 
-def measure(run: Path, policy: str, dynamics: str, form: str, width: float = 3e-3) -> dict:
+def measure(run: Path, policy: str, dynamics: str, form: str, width: float = 3e-3, centred=CENTRED) -> dict:
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -57,8 +57,8 @@ def measure(run: Path, policy: str, dynamics: str, form: str, width: float = 3e-
             rhos.append(np.asarray(rho)[:len(cc)])
         return np.concatenate(bounds), np.concatenate(rhos)
 
-    c = np.tile(z_ref, (len(CENTRED), 1))
-    r = np.stack([h * s for s in CENTRED])
+    c = np.tile(z_ref, (len(centred), 1))
+    r = np.stack([h * s for s in centred])
     t0 = time.perf_counter()
     jax.block_until_ready(step(jnp.asarray(np.repeat(c[:1], batch, 0)), jnp.asarray(np.repeat(r[:1], batch, 0))))
     compile_s = time.perf_counter() - t0
@@ -71,7 +71,7 @@ def measure(run: Path, policy: str, dynamics: str, form: str, width: float = 3e-
     bound_c, rho_c = bound_all(c, r)
     excess = bound_r - rho_r
     return {"policy": policy, "dynamics": dynamics, "bound": form, "random_width": width,
-            "rho_ref": float(rho_c[0]), "centred": {str(s): float(b) for s, b in zip(CENTRED, bound_c)},
+            "rho_ref": float(rho_c[0]), "centred": {str(s): float(b) for s, b in zip(centred, bound_c)},
             "random_median_excess": float(np.median(excess)),
             "random_verified": int(np.sum(bound_r <= 0.999)), "random_boxes": BOXES, "batch": batch,
             "compile_s": compile_s, "per_box_s": per_box}
@@ -84,13 +84,15 @@ if __name__ == "__main__":
     p.add_argument("--dynamics", nargs="+", default=["learned", "true"])
     p.add_argument("--forms", nargs="+", default=list(FORMS), choices=FORMS)
     p.add_argument("--width", type=float, default=3e-3, help="the random boxes' half-width, a fraction of X0's")
+    p.add_argument("--centred", type=float, nargs="+", default=list(CENTRED),
+                   help="the centred boxes' half-widths, fractions of X0's")
     a = p.parse_args()
     import contractlearn  # noqa: F401  (float64 on)
 
     rows = []
     for dyn in a.dynamics:
         for form in a.forms:
-            rows.append(measure(a.run, a.policy, dyn, form, a.width))
+            rows.append(measure(a.run, a.policy, dyn, form, a.width, tuple(a.centred)))
             print(json.dumps(rows[-1]), flush=True)
     path = ROOT / "verify_bounds.json"
     history = json.loads(path.read_text()) if path.exists() else []

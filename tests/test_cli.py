@@ -163,3 +163,25 @@ def test_commands_take_the_policies_the_folder_holds_and_errors_list_them(tmp_pa
         folder.require_policy("no_contraction", "verify", with_metric=True)
     with pytest.raises(InputError, match=r"is a study folder, not one system's; pass one of its systems: .*study/car"):
         RunFolder(study).default_policy("certify", with_metric=True)
+
+
+def test_a_policy_is_verified_and_certified_on_the_model_its_header_names(tmp_path):
+    from contractlearn.checkpoint import FORMAT_VERSION
+    from contractlearn.errors import InputError
+    from contractlearn.study import RunFolder
+
+    run = tmp_path / "car"
+    for name, model in (("contraction", None), ("contraction_verifiable", "verifiable")):
+        folder = run / f"policy_{name}_0"
+        folder.mkdir(parents=True)
+        header = {"kind": "policy", "format_version": FORMAT_VERSION, "metric": {"width": 8}}
+        (folder / "policy.json").write_text(json.dumps(header | ({"model": model} if model else {})))
+        (folder / "policy.eqx").write_bytes(b"")
+    folder = RunFolder(run)
+    assert folder.model_of("contraction") == 0  # a header without the field: model 0, as before it existed
+    with pytest.raises(InputError, match=r"policy_contraction_verifiable_0/policy\.json: field 'model': names "
+                                         r"'verifiable', the model it was trained on, but .*dynamics_verifiable does not exist"):
+        folder.model_of("contraction_verifiable")
+    (run / "dynamics_verifiable").mkdir()
+    assert folder.model_of("contraction_verifiable") == "verifiable"
+    assert folder.dynamics(folder.model_of("contraction_verifiable")) == run / "dynamics_verifiable"

@@ -212,3 +212,34 @@ def test_random_compositions_of_the_rules_hold_at_sampled_points(seed):
             + 0.5 * np.einsum("kij,pi,pj->pk", np.asarray(t.H), d, d))
     ok = np.isfinite(np.asarray(t.e))
     assert np.all((np.abs(vals - poly) <= np.asarray(t.e)[None] * (1 + 1e-9) + 1e-10)[:, ok])
+
+
+def test_a_range_out_of_order_by_rounding_keeps_its_bound_and_one_out_of_order_by_more_gets_none():
+    """A point (zero radius) can come out with lo an ulp above hi from float64 rounding; that is rounding,
+    which the bounds do not enclose, not a wrong rule, and the box keeps its bound. A range out of order
+    by more than rounding gets no bound and an unbounded image."""
+    from types import SimpleNamespace
+
+    from contractlearn.verify.rate import BoxBound, _checked
+
+    out = BoxBound(jnp.asarray(0.9), jnp.asarray([0.2]), jnp.asarray([0.2]), jnp.asarray([1.0]))
+    hi = 0.17918195591555364
+    rounding = SimpleNamespace(lo=jnp.asarray([hi + 1.7e-16]), hi=jnp.asarray([hi]))
+    assert float(_checked(out, rounding).bound) == 0.9
+    wrong = SimpleNamespace(lo=jnp.asarray([0.667]), hi=jnp.asarray([0.4]))  # x^-1 on [1.5, 2.5], as once enclosed
+    checked = _checked(out, rounding, wrong)
+    assert float(checked.bound) == np.inf and float(checked.g_hi[0]) == np.inf and float(checked.g_lo[0]) == -np.inf
+
+
+def test_a_fixed_point_that_cannot_be_located_gives_no_guaranteed_ball_and_no_error():
+    """Where g is unbounded at the estimate (its enclosure at a point is infinite), the fixed point's
+    distance D is infinite, so no ball of starts is claimed; the Jacobian norms of such points are NaN."""
+    from contractlearn.lipschitz import spectral_norms
+    from contractlearn.verify.basin import estimate_fixed_point
+
+    loop = ClosedLoop(lambda z: 0.5 * z, lambda z: jnp.eye(2, dtype=F64) + 0.0 * z[0], 2)
+    est = estimate_fixed_point(loop, np.zeros(2), point_map=lambda z: np.full(2, np.inf))
+    assert est.e == np.inf
+    assert estimate_fixed_point(loop, np.zeros(2)).e == pytest.approx(0.0, abs=1e-12)  # g(0) = 0 is the point
+    norms = spectral_norms(np.stack([np.diag([3.0, 1.0]), np.full((2, 2), np.nan)]))
+    assert norms[0] == pytest.approx(3.0) and np.isnan(norms[1])

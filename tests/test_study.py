@@ -41,9 +41,10 @@ def test_smoke_study_writes_valid_metrics_and_caches(tmp_path):
     # one of the paper's systems: its contraction policies train on the paper's L_tr, and the report says so
     assert json.loads((first_run / "car" / "policy_contraction_0" / "policy.json").read_text())["config"]["tracking"] == "final"
     assert "by its final error after k steps (the paper's)" in (first_run / "report.md").read_text()
-    # the verifiable preset trains with its own networks, at the study's sizes
+    # the verifiable preset trains with its own networks, at the study's sizes but three times its steps
     verifiable = json.loads((first_run / "car" / "policy_contraction_verifiable_0" / "policy.json").read_text())["config"]
-    assert (verifiable["metric_constant"], verifiable["policy_width"], verifiable["steps"]) == (True, 32, smoke.policy_steps)
+    assert (verifiable["metric_constant"], verifiable["policy_width"], verifiable["policy_depth"],
+            verifiable["steps"]) == (True, 64, 1, 3 * smoke.policy_steps)
     assert verifiable["objective"]["margin"] == 0.12
     # on the verifiable learned model, fitted beside model 0 with its settings but its own network and
     # four times its steps; the policy's header names it, and verify and certify find it there

@@ -185,6 +185,7 @@ def train(
     model = LearnedDynamics.load(Path(dynamics) / "model", n=sys_.n, m=sys_.m)
     cfg = PolicyConfig(objective=chosen.objective, seed=seed, checkpoint_every=checkpoint_every,
                        tracking=tracking.value if tracking else default_tracking(sys_.name), **dict(chosen.config_args))
+    cfg = cfg.replace(steps=cfg.steps * chosen.steps_factor)
     if config is not None:
         cfg = _settings_file(config, cfg, tracking=tracking.value if tracking else None)
     if steps is not None:

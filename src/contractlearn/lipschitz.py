@@ -102,7 +102,12 @@ def spectral_norms(jacobians: np.ndarray) -> np.ndarray:
     if j.ndim == 2:
         j = j[:, None, :]
     gram = np.einsum("nki,nkj->nij", j, j) if j.shape[1] >= j.shape[2] else np.einsum("nik,njk->nij", j, j)
-    return np.sqrt(np.maximum(np.linalg.eigvalsh(gram)[:, -1], 0.0))
+    # a non-finite Jacobian has no norm: NaN, without LAPACK (whose eigvalsh raises on it)
+    finite = np.all(np.isfinite(gram), axis=(1, 2))
+    out = np.full(len(gram), np.nan)
+    if finite.any():
+        out[finite] = np.sqrt(np.maximum(np.linalg.eigvalsh(gram[finite])[:, -1], 0.0))
+    return out
 
 
 #: Below this many batch maxima, bootstrap refits start from the spread of locations too (see the body).

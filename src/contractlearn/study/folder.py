@@ -186,7 +186,8 @@ class RunFolder:
             return index
         if not self.dynamics(recorded).is_dir():
             raise InputError(self.policy(method, index) / "policy.json", "model",
-                             f"the folder {self.dynamics(recorded)} of the model it was trained on")
+                             f"names {recorded!r}, the model it was trained on, but {self.dynamics(recorded)} "
+                             "does not exist")
         return recorded
 
     def load_policy(self, method: str, system, index: int = 0):

@@ -54,7 +54,7 @@ class PolicyInputs:
         if config.rate_margin is not None and method.name == CONTRACTION_RATE.name:  # the verifiable preset keeps its own
             objective = dataclasses.replace(objective, margin=config.rate_margin)
         j = self.model_index(method, i)
-        cfg = PolicyConfig(objective=objective, steps=config.policy_steps, seed=config.seed,
+        cfg = PolicyConfig(objective=objective, steps=config.policy_steps * method.steps_factor, seed=config.seed,
                            tracking=config.tracking_of(self.views[j].name), **sizes, **args)
         teacher, teacher_key = self.teachers.get(j, (None, None))
         return PolicyStage(self.views[j], method, cfg, self.models[j], self.dyn_keys[j], self.states, run, i,

@@ -201,8 +201,10 @@ def estimate_fixed_point(loop: ClosedLoop, z_ref, point_map=None, iterate=None,
     g_iter = iterate or loop.g
     p = np.asarray(jax.jit(lambda z: jax.lax.fori_loop(0, iterations, lambda _, x: g_iter(x), z))(
         jnp.asarray(z_ref, F64)), np.float64)
-    e = float(np.linalg.norm(lt @ (np.asarray(point(p), np.float64) - p))) * (1 + ROUNDING)
-    return FixedPointEstimate(lt, p, e)
+    with np.errstate(invalid="ignore", over="ignore"):  # an unbounded point map: handled below
+        e = float(np.linalg.norm(lt @ (np.asarray(point(p), np.float64) - p))) * (1 + ROUNDING)
+    # an unbounded g at p (or an iteration that diverged): no fixed point is located, so no ball is guaranteed
+    return FixedPointEstimate(lt, p, e if np.isfinite(e) else np.inf)
 
 
 def x0_ball_radius(loop: ClosedLoop, estimate: FixedPointEstimate, z_ref, x0_lo, x0_hi, beta: float,

@@ -147,11 +147,18 @@ def _parts(loop: ClosedLoop, center):
     return parts
 
 
+#: how far past hi an enclosure's lo may lie and still count as ordered, relative to their size: float64
+#: rounding of a zero-width range (a point, lo = hi in real arithmetic) puts lo above hi by an ulp or
+#: two, and rounding is not what the bounds enclose
+ORDER_SLACK = 1e-12
+
+
 def _checked(out: BoxBound, *enclosures) -> BoxBound:
-    """``out`` where every enclosure's value range is ordered (lo <= hi, no NaN); where one is not, the
-    rule that made it was wrong, and the box gets no bound and an unbounded image (never verified,
-    never inside anything)."""
-    ok = jnp.all(jnp.stack([jnp.all(e.lo <= e.hi) for e in enclosures]))
+    """``out`` where every enclosure's value range is ordered (lo <= hi up to rounding, no NaN); where one
+    is not, the rule that made it was wrong, and the box gets no bound and an unbounded image (never
+    verified, never inside anything)."""
+    ok = jnp.all(jnp.stack([jnp.all(e.lo <= e.hi + ORDER_SLACK * (1.0 + jnp.abs(e.lo) + jnp.abs(e.hi)))
+                            for e in enclosures]))
     return BoxBound(jnp.where(ok, out.bound, jnp.inf), jnp.where(ok, out.g_lo, -jnp.inf),
                     jnp.where(ok, out.g_hi, jnp.inf), out.sensitivity)
 
