@@ -41,10 +41,10 @@ def test_smoke_study_writes_valid_metrics_and_caches(tmp_path):
     # one of the paper's systems: its contraction policies train on the paper's L_tr, and the report says so
     assert json.loads((first_run / "car" / "policy_contraction_0" / "policy.json").read_text())["config"]["tracking"] == "final"
     assert "by its final error after k steps (the paper's)" in (first_run / "report.md").read_text()
-    # the verifiable preset trains with its own networks, at the study's sizes but three times its steps
+    # the verifiable preset trains with its own networks, at the study's sizes but six times its steps
     verifiable = json.loads((first_run / "car" / "policy_contraction_verifiable_0" / "policy.json").read_text())["config"]
     assert (verifiable["metric_constant"], verifiable["policy_width"], verifiable["policy_depth"],
-            verifiable["steps"]) == (True, 64, 1, 3 * smoke.policy_steps)
+            verifiable["steps"]) == (True, 64, 1, 6 * smoke.policy_steps)
     assert verifiable["objective"]["margin"] == 0.12
     # on the verifiable learned model, fitted beside model 0 with its settings but its own network and
     # four times its steps; the policy's header names it, and verify and certify find it there
@@ -137,6 +137,17 @@ def test_a_study_verification_at_the_default_boxes_is_verify_s_default_and_small
     small = verify_config(20_000)
     assert (small.boxes, small.centred_boxes, small.x0_ball_boxes, small.lyapunov_cells) == (20_000, 102, 1638, 6000)
     assert verify_config(10).centred_boxes == 64 and verify_config(10).lyapunov_cells == 1024
+    # above verify's boxes the other searches keep its defaults: the study's million is `verify --boxes 1000000`
+    assert verify_config(1_000_000) == VerifyConfig().replace(boxes=1_000_000)
+
+
+def test_the_true_loop_gets_a_fifth_of_the_learned_loops_boxes_as_verifys_defaults_have_it():
+    from contractlearn.study.verification import loop_boxes
+    from contractlearn.verify.verify import DEFAULT_BOXES
+
+    assert loop_boxes(DEFAULT_BOXES["learned"], "true") == DEFAULT_BOXES["true"] == 200_000
+    assert loop_boxes(2500, "learned") == 2500 and loop_boxes(2500, "true") == 500
+    assert loop_boxes(100, "true") == 64  # a search of at least one batch
 
 
 def test_a_reduced_study_says_so_in_its_report():

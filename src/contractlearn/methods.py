@@ -75,13 +75,13 @@ CONTRACTION_CEGIS = PolicyMethod("contraction_cegis", "contraction (rate, counte
                                  loss="RateLoss", loss_args=(("region_points", 64),))
 #: The rate variant shaped for sound verification (docs/certificate.md): a constant metric, a policy of one
 #: layer of 64, a margin below rho = 1 and the falsifier's points in X0, trained on the study's verifiable
-#: model for three times the study's steps (at the study's own, rho > 1 on a third of X0). Its
+#: model for six times the study's steps (at the study's own, rho > 1 on a third of X0). Its
 #: closed loop is what ``verify`` can bound over boxes of X0's scale; the paper's networks, and the 256 x 3
 #: model, enclose 5 to 13 times wider than they spread.
 CONTRACTION_VERIFIABLE = PolicyMethod("contraction_verifiable", "contraction (verifiable: rate, constant metric)",
                                       loss="RateLoss", loss_args=(("margin", 0.12), ("region_points", 64)),
                                       config_args=(("metric_constant", True), ("policy_width", 64),
-                                                   ("policy_depth", 1)), verifiable_model=True, steps_factor=3)
+                                                   ("policy_depth", 1)), verifiable_model=True, steps_factor=6)
 CONTRACTION_RATIO = PolicyMethod("contraction_ratio", "contraction (ratio variant)", loss="RatioLoss")
 #: The paper's ablation: the paper loss without its contraction penalty (the same L_tr, k and Y)
 NO_CONTRACTION = PolicyMethod("no_contraction", "no contraction (paper's ablation)", in_family=True,

@@ -11,10 +11,12 @@ from rich.console import Console
 from .console import SYSTEM_HELP, console, progress_bar as _progress, results_table, system_option
 from .options import ACCEPT_REFERENCE, MIN_KEPT, TRACKING, Executor, Tracking, load_dataset as _load_dataset, name_list
 
-#: boxes bounded by each verification of ``--verify``: the full study's (``verify``'s own default), and the
-#: quick study's (a first look at the report's Verified section, its verdicts from a small search)
-VERIFY_BOXES = 100_000
-QUICK_VERIFY_BOXES = 500
+#: boxes bounded by the verification of the learned loop with ``--verify`` (the true loop's in
+#: ``verify``'s proportion, :func:`contractlearn.study.verification.loop_boxes`): the full study's
+#: (``verify``'s own default), and the quick study's (a first look at the report's Verified section, its
+#: verdicts from a small search)
+VERIFY_BOXES = 1_000_000
+QUICK_VERIFY_BOXES = 2500
 
 
 def reproduce(
@@ -41,8 +43,9 @@ def reproduce(
     verify: bool = typer.Option(False, "--verify", help="also train the verifiable policy (contraction_verifiable) and "
                                 "verify it soundly on its learned closed loop, and the true one where there is one, "
                                 "into the report's Verified section"),
-    verify_boxes: Optional[int] = typer.Option(None, min=1, help="with --verify: boxes bounded by each verification "
-                                               f"(default {VERIFY_BOXES}; with --quick, {QUICK_VERIFY_BOXES})"),
+    verify_boxes: Optional[int] = typer.Option(None, min=1, help="with --verify: boxes bounded by the learned loop's "
+                                               f"verification (default {VERIFY_BOXES}; with --quick, "
+                                               f"{QUICK_VERIFY_BOXES}); the true loop's gets a fifth"),
     teacher_weight: float = typer.Option(0.0, min=0.0, help="pull every policy toward MPC's closed loops on the "
                                          "learned model with this weight (for robots whose inputs saturate; "
                                          "0: none, the paper's method)"),

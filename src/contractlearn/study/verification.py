@@ -19,18 +19,28 @@ from .stages import Stage, key_of
 
 
 def verify_config(boxes: int, beta: float = 0.999):
-    """The settings of one study verification of ``boxes`` boxes: the other searches' work in the
-    proportion :class:`~contractlearn.verify.VerifyConfig`'s defaults give them to its own boxes (each at
-    least a small search's), so that ``verify_config(VerifyConfig().boxes)`` is the default."""
+    """The settings of one study verification of ``boxes`` boxes: below
+    :class:`~contractlearn.verify.VerifyConfig`'s boxes, the other searches' work in the proportion its
+    defaults give them to its own boxes (each at least a small search's); from there on its defaults, as
+    ``contractlearn verify --boxes N`` has them, so that the study's verdicts are that command's."""
     from ..verify import VerifyConfig
 
     d = VerifyConfig()
 
     def share(name: str, least: int) -> int:
-        return max(least, round(getattr(d, name) * boxes / d.boxes))
+        return max(least, round(getattr(d, name) * min(boxes, d.boxes) / d.boxes))
 
     return d.replace(beta=beta, boxes=boxes, centred_boxes=share("centred_boxes", 64),
                      x0_ball_boxes=share("x0_ball_boxes", 256), lyapunov_cells=share("lyapunov_cells", 1024))
+
+
+def loop_boxes(boxes: int, dynamics: str) -> int:
+    """The boxes of a study verification on the ``dynamics`` loop, ``boxes`` being the learned loop's: the
+    true loop gets them in :data:`~contractlearn.verify.verify.DEFAULT_BOXES`' proportion (its boxes cost
+    more), at least 64."""
+    from ..verify.verify import DEFAULT_BOXES
+
+    return max(64, boxes * DEFAULT_BOXES[dynamics] // DEFAULT_BOXES["learned"])
 
 
 class VerificationStage(Stage):
@@ -75,10 +85,10 @@ def verification_job(ref, config_json, folder, force) -> dict[str, Any]:
     method = CONTRACTION_VERIFIABLE
     inputs = policy_inputs(system, config, ctx, [0], fitted=True)
     policy_key = inputs.stage(method, 0, config, ctx.folder).key
-    cfg = verify_config(config.verify_boxes)
     timings = {}
     for dynamics in ("learned", "true") if system.has_true_dynamics else ("learned",):
         t = time.perf_counter()
+        cfg = verify_config(loop_boxes(config.verify_boxes, dynamics))
         VerificationStage(ctx.folder, method.name, policy_key, dynamics, cfg).get(ctx)
         timings[f"verification_{dynamics}"] = time.perf_counter() - t
     return timings

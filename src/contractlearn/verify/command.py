@@ -48,8 +48,9 @@ def verify(
     dynamics: Dynamics = typer.Option("learned", help="learned (the model's closed loop f'(x, u(x))) or true "
                                                   "(the system's own step, where the run has one)"),
     region: str = typer.Option("x0", help="x0, or BOX.json: {\"low\": [...], \"high\": [...]} in the system's units"),
-    boxes: int = typer.Option(100_000, min=1, help="boxes bounded by the search over the region: the work budget, "
-                              "which decides the verdicts (the same on any machine)"),
+    boxes: Optional[int] = typer.Option(None, min=1, help="boxes bounded by the search over the region: the work "
+                                        "budget, which decides the verdicts (the same on any machine); default "
+                                        "1000000 on the learned loop, 200000 on the true"),
     budget_s: float = typer.Option(900.0, min=1.0, help="wall-clock cap for all the searches (compilation not "
                                    "counted); the output names any search it cut short"),
     beta: float = typer.Option(0.999, min=0.0, max=1.0, help="verified means rho <= beta on the whole box; "
@@ -70,7 +71,7 @@ def verify(
     from ..errors import InputError
     from ..study import RunFolder
     from .run import verify_run
-    from .verify import VerifyConfig
+    from .verify import DEFAULT_BOXES, VerifyConfig
 
     dynamics, form = dynamics.value, form.value
     if not 0.0 < beta < 1.0:  # the guaranteed ball's radius divides by 1 - beta
@@ -82,6 +83,7 @@ def verify(
     if system is None:
         raise InputError(folder.system_file, None, "verify needs the run's system.json (a folder of `reproduce`)")
     box = _region(region, system)
+    boxes = boxes or DEFAULT_BOXES[dynamics]
     cfg = VerifyConfig(beta=beta, boxes=boxes, budget_s=budget_s, batch=batch, taylor=taylor,
                        taylor_model=form == "taylor-model", x0_ball=x0_ball, lyapunov=lyapunov)
     with progress_bar() as bar:

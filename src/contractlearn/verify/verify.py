@@ -131,6 +131,12 @@ class Verification:
         return dataclasses.asdict(self)
 
 
+#: ``verify``'s boxes on each closed loop (``--boxes``'s default): on the verifiable model's learned loop
+#: a box costs about 0.6 ms here, and the double pendulum's X0 is verified to 96% at a million; the true
+#: loop's RK4 substeps cost about five times as much a box (docs/certificate.md)
+DEFAULT_BOXES = {"learned": 1_000_000, "true": 200_000}
+
+
 def default_batch(n: int, taylor: bool, taylor_model: bool = False) -> int:
     """Boxes per compiled call: 64, but 4 for the second-order form above 6 states. On the drone's
     learned loop (10 states) that form ran at 4 boxes a call (0.1 s a box) and hung XLA at 16 and at 64
