@@ -100,8 +100,9 @@ def test_the_studys_metric_gamma_and_rate_margin_reach_the_policies_they_name(tm
     from contractlearn.study import RunFolder, StudyConfig
     from contractlearn.study.inputs import PolicyInputs
 
-    inputs = PolicyInputs(None, "data-key", {0: _linear}, {0: {}}, {0: "model-key"}, {0: SYSTEM}, {0: None},
-                          np.zeros((4, 2)))
+    both = lambda a, b: {0: a, "verifiable": b}  # noqa: E731  (model 0, and the verifiable model)
+    inputs = PolicyInputs(None, "data-key", both(_linear, _linear), both({}, {}), both("model-key", "small-key"),
+                          both(SYSTEM, SYSTEM), both(None, None), np.zeros((4, 2)))
     folder = RunFolder(tmp_path / "di")
     base = StudyConfig.smoke().replace(methods=(CONTRACTION.name, CONTRACTION_RATE.name, NO_CONTRACTION.name,
                                                 CONTRACTION_VERIFIABLE.name))
@@ -113,6 +114,9 @@ def test_the_studys_metric_gamma_and_rate_margin_reach_the_policies_they_name(tm
     assert stage(NO_CONTRACTION, tuned).config == stage(NO_CONTRACTION, base).config
     verifiable = stage(CONTRACTION_VERIFIABLE, tuned).config
     assert verifiable.gamma == 1.0 and verifiable.objective.margin == 0.12
+    # the verifiable preset trains on the verifiable model, six times the study's steps; the others on model 0
+    assert stage(CONTRACTION_VERIFIABLE, base).dyn_key == "small-key" and stage(CONTRACTION, base).dyn_key == "model-key"
+    assert verifiable.steps == 6 * tuned.policy_steps and stage(CONTRACTION, tuned).config.steps == tuned.policy_steps
     assert stage(CONTRACTION_RATE, tuned).key != stage(CONTRACTION_RATE, base).key
     for bad in ({"metric_gamma": 0.0}, {"rate_margin": 1.0}, {"rate_margin": -0.1}):
         with pytest.raises(InputError, match=next(iter(bad))):
