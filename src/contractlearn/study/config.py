@@ -94,6 +94,11 @@ class StudyConfig(FrozenConfig):
         return [registry.REGISTRY[n] for n in self.methods]  # type: ignore[misc]
 
     @property
+    def fits_verifiable_model(self) -> bool:
+        """Whether a policy of the study trains on the verifiable model, which each system then fits."""
+        return any(m.verifiable_model for m in self.policies)
+
+    @property
     def mpc_method(self) -> MPCMethod | None:
         return next((m for m in self.baseline_methods if isinstance(m, MPCMethod)), None)
 

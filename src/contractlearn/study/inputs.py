@@ -71,13 +71,10 @@ def dynamics_stages(system, config: StudyConfig, run: RunFolder) -> list[Dynamic
     return [DynamicsStage(system, ds, data_key, cfg, run, i, len(dyn_cfgs)) for i, cfg in enumerate(dyn_cfgs)]
 
 
-def verifiable_stage(system, config: StudyConfig, run: RunFolder) -> DynamicsStage | None:
-    """The stage of the verifiable learned model (:func:`~contractlearn.dynamics.verifiable_config` of
-    model 0's settings), where one of the study's policies trains on it; else None."""
-    if not any(m.verifiable_model for m in config.policies):
-        return None
-    first = dynamics_stages(system, config, run)[0]
-    return DynamicsStage(system, first.ds, first.data_key, verifiable_config(first.config), run, VERIFIABLE, 1)
+def verifiable_stage(first: DynamicsStage, run: RunFolder) -> DynamicsStage:
+    """The stage of the verifiable learned model: model 0's (``first``) data and settings, with
+    :func:`~contractlearn.dynamics.verifiable_config`'s network and steps."""
+    return DynamicsStage(first.system, first.ds, first.data_key, verifiable_config(first.config), run, VERIFIABLE, 1)
 
 
 def data_view_of(system, model, stage: DynamicsStage, seed: int):
@@ -105,9 +102,8 @@ def policy_inputs(system, config: StudyConfig, ctx: Context, members: Sequence[i
     members = range(len(dyn_stages)) if members is None else members
     ds, data_key, base = dyn_stages[0].ds, dyn_stages[0].data_key, dyn_stages[0].config
     stages: dict[int | str, DynamicsStage] = {i: dyn_stages[i] for i in members}
-    verifiable = verifiable_stage(system, config, ctx.folder) if 0 in members else None
-    if verifiable is not None:
-        stages[VERIFIABLE] = verifiable
+    if 0 in members and config.fits_verifiable_model:
+        stages[VERIFIABLE] = verifiable_stage(dyn_stages[0], ctx.folder)
     got = {i: stage.finished() if fitted else stage.get(ctx) for i, stage in stages.items()}
     models = {i: model for i, (model, _) in got.items()}
     # what training and MPC see of the system: its card, and u_r estimated from each learned model

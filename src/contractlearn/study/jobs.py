@@ -53,8 +53,7 @@ def stage_count(system, config: StudyConfig) -> int:
     per_scenario = len(config.policies) + (config.mpc_method is not None) + n_offline
     n_verifications = (1 + bool(system.has_true_dynamics)) if config.verify_boxes else 0
     n_teachers = n_models if config.teacher_weight else 0
-    n_verifiable = any(m.verifiable_model for m in config.policies)
-    return (1 + n_models + n_verifiable + n_teachers + 2 * len(config.policies) + (config.mpc_method is not None)
+    return (1 + n_models + config.fits_verifiable_model + n_teachers + 2 * len(config.policies) + (config.mpc_method is not None)
             + (n_models - 1) * per_extra_model + 2 * n_offline
             + len(scenarios_of(system, config)) * per_scenario + n_verifications)
 
