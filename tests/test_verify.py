@@ -342,7 +342,11 @@ def test_the_car_admits_no_verified_box_at_its_reference():
 
 def test_a_substep_loop_is_enclosed_as_its_unrolled_steps():
     """A system's substeps run in a loop (a scan; the pendulum's four RK4 substeps): its enclosure is the
-    unrolled code's, and it holds at sampled points. A scan over sequences is refused, not guessed."""
+    unrolled code's, in both forms, and it holds at sampled points. The Taylor-model form keeps the loop
+    (one body to compile, not four); the mean-value form, whose terms grow each step, unrolls it. A scan
+    over sequences is refused, not guessed."""
+    from contractlearn.verify.taylor_model import taylor_models
+
     def substep(z):
         return z + 0.1 * jnp.stack([jnp.sin(z[1]) * z[0], jnp.tanh(z[0] - z[1])])
 
@@ -353,14 +357,18 @@ def test_a_substep_loop_is_enclosed_as_its_unrolled_steps():
         return substep(substep(substep(substep(z))))
 
     centre, radius = jnp.asarray([0.3, -0.8], F64), jnp.asarray([0.1, 0.2], F64)
-    a = jax.jit(lambda c, r: enclose(lambda z: (looped(z), jax.jacfwd(looped)(z)), c, r))(centre, radius)
-    b = jax.jit(lambda c, r: enclose(lambda z: (unrolled(z), jax.jacfwd(unrolled)(z)), c, r))(centre, radius)
-    for ea, eb in zip(a, b):
-        np.testing.assert_allclose(ea.lo, eb.lo, rtol=1e-12, atol=1e-14)
-        np.testing.assert_allclose(ea.hi, eb.hi, rtol=1e-12, atol=1e-14)
     zs = centre + radius * jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (1000, 2)), F64)
-    for e, v in zip(a, jax.vmap(lambda z: (looped(z), jax.jacfwd(looped)(z)))(zs)):
-        assert np.all(np.asarray(v) >= np.asarray(e.lo) - 1e-12) and np.all(np.asarray(v) <= np.asarray(e.hi) + 1e-12)
+    for form, keeps_loop in ((enclose, False), (taylor_models, True)):
+        bound = jax.jit(lambda c, r: form(lambda z: (looped(z), jax.jacfwd(looped)(z)), c, r))
+        a = bound(centre, radius)
+        b = jax.jit(lambda c, r: form(lambda z: (unrolled(z), jax.jacfwd(unrolled)(z)), c, r))(centre, radius)
+        for ea, eb in zip(a, b):
+            np.testing.assert_allclose(ea.lo, eb.lo, rtol=1e-12, atol=1e-14)
+            np.testing.assert_allclose(ea.hi, eb.hi, rtol=1e-12, atol=1e-14)
+        for e, v in zip(a, jax.vmap(lambda z: (looped(z), jax.jacfwd(looped)(z)))(zs)):
+            assert np.all(np.asarray(v) >= np.asarray(e.lo) - 1e-12)
+            assert np.all(np.asarray(v) <= np.asarray(e.hi) + 1e-12)
+        assert ("while" in bound.lower(centre, radius).as_text()) == keeps_loop
     from contractlearn.verify import UnsupportedOperation
 
     with pytest.raises(UnsupportedOperation, match="scan over sequences"):

@@ -236,9 +236,21 @@ class _Interpreter:
         if params["reverse"] or len(ins) != n_consts + n_carry or len(body.jaxpr.outvars) != n_carry:
             raise UnsupportedOperation("a scan over sequences (only a loop repeating a step on its carry is enclosed)")
         consts, carry = list(ins[:n_consts]), list(ins[n_consts:])
-        for _ in range(params["length"]):
-            carry = self.run(body.jaxpr, body.consts, consts + carry)
-        return carry
+        length = params["length"]
+        step = lambda _, c: tuple(self.run(body.jaxpr, body.consts, consts + list(c)))  # noqa: E731
+        # Unrolled, the double pendulum's four RK4 substeps made a 20-million-character program that took
+        # XLA seven minutes to compile; as a loop the body is compiled once. A constant carry that the
+        # step makes an enclosure is lifted to one (exactly), so the carry's kind is the same every step;
+        # where it still is not (the mean-value form's terms grow with each step), the loop is unrolled.
+        kinds = jax.eval_shape(lambda c: step(0, c), tuple(carry))
+        carry = [self.lift(x) if isinstance(k, self.V) and not isinstance(x, self.V) else x
+                 for x, k in zip(carry, kinds)]
+        try:
+            return list(lax.fori_loop(0, length, step, tuple(carry)))
+        except TypeError:
+            for _ in range(length):
+                carry = self.run(body.jaxpr, body.consts, consts + carry)
+            return carry
 
     def power(self, e, k):
         if k == 0:
