@@ -32,6 +32,9 @@ if __name__ == "__main__":
                    help="where the counterexample search starts: X0, or the metric ball about x_r that holds X0")
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--models", default="0", help="the folder's models to train on, comma-separated "
+                                               "(0, verifiable); more than one: an ensemble, the first named "
+                                               "in the policy's header")
     a = p.parse_args()
 
     import contractlearn  # noqa: F401
@@ -43,9 +46,11 @@ if __name__ == "__main__":
 
     folder = RunFolder(a.run)
     system = folder.load_system()
-    model = folder.load_dynamics(system)
+    names = [int(m) if m.isdigit() else m for m in a.models.split(",")]
+    models = tuple(folder.load_dynamics(system, m) for m in names)
+    model = models[0] if len(models) == 1 else models
     states = folder.load_dataset(system).states
-    view, estimate = data_view(system, model, seed=a.seed)
+    view, estimate = data_view(system, models[0], seed=a.seed)
     cfg = PolicyConfig(objective=RateLoss(margin=a.margin, region_points=a.region_points, region=a.region), steps=a.steps,
                        policy_width=a.policy_width, policy_depth=a.policy_depth, metric_width=a.metric_width,
                        metric_constant=a.metric_constant, seed=a.seed, tracking=default_tracking(system.name))
@@ -56,5 +61,6 @@ if __name__ == "__main__":
                        progress=lambda s, t, i: console.print(f"{s}/{t} " + ", ".join(f"{k} {v:.4g}" for k, v in i.items()))
                        if s % 500 == 0 else None)
     save_policy(out / "policy", res.policy, res.metric, system, {"config": res.config.to_json(),
-                                                                "dynamics": str(folder.dynamics(0))})
+                                                                "dynamics": str(folder.dynamics(names[0])),
+                                                                "model": names[0]})
     console.print(f"wrote {out / 'policy.eqx'} ({res.train_time_s:.1f} s training, {time.perf_counter() - t0:.1f} s)")

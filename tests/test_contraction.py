@@ -299,6 +299,25 @@ def test_tracking_loss_is_the_final_or_the_mean_error_of_each_rollout():
         PolicyConfig.from_json({"tracking": "sum"})
 
 
+def test_an_ensemble_of_models_trains_on_the_mean_of_their_losses():
+    """With a tuple of models (an ensemble of learned models of the same data) the loss and each of its
+    parts are the means of the single-model ones, so the rate hinge acts on every model's loop."""
+    from contractlearn.contraction import RateLoss
+    from contractlearn.policy_training import PolicyConfig, policy_losses
+
+    b = _double_integrator_batch(6)
+    other = _LinearModel(jnp.asarray(A_DI * 1.05, DTYPE), jnp.asarray(B_DI * 0.8, DTYPE))
+    cfg = PolicyConfig(objective=RateLoss(margin=0.3), k=4)
+    args = (b.scaling, b.z_ref, b.xs, b.xs[:5], b.dz, cfg)
+    one, info_one = policy_losses((b.policy, b.metric), b.model, *args)
+    two, info_two = policy_losses((b.policy, b.metric), other, *args)
+    both, info = policy_losses((b.policy, b.metric), (b.model, other), *args)
+    assert abs(float(one) - float(two)) > 1e-4  # the models' losses differ, so the mean is tested
+    assert float(both) == pytest.approx(0.5 * (float(one) + float(two)), rel=1e-5)
+    for key in ("L_tr", "frac_rho_lt_1"):
+        assert float(info[key]) == pytest.approx(0.5 * (float(info_one[key]) + float(info_two[key])), rel=1e-5)
+
+
 def test_falsifier_climbs_rho_and_stays_in_the_state_box():
     """g(x) = (0.5 x1 + 0.4 x1^3, 0.5 x2) with a constant metric: rho(x) = 0.5 + 1.2 x1^2, so signed
     gradient ascent moves x1 away from 0 by ``size`` a step, x2 not at all (rho does not depend on it,

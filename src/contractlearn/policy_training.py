@@ -103,10 +103,17 @@ def _with_trainable(policy, metric, trainable):
 
 def policy_losses(params, dynamics, system_scaling, z_ref, x_data, x0s, dz, config: PolicyConfig, x_focus=None,
                   x_region=None):
-    """The training loss and its parts for one batch. Returns ``(loss, info)``."""
+    """The training loss and its parts for one batch. Returns ``(loss, info)``.
+
+    ``dynamics`` may be a tuple of learned models of the same data (an ensemble): the loss and its parts
+    are then their means over the models, so the policy is trained to contract on each model's loop."""
     policy, metric = params
-    return config.objective.loss(policy, metric, dynamics, system_scaling, z_ref, x_data, x0s, dz, config, x_focus,
-                                 x_region)
+    if not isinstance(dynamics, tuple):
+        return config.objective.loss(policy, metric, dynamics, system_scaling, z_ref, x_data, x0s, dz, config,
+                                     x_focus, x_region)
+    parts = [policy_losses(params, d, system_scaling, z_ref, x_data, x0s, dz, config, x_focus, x_region)
+             for d in dynamics]
+    return jax.tree.map(lambda *v: sum(v) / len(v), *parts)
 
 
 def _initial_state(system, config: PolicyConfig, opt) -> tuple[_State, jax.Array]:
@@ -260,8 +267,8 @@ def train_policy(
     step = _step_function(system, config, opt, min(config.batch_size, n_data))
 
     @eqx.filter_jit
-    def sampled_rate(pol, met, xs):
-        g = closed_loop(dynamics, pol)
+    def sampled_rate(pol, met, xs):  # on the first model of an ensemble
+        g = closed_loop(dynamics[0] if isinstance(dynamics, tuple) else dynamics, pol)
         return jnp.mean(contraction_rates(met, g, scaling, xs) < 1.0)
 
     metric = state.metric
