@@ -343,22 +343,25 @@ def test_the_car_admits_no_verified_box_at_its_reference():
 def test_a_substep_loop_is_enclosed_as_its_unrolled_steps():
     """A system's substeps run in a loop (a scan; the pendulum's four RK4 substeps): its enclosure is the
     unrolled code's, in both forms, and it holds at sampled points. The Taylor-model form keeps the loop
-    (one body to compile, not four); the mean-value form, whose terms grow each step, unrolls it. A scan
-    over sequences is refused, not guessed."""
+    (one body to compile, not one per step; two steps here, since its unrolled program is the slow one to
+    compile); the mean-value form, whose terms grow each step, unrolls it. A scan over sequences is
+    refused, not guessed."""
     from contractlearn.verify.taylor_model import taylor_models
 
     def substep(z):
         return z + 0.1 * jnp.stack([jnp.sin(z[1]) * z[0], jnp.tanh(z[0] - z[1])])
 
-    def looped(z):
-        return jax.lax.scan(lambda z, _: (substep(z), None), z, None, length=4)[0]
-
-    def unrolled(z):
-        return substep(substep(substep(substep(z))))
-
     centre, radius = jnp.asarray([0.3, -0.8], F64), jnp.asarray([0.1, 0.2], F64)
     zs = centre + radius * jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (1000, 2)), F64)
-    for form, keeps_loop in ((enclose, False), (taylor_models, True)):
+    for form, steps, keeps_loop in ((enclose, 4, False), (taylor_models, 2, True)):
+        def looped(z):
+            return jax.lax.scan(lambda z, _: (substep(z), None), z, None, length=steps)[0]
+
+        def unrolled(z):
+            for _ in range(steps):
+                z = substep(z)
+            return z
+
         bound = jax.jit(lambda c, r: form(lambda z: (looped(z), jax.jacfwd(looped)(z)), c, r))
         a = bound(centre, radius)
         b = jax.jit(lambda c, r: form(lambda z: (unrolled(z), jax.jacfwd(unrolled)(z)), c, r))(centre, radius)
