@@ -29,7 +29,7 @@ def test_flops_count_every_iteration_of_a_scan_and_a_map():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("module", ["step_profile", "seeds"])
+@pytest.mark.parametrize("module", ["step_profile", "seeds", "step_versions"])
 def test_benchmark_quick_form_runs_and_writes_its_numbers(module, tmp_path):
     import importlib
 
@@ -42,5 +42,8 @@ def test_benchmark_quick_form_runs_and_writes_its_numbers(module, tmp_path):
         # the rollout's FLOPs are k steps of the closed loop, not one
         rollout = loss["parts"]["tracking rollouts"]
         assert rollout["ms"] > 0 and rollout["flops"] > 0.5 * loss["k"] * 2 * loss["n_starts"] * 256 * 256
-    else:
+    elif module == "seeds":
         assert doc["ratio_batch_over_one_seed"] > 0
+    else:  # the step in both forms, each timed over chunks after the first
+        assert set(doc["median_ms_per_step"]) == {"this scanned paper", "this concurrent paper"}
+        assert all(v > 0 for v in doc["median_ms_per_step"].values())

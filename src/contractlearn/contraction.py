@@ -44,6 +44,9 @@ from .methods import Tracking
 if TYPE_CHECKING:
     from .policy_training import PolicyConfig
 
+#: What :meth:`PolicyObjective.loss` computes: the whole loss, its tracking term or its penalty
+Part = Literal["all", "tracking", "penalty"]
+
 
 @functools.partial(jax.jit, static_argnums=(1, 2))
 def sample_ball(key, shape: tuple[int, ...], n: int, radius: float) -> jax.Array:
@@ -160,6 +163,9 @@ class PolicyObjective(Strategy):
     """
 
     uses_metric: ClassVar[bool] = True
+    #: Whether the loss has a penalty beside its tracking term, so that ``loss(..., part=...)`` can give
+    #: either alone (:mod:`contractlearn.step_parts` runs the two at once)
+    has_penalty: ClassVar[bool] = False
 
     def resolved(self, dt: float) -> "PolicyObjective":
         """This objective with its horizons in steps of ``dt`` (those left to the system's time)."""
@@ -167,10 +173,12 @@ class PolicyObjective(Strategy):
 
     @abc.abstractmethod
     def loss(self, policy, metric, dynamics, scaling: StateScaling, z_ref, x_data, x0s, dz,
-             config: "PolicyConfig", x_focus=None, x_region=None) -> tuple[jax.Array, dict[str, jax.Array]]:
+             config: "PolicyConfig", x_focus=None, x_region=None, part: Part = "all"
+             ) -> tuple[jax.Array, dict[str, jax.Array]]:
         """``(loss, info)`` for one batch; ``x_focus``, where given, are points drawn from the verifier's
         focus set (:func:`train_policy`'s ``refocus``); ``x_region``, where given, the step's starts of
-        the counterexample search (default the starts in X0)."""
+        the counterexample search (default the starts in X0). ``part``: the whole loss, or (where
+        ``has_penalty``) its tracking term or its penalty alone; the two sum to the whole."""
 
 
 class ContractionObjective(PolicyObjective):
@@ -180,23 +188,29 @@ class ContractionObjective(PolicyObjective):
 
     penalty_weight: ClassVar[float] = 1.0
 
-    def loss(self, policy, metric, dynamics, scaling, z_ref, x_data, x0s, dz, config, x_focus=None, x_region=None):
+    @property
+    def has_penalty(self) -> bool:  # type: ignore[override]
+        return self.penalty_weight != 0
+
+    def loss(self, policy, metric, dynamics, scaling, z_ref, x_data, x0s, dz, config, x_focus=None, x_region=None,
+             part="all"):
         angles = angles_of(dynamics)
-        traj = jax.vmap(lambda x: tracking_rollout(dynamics, policy, x, config.k))(x0s)
-        l_tr = jnp.mean(scaled_error(scaling, traj[:, -1] if config.tracking == "final" else traj, z_ref, angles))
-        if self.penalty_weight == 0:
-            return config.alpha * l_tr, {"L_tr": l_tr}
+        if part != "penalty":
+            traj = jax.vmap(lambda x: tracking_rollout(dynamics, policy, x, config.k))(x0s)
+            l_tr = jnp.mean(scaled_error(scaling, traj[:, -1] if config.tracking == "final" else traj, z_ref, angles))
+            if self.penalty_weight == 0 or part == "tracking":
+                return config.alpha * l_tr, {"L_tr": l_tr}
         g = closed_loop(dynamics, policy)
         after, before = jax.vmap(lambda x, d: contraction_terms(metric, g, scaling, x, d, angles))(x_data, dz)
         l_u = jnp.mean(after - before)
-        info = {"L_u": l_u, "L_tr": l_tr, "frac_C_neg": jnp.mean(after < before)}
+        info = {"L_u": l_u, **({} if part == "penalty" else {"L_tr": l_tr}), "frac_C_neg": jnp.mean(after < before)}
         rates = lambda xs, chunk: contraction_rates(metric, g, scaling, xs, chunk)  # noqa: E731
         starts = x0s if x_region is None else x_region
         search = lambda k, steps, size: falsify(metric, g, scaling, starts[:k], steps, size)  # noqa: E731
         penalty = self.penalty(l_u, after, before, rates, x_data, info, search, x_focus)
         if self.penalty_weight != 1:
             penalty = self.penalty_weight * penalty
-        return penalty + config.alpha * l_tr, info
+        return (penalty, info) if part == "penalty" else (penalty + config.alpha * l_tr, info)
 
     @abc.abstractmethod
     def penalty(self, l_u, after, before, rates, x_data, info: dict, search, focus=None) -> jax.Array:
@@ -324,7 +338,8 @@ class TrackingOnly(PolicyObjective):
     def resolved(self, dt: float) -> "TrackingOnly":
         return self if self.horizon is not None else dataclasses.replace(self, horizon=steps_in(ABLATION_TIME_S, dt))
 
-    def loss(self, policy, metric, dynamics, scaling, z_ref, x_data, x0s, dz, config, x_focus=None, x_region=None):
+    def loss(self, policy, metric, dynamics, scaling, z_ref, x_data, x0s, dz, config, x_focus=None, x_region=None,
+             part="all"):
         h = self.horizon
         traj = jax.vmap(lambda x: tracking_rollout(dynamics, policy, x, h))(x0s)
         err = scaled_error(scaling, traj, z_ref, angles_of(dynamics))

@@ -6,7 +6,9 @@ loop. The objectives and the contraction quantities they use are :mod:`contractl
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+import os
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -24,6 +26,7 @@ from .dynamics import DTYPE, LearnedDynamics
 from .methods import Tracking
 from .policy import ContractionMetric, Policy
 from .scaling import StateScaling
+from .step_parts import concurrent_chunk_function, part_plan
 from .training import chunk_length, run_training
 
 
@@ -102,7 +105,7 @@ def _with_trainable(policy, metric, trainable):
 
 
 def policy_losses(params, dynamics, system_scaling, z_ref, x_data, x0s, dz, config: PolicyConfig, x_focus=None,
-                  x_region=None):
+                  x_region=None, part="all"):
     """The training loss and its parts for one batch. Returns ``(loss, info)``.
 
     ``dynamics`` may be a tuple of learned models of the same data (an ensemble): the loss and its parts
@@ -110,8 +113,8 @@ def policy_losses(params, dynamics, system_scaling, z_ref, x_data, x0s, dz, conf
     policy, metric = params
     if not isinstance(dynamics, tuple):
         return config.objective.loss(policy, metric, dynamics, system_scaling, z_ref, x_data, x0s, dz, config,
-                                     x_focus, x_region)
-    parts = [policy_losses(params, d, system_scaling, z_ref, x_data, x0s, dz, config, x_focus, x_region)
+                                     x_focus, x_region, part)
+    parts = [policy_losses(params, d, system_scaling, z_ref, x_data, x0s, dz, config, x_focus, x_region, part)
              for d in dynamics]
     return jax.tree.map(lambda *v: sum(v) / len(v), *parts)
 
@@ -155,6 +158,30 @@ def _step_function(system, config: PolicyConfig, opt, batch: int):
     of ``batch`` of the first ``n_data`` rows of ``data``, fresh Delta x_t in the lambda-ball and a fresh
     Y from X0 (and, with ``focus``, the objective's ``focus_points`` rows of it). Pure in its arguments,
     so a batch of seeds is its ``vmap``."""
+    loss_of = _batch_loss(system, config, batch)
+
+    def step(st: _State, dynamics, data, n_data, kloop, focus=None, teacher=None):
+        trainable = _trainable(st.policy, st.metric)
+        (loss, info), grads = eqx.filter_value_and_grad(loss_of, has_aux=True)(
+            trainable, st, dynamics, data, n_data, kloop, focus, teacher)
+        return _apply(opt, st, grads), {"loss": loss, **info}
+
+    return step
+
+
+def _apply(opt, st: _State, grads) -> _State:
+    trainable = _trainable(st.policy, st.metric)
+    updates, opt_state = opt.update(grads, st.opt_state, eqx.filter(trainable, eqx.is_array))
+    pol, met = _with_trainable(st.policy, st.metric, eqx.apply_updates(trainable, updates))
+    return _State(pol, met, opt_state, st.step + 1)
+
+
+def _batch_loss(system, config: PolicyConfig, batch: int):
+    """``loss_of(trainable, state, dynamics, data, n_data, kloop, focus, teacher, part="all", starts=None)
+    -> (loss, info)``: the loss of step ``state.step``'s batch (drawn from its key, so every part of one
+    step sees the same batch), ``part`` of it (:data:`contractlearn.contraction.Part`), on the starts
+    ``starts`` (a slice of Y; all of them by default). The teacher's term is in every part but
+    ``"tracking"``."""
     scaling = StateScaling.from_box(system.state_box)
     x_ref = jnp.asarray(system.x_ref, DTYPE)
     z_ref = scaling.to_scaled(x_ref)
@@ -163,12 +190,15 @@ def _step_function(system, config: PolicyConfig, opt, batch: int):
 
     u_half = jnp.asarray(system.control_box.half_width, DTYPE)
 
-    def step(st: _State, dynamics, data, n_data, kloop, focus=None, teacher=None):
+    def loss_of(trainable, st: _State, dynamics, data, n_data, kloop, focus=None, teacher=None, part="all",
+                starts=None):
         k = jax.random.fold_in(kloop, st.step)
         k1, k2, k3 = jax.random.split(k, 3)
         idx = jax.random.randint(k1, (batch,), 0, n_data)
         dz = sample_ball(k2, (batch,), system.n, config.lambda_)
         x0s = jax.random.uniform(k3, (config.n_starts, system.n), DTYPE, x0_low, x0_high)
+        if starts is not None:
+            x0s = x0s[starts]
         x_focus = None
         if focus is not None:  # its own key, so that a run without a focus set draws what it always drew
             pick = jax.random.randint(jax.random.fold_in(k, 1), (config.objective.focus_points,), 0, focus.shape[0])
@@ -178,26 +208,18 @@ def _step_function(system, config: PolicyConfig, opt, batch: int):
             unit = sample_ball(jax.random.fold_in(k, 2), (config.objective.region_points,), system.n, 1.0)
             x_region = metric_ball_points(st.metric, scaling, x_ref, x0_low, x0_high, unit)
 
-        x_teacher = u_teacher = None
-        if teacher is not None and config.teacher_weight:  # its own key, as for the focus set
-            pick = jax.random.randint(jax.random.fold_in(k, 3), (config.teacher_batch,), 0, teacher[0].shape[0])
-            x_teacher, u_teacher = teacher[0][pick], teacher[1][pick]
+        params = _with_trainable(st.policy, st.metric, trainable)
+        loss, info = policy_losses(params, dynamics, scaling, z_ref, data[idx], x0s, dz, config, x_focus, x_region,
+                                   part)
+        if teacher is None or not config.teacher_weight or part == "tracking":
+            return loss, info
+        # its own key, as for the focus set
+        pick = jax.random.randint(jax.random.fold_in(k, 3), (config.teacher_batch,), 0, teacher[0].shape[0])
+        x_teacher, u_teacher = teacher[0][pick], teacher[1][pick]
+        l_teacher = jnp.mean(jnp.sum(((jax.vmap(params[0])(x_teacher) - u_teacher) / u_half) ** 2, axis=-1))
+        return loss + config.teacher_weight * l_teacher, {**info, "L_teacher": l_teacher}
 
-        def loss_of(trainable):
-            params = _with_trainable(st.policy, st.metric, trainable)
-            loss, info = policy_losses(params, dynamics, scaling, z_ref, data[idx], x0s, dz, config, x_focus, x_region)
-            if x_teacher is None:
-                return loss, info
-            l_teacher = jnp.mean(jnp.sum(((jax.vmap(params[0])(x_teacher) - u_teacher) / u_half) ** 2, axis=-1))
-            return loss + config.teacher_weight * l_teacher, {**info, "L_teacher": l_teacher}
-
-        trainable = _trainable(st.policy, st.metric)
-        (loss, info), grads = eqx.filter_value_and_grad(loss_of, has_aux=True)(trainable)
-        updates, opt_state = opt.update(grads, st.opt_state, eqx.filter(trainable, eqx.is_array))
-        pol, met = _with_trainable(st.policy, st.metric, eqx.apply_updates(trainable, updates))
-        return _State(pol, met, opt_state, st.step + 1), {"loss": loss, **info}
-
-    return step
+    return loss_of
 
 
 def _chunk_runner(step, static_args):
@@ -235,6 +257,7 @@ def train_policy(
     refocus: Callable[[Policy, ContractionMetric], np.ndarray] | None = None,
     refocus_every: int = 500,
     teacher=None,
+    concurrent: bool | None = None,
 ) -> PolicyTrainingResult:
     """Learn u (and Theta, when the objective uses a metric) on the frozen model ``dynamics``.
 
@@ -254,6 +277,10 @@ def train_policy(
 
     ``teacher``: a :class:`contractlearn.teacher.Teacher` (states and a teacher's inputs there, on the
     learned model), pulled toward with ``config.teacher_weight``.
+
+    ``concurrent``: each step's two parts in two programs at once (:mod:`contractlearn.step_parts`), equal
+    to the scanned step up to float rounding. ``None`` (the default): where the backend is the CPU and it
+    has two cores or more.
     """
     config = config.resolved(system.dt)
     if refocus is not None and not isinstance(config.objective, RateLoss):
@@ -274,7 +301,14 @@ def train_policy(
     metric = state.metric
     rate_points = data[jax.random.choice(jax.random.PRNGKey(config.seed + 1), n_data, (min(256, n_data),), replace=False)]
     checkpoint = Path(checkpoint_dir) / "policy_train" if checkpoint_dir is not None else None
-    run_chunk = _chunk_function(step)
+    plan = part_plan(config)
+    if concurrent is None:
+        concurrent = jax.default_backend() == "cpu" and (os.cpu_count() or 1) >= 2
+    if concurrent and plan is not None:
+        run_chunk = concurrent_chunk_function(_batch_loss(system, config, min(config.batch_size, n_data)),
+                                              functools.partial(_apply, opt), plan)
+    else:
+        run_chunk = _chunk_function(step)
 
     pulled = None if teacher is None else (jnp.asarray(teacher.states, DTYPE), jnp.asarray(teacher.controls, DTYPE))
 
