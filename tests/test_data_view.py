@@ -40,6 +40,7 @@ def _car_twin():
                          position_indices=c.position_indices, state_names=c.state_names)
 
 
+@pytest.mark.heavy(seconds=130)
 def test_poisoned_true_system_changes_no_policy_and_no_mpc_plan(tmp_path):
     clean = _car_twin()
     data = random_input_episodes(clean, episodes=8)
@@ -82,6 +83,7 @@ def test_poisoned_true_system_changes_no_policy_and_no_mpc_plan(tmp_path):
     np.testing.assert_array_equal(plans[0], plans[1])
 
 
+@pytest.mark.heavy(seconds=60)
 def test_poisoned_true_system_changes_nothing_trained_on_data_it_generated(tmp_path):
     """The generated-data path: iLQR data made by the clean twin (the data stage's key names the system
     and the generator's settings, not its field), then a study of the poisoned system on that run folder.

@@ -119,6 +119,7 @@ def test_replicates_are_full_studies_and_their_claims_are_written(tmp_path, monk
     assert result.claims["toy"][0].difference == pytest.approx(np.mean([1.0 + 0.05 * s for s in (3, 4, 5, 6)]))
 
 
+@pytest.mark.heavy(seconds=45)
 def test_a_batch_of_seeds_trains_each_seed_as_it_would_train_alone():
     """train_policies vmaps the training step over seeds: seed k's policy is the policy that
     train_policy gives for seed k on its own model and data, to float32 rounding."""

@@ -11,6 +11,7 @@ from contractlearn.study import RunFolder, StudyConfig, run_study
 from metrics_util import strip_times
 
 
+@pytest.mark.heavy(seconds=300)
 def test_smoke_study_writes_valid_metrics_and_caches(tmp_path):
     """A smoke study (every stage: iLQR data, the family, three policies, MPC, CQL, a scenario): its
     metrics.json is the typed result's document, and a rerun with nothing changed comes from the cache. That a run

@@ -61,6 +61,7 @@ def _net(params, z):
 N_CASES = 25
 
 
+@pytest.mark.heavy(seconds=120)
 @settings(max_examples=N_CASES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2**31 - 1), log_r=st.floats(-4.0, -0.5))
 def test_bound_is_never_below_the_exact_rate_at_sampled_points(seed, log_r):
@@ -340,6 +341,7 @@ def test_the_car_admits_no_verified_box_at_its_reference():
     assert part.verdict[part.locate(np.asarray(z_ref)[None])[0]] != VERIFIED
 
 
+@pytest.mark.heavy(seconds=50)
 def test_a_substep_loop_is_enclosed_as_its_unrolled_steps():
     """A system's substeps run in a loop (a scan; the pendulum's four RK4 substeps): its enclosure is the
     unrolled code's, in both forms, and it holds at sampled points. The Taylor-model form keeps the loop

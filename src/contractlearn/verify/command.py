@@ -66,6 +66,8 @@ def verify(
     lyapunov: bool = typer.Option(True, "--lyapunov/--no-lyapunov", help="fit a quadratic Lyapunov function on "
                                   "sampled transitions and prove it falls on a set that holds X0, down to the "
                                   "guaranteed ball"),
+    lyapunov_cells: int = typer.Option(30_000, min=1, help="cells of the Lyapunov step's search: its work budget "
+                                       "(a counterexample to V's decrease may show only at a finer split)"),
 ):
     """Verify contraction soundly: bound rho over boxes of a region, split until verified or falsified."""
     from ..errors import InputError
@@ -85,7 +87,8 @@ def verify(
     box = _region(region, system)
     boxes = boxes or DEFAULT_BOXES[dynamics]
     cfg = VerifyConfig(beta=beta, boxes=boxes, budget_s=budget_s, batch=batch, taylor=taylor,
-                       taylor_model=form == "taylor-model", x0_ball=x0_ball, lyapunov=lyapunov)
+                       taylor_model=form == "taylor-model", x0_ball=x0_ball, lyapunov=lyapunov,
+                       lyapunov_cells=lyapunov_cells)
     with progress_bar() as bar:
         task = bar.add_task(f"verify {policy} ({dynamics})", total=boxes, info="compiling")
 
