@@ -47,3 +47,28 @@ def test_benchmark_quick_form_runs_and_writes_its_numbers(module, tmp_path):
     else:  # the step in both forms, each timed over chunks after the first
         assert set(doc["median_ms_per_step"]) == {"this scanned paper", "this concurrent paper"}
         assert all(v > 0 for v in doc["median_ms_per_step"].values())
+
+
+@pytest.mark.slow  # about 5 and 6 minutes here
+@pytest.mark.parametrize("module", ["benchmarks", "benchmarks.ratios"])
+def test_stage_and_ratio_benchmarks_quick_forms_run_and_agree_with_their_references(module, tmp_path):
+    import subprocess
+
+    out = tmp_path / "out.json"
+    extra = ["--work", str(tmp_path / "work")] if module == "benchmarks" else []
+    subprocess.run([sys.executable, "-m", module, "--quick", "--out", str(out), *extra], check=True,
+                   cwd=Path(__file__).resolve().parent.parent)
+    doc = json.loads(out.read_text())
+    if module == "benchmarks":
+        from benchmarks.__main__ import STAGES
+
+        assert set(doc["stages"]) == set(STAGES)
+        assert doc["stages"]["ilqr"]["reached_fraction"] > 0.9 and doc["stages"]["policy"]["ms_per_step"] > 0
+    else:
+        for threads in ("threads_1", "threads_2"):
+            jax_step, torch_step = doc[threads]["jax_train_step"], doc[threads]["torch_train_step"]
+            # the PyTorch reference computes the same loss on the same networks and batch
+            assert jax_step["loss"] == pytest.approx(torch_step["loss"], rel=1e-4)
+            assert jax_step["median_s"] > 0 and torch_step["median_s"] > 0
+        # MPC's batch plans what a loop over the starts plans
+        assert doc["mpc"]["max_input_difference"] < 1e-6
