@@ -105,13 +105,22 @@ def main(argv=None) -> int:
             samples.setdefault(key, []).append(line["ms_per_step"])
             print(f"round {r}: {key}: {line['ms_per_step']:.1f} ms/step", flush=True)
     medians = {k: statistics.median(v) for k, v in samples.items()}
+    # the machine's speed drifts by whole factors within a run: a ratio within one round (runs minutes
+    # apart) is steadier than a ratio of medians
+    paired = {}
+    for key, values in samples.items():
+        loss = key.rsplit(" ", 1)[1]
+        ref = samples.get(f"this scanned {loss}")
+        if ref is not None and key != f"this scanned {loss}":
+            paired[f"{key} / this scanned {loss}"] = statistics.median(v / r for v, r in zip(values, ref))
     from contractlearn._io import write_json
 
     write_json(a.out, {"machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M:%S"),
                        "command": "python -m benchmarks.step_versions " + " ".join(argv or sys.argv[1:]),
                        "baseline": None if a.baseline is None else str(a.baseline), "steps": a.steps,
-                       "ms_per_step": samples, "median_ms_per_step": medians})
-    print(json.dumps(medians, indent=1))
+                       "ms_per_step": samples, "median_ms_per_step": medians,
+                       "median_ratio_within_a_round": paired})
+    print(json.dumps({"median_ms_per_step": medians, "median_ratio_within_a_round": paired}, indent=1))
     return 0
 
 
