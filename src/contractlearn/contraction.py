@@ -166,6 +166,8 @@ class PolicyObjective(Strategy):
     #: Whether the loss has a penalty beside its tracking term, so that ``loss(..., part=...)`` can give
     #: either alone (:mod:`contractlearn.step_parts` runs the two at once)
     has_penalty: ClassVar[bool] = False
+    #: Whether the step runs faster with its parts as two programs at once (:func:`contractlearn.step_parts.part_plan`)
+    splits_step: ClassVar[bool] = True
 
     def resolved(self, dt: float) -> "PolicyObjective":
         """This objective with its horizons in steps of ``dt`` (those left to the system's time)."""
@@ -292,6 +294,9 @@ class RateLoss(ContractionObjective):
     """
 
     kind: ClassVar[str] = "rate"
+    #: its penalty (a Jacobian and LAPACK calls per point) keeps both cores busy alone: split, the drone's
+    #: step took 1.1 times as long (BENCHMARKS.md, "Two programs at once")
+    splits_step: ClassVar[bool] = False
     #: The hinge's weight against alpha L_tr (and a teacher's term, where one is given)
     penalty_weight: float = 1.0
     margin: float = 0.02

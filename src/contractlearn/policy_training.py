@@ -291,7 +291,7 @@ def train_policy(
     scaling = StateScaling.from_box(system.state_box)
     data = jnp.asarray(states, DTYPE)
     n_data = data.shape[0]
-    step = _step_function(system, config, opt, min(config.batch_size, n_data))
+    batch = min(config.batch_size, n_data)
 
     @eqx.filter_jit
     def sampled_rate(pol, met, xs):  # on the first model of an ensemble
@@ -305,10 +305,9 @@ def train_policy(
     if concurrent is None:
         concurrent = jax.default_backend() == "cpu" and (os.cpu_count() or 1) >= 2
     if concurrent and plan is not None:
-        run_chunk = concurrent_chunk_function(_batch_loss(system, config, min(config.batch_size, n_data)),
-                                              functools.partial(_apply, opt), plan)
+        run_chunk = concurrent_chunk_function(_batch_loss(system, config, batch), functools.partial(_apply, opt), plan)
     else:
-        run_chunk = _chunk_function(step)
+        run_chunk = _chunk_function(_step_function(system, config, opt, batch))
 
     pulled = None if teacher is None else (jnp.asarray(teacher.states, DTYPE), jnp.asarray(teacher.controls, DTYPE))
 

@@ -25,12 +25,9 @@ import jax.numpy as jnp
 
 def part_plan(config) -> tuple[tuple[str, slice | None, float], ...] | None:
     """The two parts ``(part, starts, weight)`` whose weighted sum is ``config``'s loss; ``None`` where the
-    step runs as one program: the rate variant, whose penalty (a Jacobian and LAPACK calls per point)
-    keeps both cores busy alone, so that split its step took 1.1 times as long; a loss with no penalty
-    and an odd number of starts."""
-    from .contraction import RateLoss
-
-    if isinstance(config.objective, RateLoss):
+    step runs as one program: an objective that does not gain by the split (``splits_step``: the rate
+    variant), or a loss with no penalty and an odd number of starts."""
+    if not config.objective.splits_step:
         return None
     if config.objective.has_penalty:
         return (("tracking", None, 1.0), ("penalty", None, 1.0))
